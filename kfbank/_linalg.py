@@ -1,0 +1,57 @@
+"""The one linear-algebra module: Cholesky factor, solve, log-determinant and the
+Gaussian log-density. Everything in kfbank that needs them calls these; nothing calls
+``inv``.
+
+All functions take a leading batch axis (the bank axis ``M``) and broadcast over it.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ._errors import DimensionError, NumericalError
+
+__all__ = ["LOG_2PI", "chol", "chol_logdet", "chol_solve", "gauss_logpdf", "symmetrize"]
+
+LOG_2PI = float(np.log(2.0 * np.pi))
+
+
+def symmetrize(P: np.ndarray) -> np.ndarray:
+    """Return (P + P^T) / 2 over the last two axes."""
+    return 0.5 * (P + np.swapaxes(P, -1, -2))
+
+
+def chol(S: np.ndarray, name: str = "S") -> np.ndarray:
+    """Lower Cholesky factor of a (batch of) symmetric positive definite matrices."""
+    S = np.asarray(S, dtype=float)
+    if S.ndim < 2 or S.shape[-1] != S.shape[-2]:
+        raise DimensionError(f"{name}: expected (..., m, m), got shape {S.shape}")
+    try:
+        return np.linalg.cholesky(S)
+    except np.linalg.LinAlgError as exc:
+        raise NumericalError(f"{name} is not positive definite") from exc
+
+
+def chol_logdet(L: np.ndarray) -> np.ndarray:
+    """log det S from its lower Cholesky factor L."""
+    return 2.0 * np.sum(np.log(np.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
+
+
+def chol_solve(L: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Solve S X = B with S = L L^T; B is (..., m) or (..., m, k)."""
+    vec = B.ndim == L.ndim - 1
+    Bm = B[..., None] if vec else B
+    Z = np.linalg.solve(L, Bm)
+    X = np.linalg.solve(np.swapaxes(L, -1, -2), Z)
+    return X[..., 0] if vec else X
+
+
+def gauss_logpdf(nu: np.ndarray, L: np.ndarray, logdet: np.ndarray | None = None) -> np.ndarray:
+    """log N(nu; 0, S) with S = L L^T, over a leading batch axis.
+
+    The innovation log-likelihood of every filter in kfbank is this function.
+    """
+    m = nu.shape[-1]
+    z = np.linalg.solve(L, nu[..., None])[..., 0]
+    if logdet is None:
+        logdet = chol_logdet(L)
+    return -0.5 * (np.sum(z * z, axis=-1) + logdet + m * LOG_2PI)

@@ -1,0 +1,31 @@
+"""Engine models: the protocol, the reference turbofan, hypotheses, discretization."""
+from ._discretize import check_dt, zoh
+from ._hypotheses import (
+    HYPOTHESIS_KINDS,
+    Hypothesis,
+    dump_hypotheses,
+    hypotheses_from_data,
+    hypotheses_to_data,
+    load_hypotheses,
+)
+from ._protocol import Channel, Model, check_shape
+from ._turbofan import NOISE_PROFILES, SENSOR_TAU, Turbofan, load_engine_data, load_health_data
+
+__all__ = sorted([
+    "Channel",
+    "HYPOTHESIS_KINDS",
+    "Hypothesis",
+    "Model",
+    "NOISE_PROFILES",
+    "SENSOR_TAU",
+    "Turbofan",
+    "check_dt",
+    "check_shape",
+    "dump_hypotheses",
+    "hypotheses_from_data",
+    "hypotheses_to_data",
+    "load_engine_data",
+    "load_health_data",
+    "load_hypotheses",
+    "zoh",
+])

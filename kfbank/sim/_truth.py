@@ -1,0 +1,304 @@
+"""Truth simulation of a test-stand run, generic over the model protocol.
+
+The truth is the model plus what a filter does not know: an actuator in front of the
+measured input (first-order lag and rate limit), changes that switch on (and off) at
+given times, extra terms in state or output equations, sensor noise and process noise.
+
+Integration: classical RK4 with substeps of at most ``max_substep`` (5 ms), the input
+command held over each sample interval. After each sample interval the state takes its
+random process-noise step (covariance ``model.process_noise(dt)``). Measurements at
+``t_k = k dt``. Batched over a leading axis of independent runs (R). Same seed, same bytes.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+from .._errors import ScenarioError
+from ..models._discretize import check_dt
+from ..models._hypotheses import Hypothesis
+
+__all__ = ["Actuator", "Change", "SimResult", "Term", "simulate", "measurement_resolution"]
+
+MAX_SUBSTEP = 0.005
+TERM_KINDS = ("step", "ramp", "poly", "scale")
+
+
+@dataclass(frozen=True)
+class Actuator:
+    """First-order lag ``tau`` (s) and rate limit (units/s) between command and input."""
+
+    input: str
+    tau: float
+    rate_limit: float
+
+
+@dataclass(frozen=True)
+class Change:
+    """A hypothesis' change switched on at ``t_on`` (and off at ``t_off``).
+
+    With ``ramp=True`` the change grows linearly: its size at time t is
+    ``hypothesis.size * (t - t_on)`` (size read as per second)."""
+
+    hypothesis: Hypothesis
+    t_on: float
+    t_off: float | None = None
+    ramp: bool = False
+
+    def factor(self, t: float) -> float:
+        if t < self.t_on or (self.t_off is not None and t >= self.t_off):
+            return 0.0
+        return (t - self.t_on) if self.ramp else 1.0
+
+
+@dataclass(frozen=True)
+class Term:
+    """An extra term in a state equation (``"d(N2)/dt"``) or an output equation (``"T5"``).
+
+    kinds: ``step`` (coefficient from t_on on), ``ramp`` (coefficient * (t - t_on) from
+    t_on on), ``poly`` (coefficient * prod(((v - center[v]) / scale[v]) ** powers[v]) over
+    states and inputs by name, from t_on on), ``scale`` (output equations only: the
+    measured value is multiplied by 1 + coefficient from t_on on)."""
+
+    equation: str
+    kind: str
+    coefficient: float
+    t_on: float = 0.0
+    powers: dict = field(default_factory=dict)
+    center: dict = field(default_factory=dict)
+    scale: dict = field(default_factory=dict)
+    label: str = ""
+
+    def __post_init__(self) -> None:
+        if self.kind not in TERM_KINDS:
+            raise ScenarioError(f"term kind must be one of {', '.join(TERM_KINDS)}, got {self.kind!r}")
+
+    @property
+    def is_state(self) -> bool:
+        return self.equation.startswith("d(") and self.equation.endswith(")/dt")
+
+    @property
+    def target(self) -> str:
+        return self.equation[2:-4] if self.is_state else self.equation
+
+    def canonical(self) -> str:
+        if self.kind == "step":
+            return f"step(t-{self.t_on:g})"
+        if self.kind == "ramp":
+            return f"ramp(t-{self.t_on:g})"
+        if self.kind == "scale":
+            return f"{self.equation}"
+        return "*".join(f"{v}^{k}" if k != 1 else v for v, k in self.powers.items())
+
+
+def measurement_resolution(sigma: float) -> float:
+    """Recording resolution of a channel with noise ``sigma``: the power of ten at or
+    below sigma / 100 (quantization noise below 0.3 % of the sensor noise)."""
+    return 10.0 ** math.floor(math.log10(sigma / 100.0))
+
+
+@dataclass
+class SimResult:
+    """A simulated run: times (K,), measured inputs (R, K, nu), measured outputs
+    (R, K, m), true states (R, K, n), true actuator output (R, K), truth events."""
+
+    t: np.ndarray
+    u: np.ndarray
+    y: np.ndarray
+    x: np.ndarray
+    actuator: np.ndarray
+    truth: list[dict]
+    dt: float
+    input_names: tuple[str, ...]
+    output_names: tuple[str, ...]
+    u_resolution: tuple[float, ...]
+    y_resolution: tuple[float, ...]
+
+
+def _term_value(term: Term, t: float, x: np.ndarray, u: np.ndarray, names: dict[str, tuple[str, int]]) -> np.ndarray | float:
+    if t < term.t_on:
+        return 0.0
+    if term.kind == "step":
+        return term.coefficient
+    if term.kind == "ramp":
+        return term.coefficient * (t - term.t_on)
+    if term.kind == "poly":
+        val = np.full(x.shape[0], term.coefficient)
+        for v, k in term.powers.items():
+            where, j = names[v]
+            col = x[:, j] if where == "x" else u[:, j]
+            val = val * ((col - term.center.get(v, 0.0)) / term.scale.get(v, 1.0)) ** k
+        return val
+    return 0.0
+
+
+def simulate(
+    model,
+    command: np.ndarray,
+    dt: float,
+    *,
+    changes: Sequence[Change] = (),
+    terms: Sequence[Term] = (),
+    actuator: Actuator | None = None,
+    runs: int = 1,
+    seed: int = 0,
+    x0: np.ndarray | None = None,
+    noise: bool = True,
+    max_substep: float = MAX_SUBSTEP,
+    progress: Callable[[int, int], None] | None = None,
+) -> SimResult:
+    """Simulate ``runs`` independent runs of ``model`` under the input ``command`` (K, nu).
+
+    Returns measured (noisy, quantized) inputs and outputs at t_k = k dt."""
+    dt = check_dt(dt)
+    command = np.asarray(command, float)
+    if command.ndim != 2 or command.shape[1] != len(model.inputs):
+        raise ScenarioError(f"command: expected shape (K, {len(model.inputs)}), got {command.shape}")
+    K = command.shape[0]
+    R = int(runs)
+    n, nu, m = len(model.states), len(model.inputs), len(model.outputs)
+    in_names = tuple(c.name for c in model.inputs)
+    out_names = tuple(c.name for c in model.outputs)
+    names = {c.name: ("x", i) for i, c in enumerate(model.states)}
+    names.update({c.name: ("u", i) for i, c in enumerate(model.inputs)})
+    for term in terms:
+        if term.is_state and term.target not in names:
+            raise ScenarioError(f"term {term.equation!r}: no state {term.target!r} in {model.name}")
+        if not term.is_state and term.target not in out_names:
+            raise ScenarioError(f"term {term.equation!r}: no output {term.target!r} in {model.name}")
+        if term.kind == "scale" and term.is_state:
+            raise ScenarioError("a scale term applies to an output equation")
+        for v in term.powers:
+            if v not in names:
+                raise ScenarioError(f"term {term.equation!r}: unknown variable {v!r}")
+    state_terms = [(names[t_.target][1], t_) for t_ in terms if t_.is_state]
+    out_terms = [(out_names.index(t_.target), t_) for t_ in terms if not t_.is_state]
+    act_idx = in_names.index(actuator.input) if actuator else None
+
+    base = [(c, model.parameters(c.hypothesis)) for c in changes]
+    in_bias = [(c, in_names.index(c.hypothesis.target), c.hypothesis.size)
+               for c in changes if c.hypothesis.kind == "input_bias"]
+    n_p = len(model.param_names)
+
+    cache: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+
+    def params(t: float) -> tuple[np.ndarray, np.ndarray]:
+        """(p (R, n_p), input offset (nu,)) at time t; cached while constant."""
+        key = tuple(c.factor(t) for c, _ in base)
+        hit = cache.get(key)
+        if hit is None:
+            p = np.zeros(n_p)
+            b = np.zeros(nu)
+            for fa, (c, pv) in zip(key, base):
+                if fa:
+                    p += fa * pv
+            for c, j, size in in_bias:
+                b[j] += c.factor(t) * size
+            hit = (np.ascontiguousarray(np.broadcast_to(p, (R, n_p))), b)
+            if len(cache) < 4096:
+                cache[key] = hit
+        return hit
+
+    def deriv(t: float, z: np.ndarray, cmd: np.ndarray) -> np.ndarray:
+        x, a = z[:, :n], z[:, n:]
+        p, b = params(t)
+        u = np.empty((R, nu))
+        u[:] = cmd + b  # what the flowmeter would read, noise-free
+        if act_idx is not None:
+            u[:, act_idx] = a[:, 0] + b[act_idx]
+        dz = np.empty_like(z)
+        dz[:, :n] = model.f(x, u, p)
+        for i, term in state_terms:
+            dz[:, i] += _term_value(term, t, x, u, names)
+        if act_idx is not None:
+            rate = (cmd[act_idx] - a[:, 0]) * (1.0 / actuator.tau)
+            dz[:, n] = np.minimum(np.maximum(rate, -actuator.rate_limit), actuator.rate_limit)
+        return dz
+
+    # initial condition: model equilibrium at the first command
+    if x0 is None:
+        if not hasattr(model, "equilibrium"):
+            raise ScenarioError(f"model {model.name} has no equilibrium(); pass x0")
+        x0 = model.equilibrium(float(command[0, act_idx if act_idx is not None else 0]))
+    z = np.zeros((R, n + (1 if act_idx is not None else 0)))
+    z[:, :n] = np.asarray(x0, float)
+    if act_idx is not None:
+        z[:, n] = command[0, act_idx]
+
+    rng = np.random.default_rng(seed)
+    Qd = model.process_noise(dt)
+    Rm = model.measurement_noise()
+    Ru = model.input_noise() if hasattr(model, "input_noise") else np.zeros((nu, nu))
+    if noise:
+        wq, Vq = np.linalg.eigh(Qd)
+        Lq = Vq * np.sqrt(np.clip(wq, 0.0, None))  # Lq Lq^T = Qd, also for singular Qd
+        Lr = np.sqrt(np.diag(Rm))
+        Lu = np.sqrt(np.diag(Ru))
+        w_proc = rng.standard_normal((K, R, n)) @ Lq.T
+        w_meas = rng.standard_normal((K, R, m)) * Lr
+        w_in = rng.standard_normal((K, R, nu)) * Lu
+    res_y = np.array([measurement_resolution(s) for s in np.sqrt(np.diag(Rm))])
+    res_u = np.array([measurement_resolution(s) if s > 0 else 1e-9 for s in np.sqrt(np.diag(Ru))])
+
+    nsub = max(1, math.ceil(dt / max_substep - 1e-9))
+    hs = dt / nsub
+    T = np.arange(K) * dt
+    U = np.empty((R, K, nu))
+    Y = np.empty((R, K, m))
+    X = np.empty((R, K, n))
+    ACT = np.empty((R, K))
+    tick = max(1, K // 100)
+    for k in range(K):
+        tk = T[k]
+        cmd = command[k]
+        x = z[:, :n]
+        p, b = params(tk)
+        u_clean = np.empty((R, nu))
+        u_clean[:] = cmd + b
+        if act_idx is not None:
+            u_clean[:, act_idx] = z[:, n] + b[act_idx]
+        ACT[:, k] = z[:, n] if act_idx is not None else cmd[0]
+        y = model.h(x, u_clean, p)
+        for j, term in out_terms:
+            if term.kind == "scale":
+                if tk >= term.t_on:
+                    y[:, j] = y[:, j] * (1.0 + term.coefficient)
+            else:
+                y[:, j] += _term_value(term, tk, x, u_clean, names)
+        X[:, k] = x
+        if noise:
+            Y[:, k] = y + w_meas[k]
+            U[:, k] = u_clean + w_in[k]
+        else:
+            Y[:, k] = y
+            U[:, k] = u_clean
+        # integrate to t_{k+1}
+        for s in range(nsub):
+            ts = tk + s * hs
+            k1 = deriv(ts, z, cmd)
+            k2 = deriv(ts + hs / 2, z + hs / 2 * k1, cmd)
+            k3 = deriv(ts + hs / 2, z + hs / 2 * k2, cmd)
+            k4 = deriv(ts + hs, z + hs * k3, cmd)
+            z = z + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        if noise:
+            z[:, :n] += w_proc[k]
+        if progress is not None and (k % tick == 0 or k == K - 1):
+            progress(k + 1, K)
+    Y = np.round(Y / res_y) * res_y
+    U = np.round(U / res_u) * res_u
+    truth: list[dict] = []
+    for c in changes:
+        truth.append({"t": c.t_on, "kind": "fault_onset", "name": c.hypothesis.name,
+                      "detail": {**asdict(c.hypothesis), "ramp": c.ramp}})
+        if c.t_off is not None:
+            truth.append({"t": c.t_off, "kind": "fault_clear", "name": c.hypothesis.name,
+                          "detail": {**asdict(c.hypothesis), "ramp": c.ramp}})
+    for term in terms:
+        truth.append({"t": term.t_on, "kind": "hidden_effect", "name": f"{term.kind}:{term.equation}",
+                      "detail": {**asdict(term), "term": term.canonical()}})
+    truth.sort(key=lambda e: e["t"])
+    return SimResult(T, U, Y, X, ACT, truth, dt, in_names, out_names,
+                     tuple(float(r) for r in res_u), tuple(float(r) for r in res_y))

@@ -1,0 +1,199 @@
+"""MCAP recordings in the DESIGN.md layout (JSON messages, jsonschema schemas, zstd).
+
+| topic         | content                                                     |
+|---------------|-------------------------------------------------------------|
+| /samples      | each accepted sample as received                            |
+| /rejects      | each rejected payload (raw text) and the reason             |
+| /bank         | per processed sample: the bank's output                     |
+| /detections   | detection events, as published                              |
+| /truth        | simulator only: ground-truth events {t, kind, name, detail} |
+| metadata `kfbank` | versions, config, hypothesis set, model digest          |
+
+``log_time`` is the receive time (ns), ``publish_time`` the stand time ``t`` (ns).
+"""
+from __future__ import annotations
+
+import json
+import platform
+from dataclasses import dataclass, field
+from importlib import metadata as _md
+from pathlib import Path
+from typing import IO, Iterable, Iterator
+
+from mcap.reader import NonSeekingReader, make_reader
+from mcap.writer import CompressionType, Writer
+
+from kfbank import KfbankError
+
+__all__ = ["Recording", "RecordingError", "McapRecorder", "read_recording", "versions"]
+
+_NUM_OR_NULL = {"type": ["number", "null"]}
+SCHEMAS: dict[str, dict] = {
+    "/samples": {
+        "title": "kfbank.Sample", "type": "object",
+        "required": ["stand", "seq", "t", "u", "y"],
+        "properties": {
+            "stand": {"type": "string"}, "seq": {"type": "integer"}, "t": {"type": "number"},
+            "u": {"type": "object", "additionalProperties": _NUM_OR_NULL},
+            "y": {"type": "object", "additionalProperties": _NUM_OR_NULL},
+        },
+    },
+    "/rejects": {
+        "title": "kfbank.Reject", "type": "object", "required": ["raw", "reason"],
+        "properties": {"raw": {"type": "string", "description": "payload as received (UTF-8, "
+                               "invalid bytes backslash-escaped)"},
+                       "reason": {"type": "string"}, "size": {"type": "integer"}},
+    },
+    "/bank": {"title": "kfbank.BankStep", "type": "object"},
+    "/detections": {
+        "title": "kfbank.Detection", "type": "object",
+        "required": ["stand", "seq", "t_detect", "t_onset", "from", "to", "llr", "threshold",
+                     "false_alarm_rate_per_hour", "delay_s"],
+    },
+    "/truth": {
+        "title": "kfbank.TruthEvent", "type": "object", "required": ["t", "kind", "name", "detail"],
+        "properties": {"t": {"type": "number"}, "kind": {"type": "string"},
+                       "name": {"type": "string"}, "detail": {"type": "object"}},
+    },
+}
+
+
+class RecordingError(KfbankError, OSError):
+    """A recording cannot be written or read."""
+
+
+def versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for pkg in ("kfbank", "numpy", "scipy", "mcap", "eclipse-zenoh", "rerun-sdk"):
+        try:
+            out[pkg] = _md.version(pkg)
+        except _md.PackageNotFoundError:
+            out[pkg] = "absent"
+    return out
+
+
+def _ns(t: float) -> int:
+    return int(round(t * 1e9))
+
+
+class McapRecorder:
+    """Writes one MCAP file. A context manager; ``close()`` is idempotent."""
+
+    def __init__(self, out: str | Path | IO[bytes], *, topics: Iterable[str] = tuple(SCHEMAS),
+                 chunk_size: int = 1 << 20) -> None:
+        if isinstance(out, (str, Path)):
+            path = Path(out)
+            if path.parent and not path.parent.exists():
+                raise RecordingError(f"cannot write {path}: directory {path.parent} does not exist")
+            try:
+                self._fh = open(path, "wb")
+            except OSError as exc:
+                raise RecordingError(f"cannot write {path}: {exc.strerror}") from None
+            self._own = True
+        else:
+            self._fh, self._own = out, False
+        self.path = out
+        self._w = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._w.start(profile="", library="kfbank")
+        self._chan: dict[str, int] = {}
+        self._seq: dict[str, int] = {}
+        for topic in topics:
+            sid = self._w.register_schema(SCHEMAS[topic]["title"], "jsonschema",
+                                          json.dumps(SCHEMAS[topic], sort_keys=True).encode())
+            self._chan[topic] = self._w.register_channel(topic, "json", sid)
+            self._seq[topic] = 0
+        self.counts = {t: 0 for t in self._chan}
+        self._closed = False
+
+    def write(self, topic: str, data: bytes | dict, *, t: float, log_time_ns: int | None = None) -> None:
+        """Add one message; ``t`` is the stand time (s) -> publish_time."""
+        if isinstance(data, dict):
+            data = json.dumps(data, separators=(",", ":")).encode()
+        pub = _ns(t)
+        self._w.add_message(self._chan[topic], log_time=pub if log_time_ns is None else log_time_ns,
+                            data=data, publish_time=pub, sequence=self._seq[topic])
+        self._seq[topic] += 1
+        self.counts[topic] += 1
+
+    def metadata(self, name: str, data: dict[str, object]) -> None:
+        self._w.add_metadata(name, {k: v if isinstance(v, str) else json.dumps(v, sort_keys=True)
+                                    for k, v in data.items()})
+
+    def flush(self) -> None:
+        self._w.flush()
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._w.finish()
+        if self._own:
+            self._fh.close()
+
+    def __enter__(self) -> "McapRecorder":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+@dataclass
+class Recording:
+    """Everything read from a recording, decoded. ``messages[topic]`` is a list of
+    ``(log_time_ns, publish_time_ns, decoded JSON)``; payloads that are not valid JSON
+    are kept as ``{"_raw": text}``."""
+
+    messages: dict[str, list[tuple[int, int, object]]] = field(default_factory=dict)
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+
+    def topic(self, name: str) -> list[object]:
+        return [m[2] for m in self.messages.get(name, [])]
+
+    @property
+    def samples(self) -> list[dict]:
+        return self.topic("/samples")
+
+    @property
+    def truth(self) -> list[dict]:
+        return self.topic("/truth")
+
+
+def _decode(data: bytes) -> object:
+    try:
+        return json.loads(data)
+    except ValueError:
+        return {"_raw": data.decode("utf-8", "backslashreplace")}
+
+
+def iter_messages(path: str | Path, topics: list[str] | None = None, *, salvage: bool = False) -> Iterator[tuple[str, int, int, bytes]]:
+    """Yield ``(topic, log_time, publish_time, data)`` in file order. With ``salvage``
+    (a file without footer, e.g. after kill -9), read every complete chunk."""
+    p = Path(path)
+    try:
+        fh = open(p, "rb")
+    except OSError as exc:
+        raise RecordingError(f"cannot read {p}: {exc.strerror}") from None
+    with fh:
+        reader = NonSeekingReader(fh) if salvage else make_reader(fh)
+        try:
+            it = reader.iter_messages(topics=topics, log_time_order=False)
+            for _schema, channel, msg in it:
+                yield channel.topic, msg.log_time, msg.publish_time, msg.data
+        except Exception as exc:  # mcap raises several types for corrupt files
+            if salvage and type(exc).__name__ in ("EndOfFile", "InvalidMagic", "RecordLengthLimitExceeded"):
+                return
+            raise RecordingError(f"{p} is not a readable MCAP file ({type(exc).__name__}: {exc})") from None
+
+
+def read_recording(path: str | Path, topics: list[str] | None = None) -> Recording:
+    """Read a recording (every topic, or ``topics``) and its metadata."""
+    rec = Recording()
+    for topic, lt, pt, data in iter_messages(path, topics):
+        rec.messages.setdefault(topic, []).append((lt, pt, _decode(data)))
+    try:
+        with open(path, "rb") as fh:
+            for m in make_reader(fh).iter_metadata():
+                rec.metadata[m.name] = dict(m.metadata)
+    except Exception:  # metadata is optional; recordings of other tools may lack a summary
+        pass
+    return rec
