@@ -10,7 +10,8 @@ import numpy as np
 
 from ._errors import DimensionError, NumericalError
 
-__all__ = ["LOG_2PI", "chol", "chol_logdet", "chol_solve", "gauss_logpdf", "symmetrize"]
+__all__ = ["LOG_2PI", "chol", "chol_logdet", "chol_solve", "gauss_logpdf", "logpdf_whitened",
+           "symmetrize", "tri_inverse", "whiten"]
 
 LOG_2PI = float(np.log(2.0 * np.pi))
 
@@ -50,8 +51,23 @@ def gauss_logpdf(nu: np.ndarray, L: np.ndarray, logdet: np.ndarray | None = None
 
     The innovation log-likelihood of every filter in kfbank is this function.
     """
-    m = nu.shape[-1]
-    z = np.linalg.solve(L, nu[..., None])[..., 0]
-    if logdet is None:
-        logdet = chol_logdet(L)
-    return -0.5 * (np.sum(z * z, axis=-1) + logdet + m * LOG_2PI)
+    return logpdf_whitened(whiten(L, nu), chol_logdet(L) if logdet is None else logdet)
+
+
+def whiten(L: np.ndarray, nu: np.ndarray) -> np.ndarray:
+    """z = L^-1 nu (batched), for the Gaussian log-density."""
+    return np.linalg.solve(L, nu[..., None])[..., 0]
+
+
+def tri_inverse(L: np.ndarray) -> np.ndarray:
+    """L^-1 of lower-triangular factors (batched), for precomputed whitening: computed
+    once per gain-schedule entry, never per sample."""
+    eye = np.broadcast_to(np.eye(L.shape[-1]), L.shape)
+    return np.linalg.solve(L, eye)
+
+
+def logpdf_whitened(z: np.ndarray, logdet: np.ndarray) -> np.ndarray:
+    """log N(nu; 0, S) from the whitened innovation z = L^-1 nu and log det S. The one
+    place the Gaussian log-density is written."""
+    m = z.shape[-1]
+    return -0.5 * (np.einsum("...i,...i->...", z, z) + logdet + m * LOG_2PI)

@@ -14,7 +14,11 @@ Conventions (one shape per quantity):
 - ``process_noise(dt)`` -> (n, n) covariance of the per-step random state change;
   ``measurement_noise()`` -> (m, m) covariance of the sensor noise.
 - ``parameters(hypothesis)`` -> (n_p,) the change a hypothesis makes, linear in its size.
-- ``operating_point(x, u)`` -> (M,) the scheduling variable the gain schedule bands on.
+- ``operating_point(x, u)`` -> (M,) the scheduling variable the gain schedule bands on;
+  ``schedule_point(sigma)`` -> (x (n,), u (nu,)) a linearization point at that value.
+- ``predict(x, u, p, dt)`` -> (M, n) the state after dt with u held (the discrete
+  transition the filters use); ``rk4_predict`` serves models without a closed form.
+- ``initial_state(u, y)`` -> (n,) a starting state from the first sample.
 """
 from __future__ import annotations
 
@@ -28,7 +32,7 @@ from .._errors import DimensionError
 if TYPE_CHECKING:
     from ._hypotheses import Hypothesis
 
-__all__ = ["Channel", "Model", "check_shape"]
+__all__ = ["Channel", "Model", "check_shape", "rk4_predict"]
 
 
 @dataclass(frozen=True)
@@ -65,7 +69,29 @@ class Model(Protocol):
 
     def operating_point(self, x: np.ndarray, u: np.ndarray) -> np.ndarray: ...
 
+    def predict(self, x: np.ndarray, u: np.ndarray, p: np.ndarray, dt: float) -> np.ndarray: ...
+
+    def schedule_point(self, sigma: float) -> tuple[np.ndarray, np.ndarray]: ...
+
+    def initial_state(self, u: np.ndarray, y: np.ndarray) -> np.ndarray: ...
+
+    def input_noise(self) -> np.ndarray: ...
+
     def digest(self) -> str: ...
+
+
+def rk4_predict(f, x: np.ndarray, u: np.ndarray, p: np.ndarray, dt: float, max_step: float) -> np.ndarray:
+    """Integrate ``xdot = f(x, u, p)`` over ``dt`` with u held: classical RK4 in equal steps
+    of at most ``max_step``."""
+    n = max(1, int(np.ceil(dt / max_step - 1e-9)))
+    h = dt / n
+    for _ in range(n):
+        k1 = f(x, u, p)
+        k2 = f(x + (h / 2) * k1, u, p)
+        k3 = f(x + (h / 2) * k2, u, p)
+        k4 = f(x + h * k3, u, p)
+        x = x + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x
 
 
 def check_shape(name: str, a: np.ndarray, shape: tuple[int | None, ...]) -> np.ndarray:

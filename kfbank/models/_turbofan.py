@@ -28,7 +28,7 @@ import numpy as np
 
 from .._errors import ConfigError, HypothesisError
 from ._hypotheses import Hypothesis
-from ._protocol import Channel, check_shape
+from ._protocol import Channel, check_shape, rk4_predict
 
 __all__ = [
     "NOISE_PROFILES",
@@ -302,6 +302,26 @@ class Turbofan:
         x[0, 2:] = y[0, self._temp_out]
         return x[0].copy()
 
+    # ---- filtering helpers --------------------------------------------------------
+    def predict(self, x: np.ndarray, u: np.ndarray, p: np.ndarray, dt: float) -> np.ndarray:
+        """State after ``dt`` with the input held: classical RK4, steps of at most 20 ms."""
+        return rk4_predict(self.f, x, u, p, dt, 0.02)
+
+    def schedule_point(self, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+        """A state (n,) and input (nu,) on the trim line at operating point ``sigma``: the
+        linearization point of the gain schedule."""
+        _, _, _, _, xt, ut, yt = self.schedule_at(sigma)
+        return np.concatenate([xt[0], yt[0, self._temp_out]]), np.array([ut[0]])
+
+    def initial_state(self, u: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Steady state at the measured input; speeds and temperatures from the readings
+        where present."""
+        x = self.equilibrium(float(u[0]))
+        for i, j in ((0, 0), (1, 1), (2, 3), (3, 5), (4, 6)):
+            if np.isfinite(y[j]):
+                x[i] = y[j]
+        return x
+
     # ---- hypotheses ------------------------------------------------------------
     def parameters(self, hyp: Hypothesis) -> np.ndarray:
         p = np.zeros(19)
@@ -365,3 +385,4 @@ class Turbofan:
                 "inputs": [c.__dict__ for c in self.inputs],
                 "outputs": [c.__dict__ for c in self.outputs],
                 "sensor_sigma": self.sensor_sigma, "input_sigma": self.input_sigma}
+

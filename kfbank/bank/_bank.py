@@ -1,0 +1,271 @@
+"""The filter bank: one filter per hypothesis, stacked on the leading axis M.
+
+Two modes behind one interface (``BankConfig.mode``):
+
+- ``"constant-gain"`` (the seed's engine method): nonlinear prediction through the model;
+  the gain K and innovation covariance S of each hypothesis come from the discrete Riccati
+  equation of its linearization at the centre of the operating-point band it is in
+  (``scipy.linalg.solve_discrete_are``), held while the operating point stays in the band
+  and switched with hysteresis when it leaves; computed once per (band, dropout pattern)
+  and cached.
+- ``"ekf"``: extended Kalman filter, covariance propagated each step through the ZOH of
+  the model's Jacobians, Joseph-form update, symmetrized.
+
+Per sample, :meth:`Bank.step` returns the log-likelihood of the sample under every
+hypothesis (``logpdf_whitened``, the one Gaussian log-density of kfbank). A sample with
+missing channels updates with the channels present; a gap predicts across it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple, Sequence
+
+import numpy as np
+from scipy.linalg import solve_discrete_are
+
+from .._errors import ConfigError, NumericalError
+from .._linalg import chol, chol_logdet, chol_solve, logpdf_whitened, symmetrize, tri_inverse, whiten
+from ..models._discretize import check_dt, zoh
+from ..models._hypotheses import Hypothesis
+
+__all__ = ["Bank", "BankConfig", "BankState", "StepOutput"]
+
+MODES = ("constant-gain", "ekf")
+INPUT_HOLDS = ("mean", "previous")
+
+
+@dataclass(frozen=True, kw_only=True)
+class BankConfig:
+    """How the bank filters.
+
+    mode: ``constant-gain`` or ``ekf``. band_width: width of the gain-schedule bands in
+    the model's operating-point unit (percent corrected fan speed for the turbofan).
+    hysteresis: how far past its band edge the operating point must go before the gain
+    switches. input_hold: the input over a sample interval, ``mean`` of the inputs at its
+    two ends (default; the flowmeter reads a moving valve) or ``previous`` (textbook ZOH).
+    """
+
+    mode: str = "constant-gain"
+    band_width: float = 2.0
+    hysteresis: float = 0.25
+    input_hold: str = "mean"
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ConfigError(f"bank mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        if self.input_hold not in INPUT_HOLDS:
+            raise ConfigError(f"input_hold must be one of {', '.join(INPUT_HOLDS)}, got {self.input_hold!r}")
+        if not (self.band_width > 0 and np.isfinite(self.band_width)):
+            raise ConfigError(f"band_width must be > 0, got {self.band_width!r}")
+        if not (0 <= self.hysteresis < self.band_width):
+            raise ConfigError(f"hysteresis must be in [0, band_width), got {self.hysteresis!r}")
+
+
+class BankState(NamedTuple):
+    """x (M, n) filtered states; P (M, n, n) their covariance (EKF) or the band's prior
+    covariance (constant gain); band (M,) gain-schedule band; u (nu,) last input."""
+
+    x: np.ndarray
+    P: np.ndarray
+    band: np.ndarray
+    u: np.ndarray
+
+
+class StepOutput(NamedTuple):
+    """ll (M,) log-likelihood of the sample; nis (M,) normalized innovation squared;
+    z (M, m) innovation over its standard deviation (NaN where a channel was missing)."""
+
+    ll: np.ndarray
+    nis: np.ndarray
+    z: np.ndarray
+
+
+class _Gains(NamedTuple):
+    K: np.ndarray  # (M, n, ms)
+    W: np.ndarray  # (M, ms, ms) inverse Cholesky factor of S
+    logdet: np.ndarray  # (M,)
+    sd: np.ndarray  # (M, ms) sqrt(diag S)
+    idx: np.ndarray  # (ms,) channels used
+
+
+class Bank:
+    """A bank of filters over ``hypotheses`` of ``model`` at sample time ``dt``.
+
+    Holds sizes, the parameter matrix and the gain cache; the filter state lives in
+    :class:`BankState`, advanced by :meth:`step`.
+    """
+
+    def __init__(self, model, hypotheses: Sequence[Hypothesis], dt: float,
+                 config: BankConfig | None = None) -> None:
+        self.model = model
+        self.hypotheses = tuple(hypotheses)
+        if not self.hypotheses:
+            raise ConfigError("a bank needs at least one hypothesis")
+        self.names = tuple(h.name for h in self.hypotheses)
+        self.dt = check_dt(dt)
+        self.config = config or BankConfig()
+        self.params = np.stack([model.parameters(h) for h in self.hypotheses])  # (M, n_p)
+        self.M = len(self.hypotheses)
+        self.n = len(model.states)
+        self.nu = len(model.inputs)
+        self.m = len(model.outputs)
+        self.Qd = np.asarray(model.process_noise(self.dt), float)
+        self.R = np.asarray(model.measurement_noise(), float)
+        self.Ru = np.asarray(model.input_noise(), float) if hasattr(model, "input_noise") else np.zeros((self.nu, self.nu))
+        self._band_P: dict[int, np.ndarray] = {}
+        self._band_lin: dict[int, tuple] = {}
+        self._gains: dict[tuple, _Gains] = {}
+        self._all = np.ones(self.m, bool)
+
+    # ---- gain schedule ---------------------------------------------------------
+    def band_of(self, sigma: np.ndarray) -> np.ndarray:
+        return np.floor(np.asarray(sigma) / self.config.band_width).astype(np.int64)
+
+    def _linearization(self, band: int):
+        """(Ad, Bd, H, Dm, Q, R) of every hypothesis at the centre of ``band``."""
+        hit = self._band_lin.get(band)
+        if hit is None:
+            sigma = (band + 0.5) * self.config.band_width
+            x0, u0 = self.model.schedule_point(sigma)
+            X = np.broadcast_to(x0, (self.M, self.n)).copy()
+            U = np.broadcast_to(u0, (self.M, self.nu)).copy()
+            Fx, Fu, Hx, Hu = self.model.jacobians(X, U, self.params)
+            Ad, Bd = zoh(Fx, Fu, self.dt)
+            Q = self.Qd + Bd @ self.Ru @ np.swapaxes(Bd, 1, 2)
+            Rr = self.R + Hu @ self.Ru @ np.swapaxes(Hu, 1, 2)
+            hit = (Ad, Bd, Hx, Hu, symmetrize(Q), symmetrize(Rr))
+            self._band_lin[band] = hit
+        return hit
+
+    def band_covariance(self, band: int) -> np.ndarray:
+        """Steady-state prior covariance (M, n, n) of each hypothesis' filter in ``band``
+        (DARE), solved once per distinct linearization."""
+        P = self._band_P.get(band)
+        if P is None:
+            Ad, _, H, _, Q, Rr = self._linearization(band)
+            P = np.empty((self.M, self.n, self.n))
+            seen: dict[bytes, np.ndarray] = {}
+            for j in range(self.M):  # once per band; identical linearizations share one solve
+                key = Ad[j].tobytes() + H[j].tobytes() + Q[j].tobytes() + Rr[j].tobytes()
+                if key not in seen:
+                    try:
+                        seen[key] = symmetrize(solve_discrete_are(Ad[j].T, H[j].T, Q[j], Rr[j]))
+                    except (ValueError, np.linalg.LinAlgError) as exc:
+                        raise NumericalError(f"no steady-state gain for {self.names[j]!r} in band {band}: {exc}") from None
+                P[j] = seen[key]
+            self._band_P[band] = P
+        return P
+
+    def _gains_for(self, bands: np.ndarray, mask: np.ndarray) -> _Gains:
+        key = (bands.tobytes(), mask.tobytes())
+        g = self._gains.get(key)
+        if g is None:
+            idx = np.flatnonzero(mask)
+            P = np.empty((self.M, self.n, self.n))
+            H = np.empty((self.M, idx.size, self.n))
+            Rr = np.empty((self.M, idx.size, idx.size))
+            for b in np.unique(bands):  # once per cache entry
+                sel = bands == b
+                Pb = self.band_covariance(int(b))
+                _, _, Hb, _, _, Rb = self._linearization(int(b))
+                P[sel] = Pb[sel]
+                H[sel] = Hb[sel][:, idx]
+                Rr[sel] = Rb[sel][:, idx][:, :, idx]
+            S = symmetrize(H @ P @ np.swapaxes(H, 1, 2) + Rr)
+            L = chol(S, "innovation covariance S")
+            K = np.swapaxes(chol_solve(L, H @ P), 1, 2)  # P H^T S^-1
+            g = _Gains(K, tri_inverse(L), chol_logdet(L), np.sqrt(np.diagonal(S, axis1=1, axis2=2)), idx)
+            self._gains[key] = g
+        return g
+
+    # ---- filtering -------------------------------------------------------------
+    def init(self, u: np.ndarray, y: np.ndarray) -> BankState:
+        """Start every filter from the model's initial state for the first sample."""
+        x0 = np.asarray(self.model.initial_state(np.asarray(u, float), np.asarray(y, float)), float)
+        X = np.broadcast_to(x0, (self.M, self.n)).copy()
+        sigma = self.model.operating_point(X, np.broadcast_to(u, (self.M, self.nu)))
+        band = self.band_of(sigma)
+        P = np.empty((self.M, self.n, self.n))
+        for b in np.unique(band):
+            P[band == b] = self.band_covariance(int(b))[band == b]
+        return BankState(X, P, band, np.asarray(u, float).copy())
+
+    def _hold(self, state: BankState, u: np.ndarray) -> np.ndarray:
+        uh = 0.5 * (state.u + u) if self.config.input_hold == "mean" else state.u
+        return np.broadcast_to(uh, (self.M, self.nu)).copy()
+
+    def _next_band(self, band: np.ndarray, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        sigma = self.model.operating_point(x, u)
+        w, hy = self.config.band_width, self.config.hysteresis
+        lo, hi = band * w - hy, (band + 1) * w + hy
+        leave = (sigma < lo) | (sigma >= hi)
+        return np.where(leave, self.band_of(sigma), band)
+
+    def predict(self, state: BankState, u: np.ndarray) -> BankState:
+        """Advance one sample interval without a measurement (a gap in ``seq``)."""
+        u = np.asarray(u, float)
+        uh = self._hold(state, u)
+        x = self.model.predict(state.x, uh, self.params, self.dt)
+        if self.config.mode == "ekf":
+            Ad, Bd = self._ekf_transition(state.x, uh)
+            P = symmetrize(Ad @ state.P @ np.swapaxes(Ad, 1, 2) + self.Qd + Bd @ self.Ru @ np.swapaxes(Bd, 1, 2))
+        else:
+            P = state.P
+        return BankState(x, P, state.band, u.copy())
+
+    def _ekf_transition(self, x, uh):
+        Fx, Fu, _, _ = self.model.jacobians(x, uh, self.params)
+        return zoh(Fx, Fu, self.dt)
+
+    def step(self, state: BankState, u: np.ndarray, y: np.ndarray,
+             mask: np.ndarray | None = None) -> tuple[BankState, StepOutput]:
+        """One sample: predict over the interval, update with the channels present.
+
+        ``u`` (nu,), ``y`` (m,) as measured; ``mask`` (m,) True where y is present
+        (default: where y is finite)."""
+        u = np.asarray(u, float)
+        y = np.asarray(y, float)
+        if mask is None:
+            mask = np.isfinite(y)
+        mask = np.asarray(mask, bool)
+        pred = self.predict(state, u)
+        U = np.broadcast_to(u, (self.M, self.nu)).copy()
+        yhat = self.model.h(pred.x, U, self.params)
+        z_full = np.full((self.M, self.m), np.nan)
+        if not mask.any():  # nothing measured: the prediction stands
+            return pred, StepOutput(np.zeros(self.M), np.zeros(self.M), z_full)
+        if self.config.mode == "ekf":
+            return self._ekf_update(pred, U, y, yhat, mask, z_full)
+        band = self._next_band(pred.band, pred.x, U)
+        g = self._gains_for(band, mask)
+        nu = y[g.idx] - yhat[:, g.idx]
+        w = np.einsum("mij,mj->mi", g.W, nu)
+        ll = logpdf_whitened(w, g.logdet)
+        x = pred.x + np.einsum("mij,mj->mi", g.K, nu)
+        z_full[:, g.idx] = nu / g.sd
+        P = pred.P if np.array_equal(band, pred.band) else self._band_prior(band)
+        return BankState(x, P, band, pred.u), StepOutput(ll, np.einsum("mi,mi->m", w, w), z_full)
+
+    def _band_prior(self, band: np.ndarray) -> np.ndarray:
+        P = np.empty((self.M, self.n, self.n))
+        for b in np.unique(band):
+            P[band == b] = self.band_covariance(int(b))[band == b]
+        return P
+
+    def _ekf_update(self, pred: BankState, U, y, yhat, mask, z_full):
+        idx = np.flatnonzero(mask)
+        _, _, Hx, Hu = self.model.jacobians(pred.x, U, self.params)
+        H = Hx[:, idx]
+        Rr = (self.R + Hu @ self.Ru @ np.swapaxes(Hu, 1, 2))[:, idx][:, :, idx]
+        P = pred.P
+        S = symmetrize(H @ P @ np.swapaxes(H, 1, 2) + Rr)
+        L = chol(S, "innovation covariance S")
+        K = np.swapaxes(chol_solve(L, H @ P), 1, 2)
+        nu = y[idx] - yhat[:, idx]
+        w = whiten(L, nu)
+        ll = logpdf_whitened(w, chol_logdet(L))
+        x = pred.x + np.einsum("mij,mj->mi", K, nu)
+        IKH = np.eye(self.n) - K @ H
+        Pn = symmetrize(IKH @ P @ np.swapaxes(IKH, 1, 2) + K @ Rr @ np.swapaxes(K, 1, 2))
+        z_full[:, idx] = nu / np.sqrt(np.diagonal(S, axis1=1, axis2=2))
+        return BankState(x, Pn, pred.band, pred.u), StepOutput(ll, np.einsum("mi,mi->m", w, w), z_full)

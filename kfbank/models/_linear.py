@@ -1,0 +1,129 @@
+"""A linear time-invariant model behind the protocol: ``xdot = A x + B u``,
+``y = C x + D u`` (continuous) or the same as a discrete model with ``discrete=True``
+(``x+ = A x + B u``). Hypotheses shift it additively: ``state_offset`` adds to a state
+equation, ``sensor_bias`` to a measured output, ``input_bias`` to the measured input.
+
+Used for the synthetic benchmark bank, for reference tests against filterpy, and as the
+simplest model a user can bring.
+"""
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+
+from .._errors import HypothesisError, ModelError
+from ._discretize import zoh
+from ._hypotheses import Hypothesis
+from ._protocol import Channel, check_shape
+
+__all__ = ["LinearModel"]
+
+
+class LinearModel:
+    def __init__(self, A, B, C, D=None, *, Q, R, discrete: bool = False, name: str = "linear",
+                 states=None, inputs=None, outputs=None, input_noise=None) -> None:
+        A = np.asarray(A, float); B = np.asarray(B, float); C = np.asarray(C, float)
+        n, nu, m = A.shape[0], B.shape[1], C.shape[0]
+        if A.shape != (n, n) or B.shape != (n, nu) or C.shape != (m, n):
+            raise ModelError(f"linear model: A {A.shape}, B {B.shape}, C {C.shape} do not fit together")
+        D = np.zeros((m, nu)) if D is None else np.asarray(D, float)
+        self.A, self.B, self.C, self.D = A, B, C, D
+        self.Q = check_shape("Q", Q, (n, n))
+        self.R = check_shape("R", R, (m, m))
+        self.Ru = np.zeros((nu, nu)) if input_noise is None else check_shape("input_noise", input_noise, (nu, nu))
+        self.discrete = discrete
+        self.name = name
+        self.states = tuple(Channel(s, "") for s in (states or [f"x{i}" for i in range(n)]))
+        self.inputs = tuple(Channel(s, "") for s in (inputs or [f"u{i}" for i in range(nu)]))
+        self.outputs = tuple(Channel(s, "") for s in (outputs or [f"y{i}" for i in range(m)]))
+        self.param_names = (tuple(f"u_bias_{c.name}" for c in self.inputs)
+                            + tuple(f"dx_{c.name}" for c in self.states)
+                            + tuple(f"bias_{c.name}" for c in self.outputs))
+        self._n, self._nu, self._m = n, nu, m
+        self._zoh: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+
+    def _split(self, p):
+        n, nu = self._n, self._nu
+        return p[:, :nu], p[:, nu:nu + n], p[:, nu + n:]
+
+    def f(self, x, u, p):
+        if self.discrete:
+            raise ModelError(f"{self.name} is a discrete model: use predict()")
+        ub, dx, _ = self._split(p)
+        return x @ self.A.T + (u - ub) @ self.B.T + dx
+
+    def h(self, x, u, p):
+        ub, _, yb = self._split(p)
+        return x @ self.C.T + (u - ub) @ self.D.T + yb
+
+    def jacobians(self, x, u, p):
+        M = x.shape[0]
+        return tuple(np.broadcast_to(a, (M,) + a.shape).copy() for a in (self.A, self.B, self.C, self.D))
+
+    def discrete_matrices(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        if self.discrete:
+            return self.A, self.B
+        if dt not in self._zoh:
+            self._zoh[dt] = zoh(self.A, self.B, dt)
+        return self._zoh[dt]
+
+    def predict(self, x, u, p, dt):
+        ub, dx, _ = self._split(p)
+        Ad, Bd = self.discrete_matrices(dt)
+        if self.discrete:
+            return x @ Ad.T + (u - ub) @ Bd.T + dx
+        # the offset dx is a constant input: through the same ZOH as B
+        _, Gd = self.discrete_matrices_offset(dt)
+        return x @ Ad.T + (u - ub) @ Bd.T + dx @ Gd.T
+
+    def discrete_matrices_offset(self, dt: float):
+        key = ("offset", dt)
+        if key not in self._zoh:
+            self._zoh[key] = zoh(self.A, np.eye(self._n), dt)
+        return self._zoh[key]
+
+    def process_noise(self, dt: float) -> np.ndarray:
+        """Q is the covariance of the per-step random state change."""
+        return self.Q
+
+    def measurement_noise(self) -> np.ndarray:
+        return self.R
+
+    def input_noise(self) -> np.ndarray:
+        return self.Ru
+
+    def operating_point(self, x, u=None):
+        return np.zeros(np.asarray(x).shape[0])
+
+    def schedule_point(self, sigma: float):
+        return np.zeros(self._n), np.zeros(self._nu)
+
+    def initial_state(self, u, y):
+        return np.zeros(self._n)
+
+    def equilibrium(self, u0: float) -> np.ndarray:
+        u = np.full(self._nu, u0)
+        if self.discrete:
+            return np.linalg.solve(np.eye(self._n) - self.A, self.B @ u)
+        return -np.linalg.solve(self.A, self.B @ u)
+
+    def parameters(self, hyp: Hypothesis) -> np.ndarray:
+        p = np.zeros(len(self.param_names))
+        names = {"input_bias": [c.name for c in self.inputs], "state_offset": [c.name for c in self.states],
+                 "sensor_bias": [c.name for c in self.outputs]}
+        if hyp.kind == "nominal":
+            return p
+        if hyp.kind not in names:
+            raise HypothesisError(f"hypothesis {hyp.name!r}: kind {hyp.kind!r} not supported by {self.name}")
+        if hyp.target not in names[hyp.kind]:
+            raise HypothesisError(f"hypothesis {hyp.name!r}: unknown target {hyp.target!r}")
+        off = {"input_bias": 0, "state_offset": self._nu, "sensor_bias": self._nu + self._n}[hyp.kind]
+        p[off + names[hyp.kind].index(hyp.target)] = hyp.size
+        return p
+
+    def digest(self) -> str:
+        h = hashlib.sha256()
+        for a in (self.A, self.B, self.C, self.D, self.Q, self.R):
+            h.update(np.ascontiguousarray(a).tobytes())
+        return h.hexdigest()[:16]
