@@ -58,6 +58,21 @@ def _cmd_inspect(args) -> int:
     return 0
 
 
+def _cmd_replay(args) -> int:
+    import json
+
+    from .replay import replay, report_text
+
+    rep = replay(args.file, hypotheses=args.hypotheses, false_alarms_per_hour=args.false_alarms_per_hour)
+    if args.report:
+        try:
+            Path(args.report).write_text(json.dumps(rep, indent=1) + "\n")
+        except OSError as exc:
+            raise KfbankError(f"cannot write report {args.report}: {exc.strerror}") from None
+    print(report_text(args.file, rep))
+    return 0
+
+
 def _cmd_demo(args) -> int:
     from .inspect import inspect_text
     from .simulate import summary_text, write_scenario
@@ -95,6 +110,14 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("inspect", help="summarize a recording: topics, channels, ground truth")
     s.add_argument("file", help=".mcap recording")
     s.set_defaults(func=_cmd_inspect)
+
+    s = sub.add_parser("replay", help="run the pipeline offline over a recording; evaluate against /truth")
+    s.add_argument("file", help=".mcap recording with /samples")
+    s.add_argument("--report", help="write the report JSON here")
+    s.add_argument("--hypotheses", help="hypothesis file (.toml or .json; default: the 29 of the reference engine)")
+    s.add_argument("--false-alarms-per-hour", type=float, default=0.1,
+                   help="false-alarm rate the threshold is set for (default 0.1/h)")
+    s.set_defaults(func=_cmd_replay)
 
     s = sub.add_parser("demo", help="the embedded default run, with a summary")
     s.add_argument("--scenario", default="sensor-bias", help="scenario (default sensor-bias)")

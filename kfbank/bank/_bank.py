@@ -73,11 +73,14 @@ class BankState(NamedTuple):
 
 class StepOutput(NamedTuple):
     """ll (M,) log-likelihood of the sample; nis (M,) normalized innovation squared;
-    z (M, m) innovation over its standard deviation (NaN where a channel was missing)."""
+    z (M, m) innovation over its standard deviation (NaN where a channel was missing);
+    w (M, ms) whitened innovation L^-1 nu over the channels present; logdet (M,) log det S."""
 
     ll: np.ndarray
     nis: np.ndarray
     z: np.ndarray
+    w: np.ndarray
+    logdet: np.ndarray
 
 
 class _Gains(NamedTuple):
@@ -233,7 +236,8 @@ class Bank:
         yhat = self.model.h(pred.x, U, self.params)
         z_full = np.full((self.M, self.m), np.nan)
         if not mask.any():  # nothing measured: the prediction stands
-            return pred, StepOutput(np.zeros(self.M), np.zeros(self.M), z_full)
+            return pred, StepOutput(np.zeros(self.M), np.zeros(self.M), z_full,
+                                    np.zeros((self.M, 0)), np.zeros(self.M))
         if self.config.mode == "ekf":
             return self._ekf_update(pred, U, y, yhat, mask, z_full)
         band = self._next_band(pred.band, pred.x, U)
@@ -244,7 +248,7 @@ class Bank:
         x = pred.x + np.einsum("mij,mj->mi", g.K, nu)
         z_full[:, g.idx] = nu / g.sd
         P = pred.P if np.array_equal(band, pred.band) else self._band_prior(band)
-        return BankState(x, P, band, pred.u), StepOutput(ll, np.einsum("mi,mi->m", w, w), z_full)
+        return BankState(x, P, band, pred.u), StepOutput(ll, np.einsum("mi,mi->m", w, w), z_full, w, g.logdet)
 
     def _band_prior(self, band: np.ndarray) -> np.ndarray:
         P = np.empty((self.M, self.n, self.n))
@@ -263,9 +267,10 @@ class Bank:
         K = np.swapaxes(chol_solve(L, H @ P), 1, 2)
         nu = y[idx] - yhat[:, idx]
         w = whiten(L, nu)
-        ll = logpdf_whitened(w, chol_logdet(L))
+        logdet = chol_logdet(L)
+        ll = logpdf_whitened(w, logdet)
         x = pred.x + np.einsum("mij,mj->mi", K, nu)
         IKH = np.eye(self.n) - K @ H
         Pn = symmetrize(IKH @ P @ np.swapaxes(IKH, 1, 2) + K @ Rr @ np.swapaxes(K, 1, 2))
         z_full[:, idx] = nu / np.sqrt(np.diagonal(S, axis1=1, axis2=2))
-        return BankState(x, Pn, pred.band, pred.u), StepOutput(ll, np.einsum("mi,mi->m", w, w), z_full)
+        return BankState(x, Pn, pred.band, pred.u), StepOutput(ll, np.einsum("mi,mi->m", w, w), z_full, w, logdet)

@@ -7,6 +7,24 @@ multi-hypothesis rule), its onset estimate is the last sample at which ``g_j`` w
 Then j is in force and all statistics restart: the detector re-arms and can detect the
 next change, the return to nominal included.
 
+The model in force, sized from the data: a change of another size than its hypothesis'
+(a bias of -3 sigma where the bank holds -5 sigma) fits neither that hypothesis nor the
+base model, and the two would trade places by chance. While a hypothesis j other than the
+base (the initial model, index ``base``) is in force, its size is re-estimated by maximum
+likelihood along its direction: for additive changes the innovations of a filter of size
+a * size_j are ``nu_base + a (nu_j - nu_base)`` (exact for a linear filter with shared
+gains), so with whitened innovations ``w`` the estimate is
+``a = -sum(w_base . d) / sum(d . d)``, ``d = w_j - w_base``, accumulated from the switch
+(with a prior of ``PRIOR_SAMPLES`` samples at a = 1), clipped to [0.05, 20]. The reference
+log-likelihood is that of the sized model; the scale is reported in the state.
+
+Settling: right after a change every filter whose model is wrong is in a transient, and
+for a few tenths of a second another wrong model can fit better than the right one. For
+``settle_s`` after a declaration the statistics keep accumulating but nothing is declared;
+at its end a statistic still above h is declared (with its own onset). A change that
+persists gives one event; a second real change within the settling time is declared
+``settle_s`` late at most.
+
 Threshold from a false-alarm rate (alarms per hour) at sample time dt::
 
     gamma = 3600 / (rate_per_hour * dt)      mean samples between false alarms
@@ -25,11 +43,14 @@ from typing import NamedTuple
 import numpy as np
 
 from .._errors import ConfigError
+from .._linalg import logpdf_whitened
 
 __all__ = ["Detection", "Detector", "DetectorState", "threshold_for_rate"]
 
 LOG_POST_FLOOR = math.log(1e-12)
 SWITCH_LOGPROB = math.log(1e-6)  # per-sample prior probability of a model switch
+PRIOR_SAMPLES = 10.0
+SCALE_RANGE = (0.05, 20.0)
 
 
 def threshold_for_rate(rate_per_hour: float, dt: float, n_hypotheses: int) -> float:
@@ -72,13 +93,17 @@ class DetectorState(NamedTuple):
     g: np.ndarray
     onset_t: np.ndarray
     log_post: np.ndarray
+    quiet_until: float = -math.inf
+    fit_dd: float = 0.0
+    fit_bd: float = 0.0
+    scale: float = 1.0
 
 
 class Detector:
     """The CUSUM bank detector over ``names`` (hypothesis names, bank order)."""
 
     def __init__(self, names, dt: float, *, false_alarms_per_hour: float = 0.1,
-                 initial: str | None = None, stand: str = "") -> None:
+                 initial: str | None = None, stand: str = "", settle_s: float = 1.0) -> None:
         self.names = tuple(names)
         self.M = len(self.names)
         self.dt = dt
@@ -88,14 +113,30 @@ class Detector:
             raise ConfigError(f"initial model {initial!r} is not in the hypothesis set")
         self.initial = self.names.index(initial) if initial is not None else 0
         self.stand = stand
+        if not (settle_s >= 0 and math.isfinite(settle_s)):
+            raise ConfigError(f"settle_s must be >= 0 s, got {settle_s!r}")
+        self.settle_s = float(settle_s)
 
     def init(self, t: float) -> DetectorState:
         lp = np.full(self.M, -math.log(self.M))
         return DetectorState(self.initial, np.zeros(self.M), np.full(self.M, t), lp)
 
-    def step(self, state: DetectorState, ll: np.ndarray, t: float, seq: int) -> tuple[DetectorState, Detection | None]:
+    def step(self, state: DetectorState, ll: np.ndarray, t: float, seq: int, *,
+             w: np.ndarray | None = None, logdet: np.ndarray | None = None) -> tuple[DetectorState, Detection | None]:
+        """One sample: ``ll`` (M,) from the bank; ``w`` (M, ms) and ``logdet`` (M,) (the
+        bank's whitened innovations) size the model in force; without them the
+        hypothesis in force is taken at its own size."""
         c = state.active
-        g = np.maximum(0.0, state.g + (ll - ll[c]))
+        b = self.initial
+        ref = ll[c]
+        dd, bd, scale = state.fit_dd, state.fit_bd, state.scale
+        if c != b and w is not None and w.shape[1] > 0:
+            d = w[c] - w[b]
+            dd += float(d @ d)
+            bd += float(w[b] @ d)
+            scale = min(max(-bd / dd, SCALE_RANGE[0]), SCALE_RANGE[1]) if dd > 0 else 1.0
+            ref = float(logpdf_whitened(w[b] + scale * d, logdet[c]))
+        g = np.maximum(0.0, state.g + (ll - ref))
         g[c] = 0.0
         # onset: the last time g was zero (the sample before it started to climb)
         onset = np.where(g == 0.0, t, state.onset_t)
@@ -109,12 +150,18 @@ class Detector:
         post = np.maximum(post, LOG_POST_FLOOR)
         post = post - _logsumexp(post)
         hit = np.flatnonzero(g >= self.h)
-        if hit.size == 0:
-            return DetectorState(c, g, onset, post), None
+        if hit.size == 0 or t < state.quiet_until:
+            return DetectorState(c, g, onset, post, state.quiet_until, dd, bd, scale), None
         j = int(hit[np.argmax(g[hit])])
         det = Detection(self.stand, int(seq), float(t), float(onset[j]), self.names[c], self.names[j],
                         float(g[j]), float(self.h), self.rate, float(t - onset[j]))
-        return DetectorState(j, np.zeros(self.M), np.full(self.M, t), post), det
+        dd0 = 0.0
+        if w is not None and w.shape[1] > 0 and j != b:
+            d = w[j] - w[b]
+            dd0 = PRIOR_SAMPLES * max(float(d @ d), 1e-12)
+        # prior: PRIOR_SAMPLES samples' worth of evidence at scale 1 (bd = -dd)
+        return DetectorState(j, np.zeros(self.M), np.full(self.M, t), post, t + self.settle_s,
+                             dd0, -dd0, 1.0), det
 
 
 def _logsumexp(a: np.ndarray) -> float:

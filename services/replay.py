@@ -1,0 +1,89 @@
+"""`kfbank replay`: the pipeline offline over a recording, as fast as it goes.
+
+Reads ``/samples`` of any recording in the DESIGN.md layout (also ones written by other
+tools, without ``/truth`` or kfbank metadata), runs the same pipeline as the streaming
+node, and reports the detections and, where ``/truth`` exists, the metrics.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from kfbank import Turbofan
+from kfbank._pipeline import Pipeline, PipelineConfig
+from kfbank._samples import RejectedPayload, decode_sample
+from kfbank.detect import evaluate
+from kfbank.models import load_hypotheses
+
+from ._progress import Progress
+from .recording import RecordingError, iter_messages
+
+__all__ = ["replay"]
+
+
+def replay(path: str | Path, *, hypotheses: str | Path | None = None, false_alarms_per_hour: float = 0.1,
+           dt: float | None = None, progress: bool | None = None, bank_sink=None) -> dict:
+    """Replay a recording; returns the report ``{"detections": [...], "metrics": {...}}``."""
+    engine = Turbofan()
+    hyps = load_hypotheses(hypotheses) if hypotheses else engine.default_hypotheses()
+    raw = []
+    truth = []
+    for topic, _lt, _pt, data in iter_messages(path, ["/samples", "/truth"]):
+        if topic == "/samples":
+            raw.append(data)
+        else:
+            truth.append(json.loads(data))
+    if not raw:
+        raise RecordingError(f"{path} has no /samples")
+    inputs = tuple(c.name for c in engine.inputs)
+    outputs = tuple(c.name for c in engine.outputs)
+    samples, rejects = [], []
+    for data in raw:
+        try:
+            samples.append(decode_sample(data, stand=None, inputs=inputs, outputs=outputs))
+        except RejectedPayload as exc:
+            rejects.append(str(exc))
+    if not samples:
+        raise RecordingError(f"{path}: none of {len(raw)} samples is valid (first: {rejects[0]})")
+    if dt is None:  # the recording's own sample time: median spacing
+        ts = sorted({s.t for s in samples[:2000]})
+        dts = sorted(b - a for a, b in zip(ts, ts[1:]))
+        dt = round(dts[len(dts) // 2], 9) if dts else 0.015
+    cfg = PipelineConfig(dt=dt, false_alarms_per_hour=false_alarms_per_hour)
+    pipe = Pipeline(engine, hyps, cfg, stand=samples[0].stand)
+    bar = Progress(f"replay {Path(path).name}", enabled=progress)
+    detections = []
+    n = len(samples)
+    for i, s in enumerate(samples):
+        res = pipe.process(s)
+        if res.detection is not None:
+            detections.append(res.detection.to_dict())
+        if bank_sink is not None and res.record is not None:
+            bank_sink(s, res.record)
+        if i % 500 == 0 or i == n - 1:
+            bar(i + 1, n)
+    metrics = {"samples": n, "rejected": len(rejects), "dt": dt, **pipe.counts,
+               "threshold": pipe.detector.h, "false_alarm_rate_per_hour_set": false_alarms_per_hour}
+    if truth:
+        metrics.update(evaluate(detections, truth, hyps, samples[0].t, samples[-1].t))
+    return {"detections": detections, "metrics": metrics, "hypotheses": list(pipe.bank.names)}
+
+
+def report_text(path, rep: dict) -> str:
+    m = rep["metrics"]
+    lines = [f"{path}: {m['samples']} samples, {m['rejected']} rejected, {len(rep['detections'])} detections "
+             f"(threshold {m['threshold']:.2f} nats at {m['false_alarm_rate_per_hour_set']} false alarms/h)"]
+    for d in rep["detections"]:
+        lines.append(f"  t = {d['t_detect']:8.3f} s  {d['from']} -> {d['to']}  "
+                     f"(onset {d['t_onset']:.3f} s, delay {d['delay_s'] * 1000:.0f} ms, llr {d['llr']:.1f})")
+    for c in m.get("changes", []):
+        if c["detected"]:
+            iso = "" if c["isolated"] is None else (", isolated right" if c["isolated"] else ", isolated WRONG")
+            lines.append(f"  truth {c['kind']} {c['name']} at {c['t']:.2f} s: detected after "
+                         f"{c['delay_s'] * 1000:.0f} ms as {c['declared']}{iso}")
+        else:
+            lines.append(f"  truth {c['kind']} {c['name']} at {c['t']:.2f} s: NOT detected")
+    if "false_alarms" in m:
+        lines.append(f"  false alarms: {m['false_alarms']} ({m['false_alarms_per_hour']:.2f}/h over "
+                     f"{m['duration_s']:.0f} s)")
+    return "\n".join(lines)
