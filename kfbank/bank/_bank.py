@@ -132,8 +132,8 @@ class Bank:
             x0, u0 = self.model.schedule_point(sigma)
             X = np.broadcast_to(x0, (self.M, self.n)).copy()
             U = np.broadcast_to(u0, (self.M, self.nu)).copy()
-            Fx, Fu, Hx, Hu = self.model.jacobians(X, U, self.params)
-            Ad, Bd = zoh(Fx, Fu, self.dt)
+            _, _, Hx, Hu = self.model.jacobians(X, U, self.params)
+            Ad, Bd = self._transition(X, U)
             Q = self.Qd + Bd @ self.Ru @ np.swapaxes(Bd, 1, 2)
             Rr = self.R + Hu @ self.Ru @ np.swapaxes(Hu, 1, 2)
             hit = (Ad, Bd, Hx, Hu, symmetrize(Q), symmetrize(Rr))
@@ -210,13 +210,18 @@ class Bank:
         uh = self._hold(state, u)
         x = self.model.predict(state.x, uh, self.params, self.dt)
         if self.config.mode == "ekf":
-            Ad, Bd = self._ekf_transition(state.x, uh)
+            Ad, Bd = self._transition(state.x, uh)
             P = symmetrize(Ad @ state.P @ np.swapaxes(Ad, 1, 2) + self.Qd + Bd @ self.Ru @ np.swapaxes(Bd, 1, 2))
         else:
             P = state.P
         return BankState(x, P, state.band, u.copy())
 
-    def _ekf_transition(self, x, uh):
+    def _transition(self, x, uh):
+        """Discrete transition Jacobians (M, n, n), (M, n, nu): the model's own where it has
+        them (``transition_jacobians``), else the ZOH of its continuous Jacobians."""
+        own = getattr(self.model, "transition_jacobians", None)
+        if own is not None:
+            return own(x, uh, self.params, self.dt)
         Fx, Fu, _, _ = self.model.jacobians(x, uh, self.params)
         return zoh(Fx, Fu, self.dt)
 

@@ -61,6 +61,11 @@ class LinearModel:
         M = x.shape[0]
         return tuple(np.broadcast_to(a, (M,) + a.shape).copy() for a in (self.A, self.B, self.C, self.D))
 
+    def transition_jacobians(self, x, u, p, dt: float):
+        Ad, Bd = self.discrete_matrices(dt)
+        M = x.shape[0]
+        return np.broadcast_to(Ad, (M,) + Ad.shape).copy(), np.broadcast_to(Bd, (M,) + Bd.shape).copy()
+
     def discrete_matrices(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
         if self.discrete:
             return self.A, self.B

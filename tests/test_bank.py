@@ -1,0 +1,154 @@
+"""The filter bank against filterpy and scipy on linear models; properties."""
+import numpy as np
+import pytest
+from filterpy.kalman import KalmanFilter
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.linalg import solve_discrete_are
+from scipy.stats import multivariate_normal
+
+from kfbank import ConfigError, Hypothesis, Turbofan
+from kfbank.bank import Bank, BankConfig
+from kfbank.models._linear import LinearModel
+
+
+def linear_model(seed=0, n=4, m=3):
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(n, n))
+    A = A / (1.2 * max(abs(np.linalg.eigvals(A))))  # a stable discrete transition
+    B = rng.normal(size=(n, 1))
+    C = rng.normal(size=(m, n))
+    Q = np.diag(rng.uniform(0.05, 0.2, n))
+    R = np.diag(rng.uniform(0.1, 0.5, m))
+    return LinearModel(A, B, C, Q=Q, R=R, discrete=True)
+
+
+def data(model, K, seed=1, offset=None):
+    rng = np.random.default_rng(seed)
+    n, m = model.A.shape[0], model.C.shape[0]
+    x = np.zeros(n)
+    us, ys = [], []
+    for k in range(K):
+        u = np.array([np.sin(0.05 * k)])
+        y = model.C @ x + rng.multivariate_normal(np.zeros(m), model.R)
+        if offset is not None and k > K // 2:
+            y = y + offset
+        us.append(u); ys.append(y)
+        x = model.A @ x + model.B @ u + rng.multivariate_normal(np.zeros(n), model.Q)
+    return np.array(us), np.array(ys)
+
+
+HYPS = (Hypothesis("nominal", "nominal"), Hypothesis("b0", "sensor_bias", "y0", 0.8),
+        Hypothesis("b2", "sensor_bias", "y2", -0.6))
+
+
+def test_ekf_mode_equals_filterpy_kalman_filter():
+    mdl = linear_model()
+    us, ys = data(mdl, 2000, offset=np.array([0.8, 0, 0]))
+    bank = Bank(mdl, HYPS, 1.0, BankConfig(mode="ekf", input_hold="previous"))
+    st_ = bank.init(us[0], ys[0])
+    kfs = []
+    for j, h in enumerate(HYPS):
+        kf = KalmanFilter(dim_x=4, dim_z=3, dim_u=1)
+        kf.F, kf.B, kf.H, kf.Q, kf.R = mdl.A, mdl.B, mdl.C, mdl.Q, mdl.R
+        kf.x = st_.x[j].copy()
+        kf.P = st_.P[j].copy()
+        kfs.append(kf)
+    bias = bank.params[:, 4 + 1:]  # sensor biases of each hypothesis
+    worst_ll = worst_x = 0.0
+    for k in range(1, len(ys)):
+        st_, out = bank.step(st_, us[k], ys[k])
+        for j, kf in enumerate(kfs):
+            kf.predict(u=us[k - 1])
+            kf.update(ys[k] - bias[j])
+            worst_ll = max(worst_ll, abs(kf.log_likelihood - out.ll[j]))
+            worst_x = max(worst_x, np.max(np.abs(kf.x - st_.x[j])))
+            np.testing.assert_allclose(st_.P[j], kf.P, rtol=1e-9, atol=1e-12)
+    assert worst_ll < 1e-9 and worst_x < 1e-9, (worst_ll, worst_x)
+
+
+def test_constant_gain_mode_equals_filterpy_steady_state_update():
+    mdl = linear_model(seed=4)
+    us, ys = data(mdl, 1500, seed=5)
+    bank = Bank(mdl, HYPS[:1], 1.0, BankConfig(mode="constant-gain", input_hold="previous"))
+    P = solve_discrete_are(mdl.A.T, mdl.C.T, mdl.Q, mdl.R)
+    S = mdl.C @ P @ mdl.C.T + mdl.R
+    K = P @ mdl.C.T @ np.linalg.solve(S, np.eye(3))
+    kf = KalmanFilter(dim_x=4, dim_z=3, dim_u=1)
+    kf.F, kf.B, kf.H, kf.Q, kf.R = mdl.A, mdl.B, mdl.C, mdl.Q, mdl.R
+    kf.K = K
+    st_ = bank.init(us[0], ys[0])
+    kf.x = st_.x[0].copy()
+    for k in range(1, len(ys)):
+        st_, out = bank.step(st_, us[k], ys[k])
+        kf.predict(u=us[k - 1])
+        nu = ys[k] - mdl.C @ kf.x
+        kf.update_steadystate(ys[k])
+        np.testing.assert_allclose(st_.x[0], kf.x, rtol=1e-10, atol=1e-10)
+        assert out.ll[0] == pytest.approx(multivariate_normal(np.zeros(3), S).logpdf(nu), abs=1e-9)
+
+
+def test_dropouts_update_with_the_channels_present_and_gaps_predict():
+    mdl = linear_model(seed=2)
+    us, ys = data(mdl, 50, seed=3)
+    bank = Bank(mdl, HYPS, 1.0)
+    st_ = bank.init(us[0], ys[0])
+    y = ys[1].copy(); y[1] = np.nan
+    st2, out = bank.step(st_, us[1], y)
+    assert np.all(np.isnan(out.z[:, 1])) and np.all(np.isfinite(out.z[:, [0, 2]]))
+    assert out.w.shape == (3, 2)
+    # the reduced update is the Kalman update of the two channels with the band prior P
+    P = bank.band_covariance(0)[0]
+    H = mdl.C[[0, 2]]
+    S = H @ P @ H.T + mdl.R[np.ix_([0, 2], [0, 2])]
+    xp = mdl.A @ st_.x[0] + mdl.B @ ((us[0] + us[1]) / 2)
+    nu = y[[0, 2]] - H @ xp
+    np.testing.assert_allclose(st2.x[0], xp + P @ H.T @ np.linalg.solve(S, nu), rtol=1e-10)
+    assert out.ll[0] == pytest.approx(multivariate_normal(np.zeros(2), S).logpdf(nu), abs=1e-10)
+    # all missing: prediction only, zero log-likelihood increments
+    st3, out3 = bank.step(st2, us[2], np.full(3, np.nan))
+    assert np.all(out3.ll == 0) and not np.allclose(st3.x, st2.x)
+
+
+@settings(max_examples=15, deadline=None)
+@given(perm=st.permutations(range(5)), mode=st.sampled_from(["constant-gain", "ekf"]))
+def test_reordering_hypotheses_reorders_outputs_and_nothing_else(perm, mode):
+    engine = Turbofan()
+    hs = [h for h in engine.default_hypotheses() if h.name in (
+        "nominal", "sensor_bias:T5:+5sigma", "flowmeter_bias:-2%", "health:hpc_eta:-2%", "sensor_bias:N1:-5sigma")]
+    rng = np.random.default_rng(0)
+    x = engine.equilibrium(1.6)
+    u = np.array([1.6])
+    y0 = engine.h(x[None], u[None], np.zeros((1, 19)))[0]
+    ys = y0 + rng.normal(0, [engine.sensor_sigma[c.name] for c in engine.outputs], (20, 8))
+    a = Bank(engine, hs, 0.015, BankConfig(mode=mode))
+    b = Bank(engine, [hs[i] for i in perm], 0.015, BankConfig(mode=mode))
+    sa, sb = a.init(u, ys[0]), b.init(u, ys[0])
+    for y in ys[1:]:
+        sa, oa = a.step(sa, u, y)
+        sb, ob = b.step(sb, u, y)
+        np.testing.assert_array_equal(ob.ll, oa.ll[list(perm)])
+        np.testing.assert_array_equal(sb.x, sa.x[list(perm)])
+
+
+def test_turbofan_bank_covariances_stay_symmetric_positive_definite():
+    engine = Turbofan()
+    hs = engine.default_hypotheses()[:4]
+    bank = Bank(engine, hs, 0.015, BankConfig(mode="ekf"))
+    x = engine.equilibrium(1.2)
+    u = np.array([1.2])
+    rng = np.random.default_rng(1)
+    st_ = bank.init(u, engine.h(x[None], u[None], np.zeros((1, 19)))[0])
+    for k in range(200):
+        uk = u + 0.2 * np.sin(k / 20)
+        y = engine.h(x[None], uk[None], np.zeros((1, 19)))[0] + rng.normal(0, 1, 8)
+        st_, out = bank.step(st_, uk, y)
+        np.testing.assert_array_equal(st_.P, np.swapaxes(st_.P, 1, 2))
+        assert np.all(np.linalg.eigvalsh(st_.P) > -1e-9)
+
+
+def test_bad_config():
+    with pytest.raises(ConfigError, match="bank mode"):
+        BankConfig(mode="ukf")
+    with pytest.raises(ConfigError, match="hysteresis"):
+        BankConfig(band_width=1.0, hysteresis=2.0)

@@ -1,0 +1,104 @@
+"""The CUSUM detector: threshold formula, Siegmund's approximations by Monte Carlo, and
+every shipped scenario replayed through the pipeline: the right event, in time; none on
+the nominal run; no lock-out; no chatter."""
+import math
+
+import numpy as np
+import pytest
+
+from kfbank import ConfigError
+from kfbank.detect import Detector, threshold_for_rate
+
+from conftest import ROOT
+
+
+def test_threshold_from_a_false_alarm_rate():
+    h = threshold_for_rate(0.1, 0.015, 29)
+    assert h == pytest.approx(math.log(3600 / (0.1 * 0.015)) + math.log(28))
+    with pytest.raises(ConfigError, match="positive number"):
+        threshold_for_rate(0.0, 0.015, 29)
+    with pytest.raises(ConfigError, match="more than one per sample"):
+        threshold_for_rate(1e9, 0.015, 29)
+
+
+def _siegmund(h, I):
+    delta = math.sqrt(2 * I)
+    b = h + 1.166 * delta
+    return (math.exp(b) - b - 1) / I, (math.exp(-b) + b - 1) / I
+
+
+def _rate_for(h, dt=1.0):
+    return 3600.0 / (math.exp(h) * dt)  # two hypotheses: h = ln(gamma)
+
+
+def _run_length(det, rng, mu, limit=100_000):
+    """Samples to the first alarm; the data are N(mu, 1), the hypotheses N(0,1), N(1,1)."""
+    st = det.init(0.0)
+    for k in range(1, limit):
+        x = rng.normal(mu, 1.0)
+        ll = np.array([-0.5 * x * x, -0.5 * (x - 1.0) ** 2])
+        st, ev = det.step(st, ll, float(k), k)
+        if ev is not None:
+            return k
+    raise AssertionError("no alarm")
+
+
+def test_cusum_average_run_length_and_delay_agree_with_siegmund():
+    h = 3.0
+    I = 0.5  # KL rate of a unit mean shift in unit-variance noise
+    arl_th, delay_th = _siegmund(h, I)
+    det = Detector(["nominal", "shift"], 1.0, false_alarms_per_hour=_rate_for(h))
+    assert det.h == pytest.approx(h)
+    rng = np.random.default_rng(2024)
+    arl = np.array([_run_length(det, rng, 0.0) for _ in range(400)])
+    dl = np.array([_run_length(det, rng, 1.0) for _ in range(2000)])
+    se_arl = arl.std(ddof=1) / math.sqrt(len(arl))
+    se_dl = dl.std(ddof=1) / math.sqrt(len(dl))
+    # Siegmund's formulas are approximations (a few % here) on top of Monte Carlo error;
+    # the run length counts the sample of the alarm (the formulas count steps before it)
+    assert abs(arl.mean() - arl_th) < 3 * se_arl + 0.05 * arl_th, (arl.mean(), arl_th, se_arl)
+    assert abs(dl.mean() - delay_th) < 3 * se_dl + 0.05 * delay_th + 1.0, (dl.mean(), delay_th, se_dl)
+
+
+def test_detector_rearms_in_both_directions_without_lockout():
+    det = Detector(["nominal", "fault"], 1.0, false_alarms_per_hour=_rate_for(8.0), settle_s=0.0)
+    rng = np.random.default_rng(7)
+    st = det.init(0.0)
+    events = []
+    for k in range(1, 3000):
+        mu = 1.0 if 1000 <= k < 2000 else 0.0
+        x = rng.normal(mu, 1.0)
+        st, ev = det.step(st, np.array([-0.5 * x * x, -0.5 * (x - 1) ** 2]), float(k), k)
+        if ev:
+            events.append((ev.t_detect, ev.from_, ev.to, ev.t_onset))
+    assert [(e[1], e[2]) for e in events] == [("nominal", "fault"), ("fault", "nominal")]
+    assert 1000 <= events[0][0] < 1060 and 2000 <= events[1][0] < 2060
+    assert events[0][3] <= events[0][0] and abs(events[0][3] - 1000) < 30
+
+
+EXPECT = {  # scenario: [(from, to-hypothesis family, true time)]
+    "sensor-bias": [("nominal", "sensor_bias:T3:+5sigma", 97.31)],
+    "sensor-bias-off-catalogue": [("nominal", "sensor_bias:Ps3:-5sigma", 88.62)],
+    "flowmeter-bias": [("nominal", "flowmeter_bias:+2%", 121.43)],
+    "health-change": [("nominal", "health:hpc_eta:-2%", 97.31)],
+    "fault-and-recover": [("nominal", "sensor_bias:N2:+5sigma", 80.17),
+                          ("sensor_bias:N2:+5sigma", "nominal", 160.53)],
+    "nominal-cycle": [],
+}
+
+
+@pytest.mark.parametrize("name", list(EXPECT))
+def test_each_scenario_gives_the_right_events_in_time(name):
+    from services.replay import replay
+
+    rep = replay(ROOT / "recordings" / f"{name}.mcap")
+    got = [(d["from"], d["to"]) for d in rep["detections"]]
+    assert got == [(a, b) for a, b, _ in EXPECT[name]], rep["detections"]
+    for d, (_, _, t_true) in zip(rep["detections"], EXPECT[name]):
+        assert 0 <= d["t_detect"] - t_true < 0.5, d  # a fraction of a second
+        assert d["t_onset"] <= d["t_detect"] and d["delay_s"] == pytest.approx(d["t_detect"] - d["t_onset"])
+        assert d["threshold"] == pytest.approx(threshold_for_rate(0.1, 0.015, 29))
+    m = rep["metrics"]
+    assert m["processed"] == m["samples"] == 16001 or name == "nominal-cycle"
+    if EXPECT[name]:
+        assert m["false_alarms"] == 0 and m["isolated"] == len(EXPECT[name])
