@@ -34,9 +34,13 @@ class PipelineConfig:
 
 
 class PipelineResult(NamedTuple):
+    """record: the /bank record; detection: an event or None; status: "processed",
+    "duplicate" or "late"; z: (m,) normalized innovations of the model in force."""
+
     record: dict | None
     detection: Detection | None
-    status: str  # "processed" | "duplicate" | "late"
+    status: str
+    z: np.ndarray | None = None
 
 
 class Pipeline:
@@ -101,7 +105,7 @@ class Pipeline:
         self.counts["processed"] += 1
         if det is not None:
             self.counts["detections"] += 1
-        return PipelineResult(self._record(s, out), det, "processed")
+        return PipelineResult(self._record(s, out), det, "processed", out.z[self.dstate.active])
 
     def _record(self, s: Sample, out) -> dict:
         d = self.dstate
@@ -109,9 +113,9 @@ class Pipeline:
         if out is None:
             rec.update(dll=None, nis=None, cusum=[0.0] * self.bank.M)
         else:
-            rec.update(dll=[round(float(v), 6) for v in out.ll - out.ll[d.active]],
-                       nis=[round(float(v), 4) for v in out.nis],
-                       cusum=[round(float(v), 4) for v in d.g])
-        rec["log_post"] = [round(float(v), 4) for v in d.log_post]
+            rec.update(dll=np.round(out.ll - out.ll[d.active], 6).tolist(),
+                       nis=np.round(out.nis, 4).tolist(),
+                       cusum=np.round(d.g, 4).tolist())
+        rec["log_post"] = np.round(d.log_post, 4).tolist()
         rec["scale"] = round(float(d.scale), 4)
         return rec

@@ -73,17 +73,69 @@ def _cmd_replay(args) -> int:
     return 0
 
 
+def _node_config(args):
+    from .config import load_config
+
+    return load_config(
+        args.config, stand=args.stand, listen=tuple(args.listen) if args.listen else None,
+        connect=tuple(args.connect) if args.connect else None, record_dir=args.record, rerun=args.rerun,
+        hypotheses=args.hypotheses, false_alarms_per_hour=args.false_alarms_per_hour,
+        multicast=True if args.multicast else None)
+
+
+def _cmd_node(args) -> int:
+    import json
+    import signal
+
+    from .node import Node
+
+    cfg = _node_config(args)
+    if args.print_config:
+        import tomli_w
+
+        print(tomli_w.dumps({k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.to_dict().items()}))
+        return 0
+    node = Node(cfg, out=lambda m: print(m, flush=True))
+
+    def _stop(signum, frame):
+        node.stop.set()
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    return node.run()
+
+
+def _cmd_teststand(args) -> int:
+    from kfbank.models import check_dt
+
+    from .teststand import publish, recording_payloads, scenario_payloads
+
+    if (args.scenario is None) == (args.recording is None):
+        raise KfbankError("give exactly one of --scenario NAME or --recording FILE")
+    if not (args.speed > 0):
+        raise KfbankError(f"--speed must be > 0, got {args.speed}")
+    if args.recording:
+        payloads = recording_payloads(args.recording, stand=args.stand)
+    else:
+        payloads = scenario_payloads(args.scenario, stand=args.stand, seed=args.seed, dt=check_dt(args.dt))
+    publish(payloads, stand=args.stand, connect=args.connect or ["tcp/127.0.0.1:7447"], listen=args.listen or [],
+            speed=args.speed, start=args.start, stop=args.stop, out=lambda m: print(m, flush=True))
+    return 0
+
+
+def _cmd_recover(args) -> int:
+    from .recording import recover
+
+    n = recover(args.file, args.out)
+    print(f"recovered {n} messages from {args.file} into {args.out}")
+    return 0
+
+
 def _cmd_demo(args) -> int:
-    from .inspect import inspect_text
-    from .simulate import summary_text, write_scenario
+    from .demo import run_demo
 
     out_dir = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="kfbank-demo-"))
-    out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / f"{args.scenario}.mcap"
-    s = write_scenario(args.scenario, path)
-    print(summary_text(s))
-    print(inspect_text(path))
-    return 0
+    return run_demo(out_dir, scenario=args.scenario)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -119,7 +171,38 @@ def build_parser() -> argparse.ArgumentParser:
                    help="false-alarm rate the threshold is set for (default 0.1/h)")
     s.set_defaults(func=_cmd_replay)
 
-    s = sub.add_parser("demo", help="the embedded default run, with a summary")
+    s = sub.add_parser("node", help="the long-running daemon: zenoh in, detections out, MCAP and Rerun")
+    s.add_argument("--stand", help="test stand id (default cell-1)")
+    s.add_argument("--config", help="TOML config file; flags override it")
+    s.add_argument("--listen", action="append", help="zenoh endpoint to listen on (repeatable)")
+    s.add_argument("--connect", action="append", help="zenoh endpoint to connect to (repeatable)")
+    s.add_argument("--multicast", action="store_true", help="enable multicast scouting (off by default)")
+    s.add_argument("--record", help="directory for the MCAP recording (rotated)")
+    s.add_argument("--rerun", help="off | save:PATH | serve | connect:URL")
+    s.add_argument("--hypotheses", help="hypothesis file (.toml or .json)")
+    s.add_argument("--false-alarms-per-hour", type=float, help="false-alarm rate (default 0.1/h)")
+    s.add_argument("--print-config", action="store_true", help="print the effective config and exit")
+    s.set_defaults(func=_cmd_node)
+
+    s = sub.add_parser("teststand", help="publish a simulated run over zenoh at its real rate")
+    s.add_argument("--scenario", help="scenario name (see `kfbank scenarios`)")
+    s.add_argument("--recording", help="publish the /samples of this recording instead")
+    s.add_argument("--stand", default="cell-1", help="test stand id (default cell-1)")
+    s.add_argument("--connect", action="append", help="zenoh endpoint (default tcp/127.0.0.1:7447)")
+    s.add_argument("--listen", action="append", help="zenoh endpoint to listen on")
+    s.add_argument("--speed", type=float, default=1.0, help="times real rate (default 1)")
+    s.add_argument("--start", type=float, help="first stand time to publish (s)")
+    s.add_argument("--stop", type=float, help="last stand time to publish (s)")
+    s.add_argument("--seed", type=int, help="noise seed (default: the scenario's)")
+    s.add_argument("--dt", default=0.015, help="sample time (s)")
+    s.set_defaults(func=_cmd_teststand)
+
+    s = sub.add_parser("recover", help="rewrite a truncated recording (e.g. after kill -9) into a valid one")
+    s.add_argument("file", help="truncated .mcap")
+    s.add_argument("out", help="output .mcap")
+    s.set_defaults(func=_cmd_recover)
+
+    s = sub.add_parser("demo", help="the embedded default: test stand + node on loopback, a scripted fault")
     s.add_argument("--scenario", default="sensor-bias", help="scenario (default sensor-bias)")
     s.add_argument("--out", default=None, help="directory for the outputs (default: a temp dir)")
     s.set_defaults(func=_cmd_demo)

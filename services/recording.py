@@ -115,6 +115,13 @@ class McapRecorder:
         self._seq[topic] += 1
         self.counts[topic] += 1
 
+    def write_raw(self, topic: str, data: bytes, *, log_time_ns: int, publish_time_ns: int) -> None:
+        """Add one message with both times given (recovery, copies)."""
+        self._w.add_message(self._chan[topic], log_time=log_time_ns, data=data,
+                            publish_time=publish_time_ns, sequence=self._seq[topic])
+        self._seq[topic] += 1
+        self.counts[topic] += 1
+
     def metadata(self, name: str, data: dict[str, object]) -> None:
         self._w.add_metadata(name, {k: v if isinstance(v, str) else json.dumps(v, sort_keys=True)
                                     for k, v in data.items()})
@@ -197,3 +204,46 @@ def read_recording(path: str | Path, topics: list[str] | None = None) -> Recordi
     except Exception:  # metadata is optional; recordings of other tools may lack a summary
         pass
     return rec
+
+
+def recover(path: str | Path, out: str | Path) -> int:
+    """Copy every complete chunk of a (possibly footerless) recording into a valid file,
+    with its schemas, channels and metadata. Returns the number of messages."""
+    from mcap.records import Metadata
+
+    p = Path(path)
+    try:
+        fh = open(p, "rb")
+    except OSError as exc:
+        raise RecordingError(f"cannot read {p}: {exc.strerror}") from None
+    n = 0
+    topics: dict[str, list] = {}
+    meta: list[tuple[str, dict]] = []
+    with fh:
+        from mcap.stream_reader import StreamReader
+        from mcap.records import Channel, Message, Schema
+
+        schemas, channels = {}, {}
+        try:
+            for rec in StreamReader(fh, skip_magic=False).records:
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = rec
+                elif isinstance(rec, Channel):
+                    channels[rec.id] = rec
+                elif isinstance(rec, Message) and rec.channel_id in channels:
+                    topics.setdefault(channels[rec.channel_id].topic, []).append(rec)
+                elif isinstance(rec, Metadata):
+                    meta.append((rec.name, dict(rec.metadata)))
+        except Exception as exc:  # the torn end of the file
+            if not topics:
+                raise RecordingError(f"{p}: no complete chunk to recover ({type(exc).__name__})") from None
+    with McapRecorder(out, topics=[t for t in SCHEMAS if t in topics] or ["/samples"]) as rec:
+        for name, data in meta:
+            rec.metadata(name, data)
+        for topic, msgs in topics.items():
+            if topic not in SCHEMAS:
+                continue
+            for m in msgs:
+                rec.write_raw(topic, m.data, log_time_ns=m.log_time, publish_time_ns=m.publish_time)
+                n += 1
+    return n

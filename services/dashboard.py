@@ -1,0 +1,93 @@
+"""The Rerun dashboard: a sink like the others.
+
+Sensors (one plot per channel), the normalized innovations of the filter in force, the
+log-posteriors and CUSUM statistics of every hypothesis, the model in force and the
+detections as a text log. The blueprint is code (below). Live logging is decimated to
+``rate_hz`` of stand time; the gRPC server binds 127.0.0.1 with a memory limit.
+"""
+from __future__ import annotations
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from kfbank import ConfigError
+
+__all__ = ["Dashboard", "blueprint"]
+
+SERVER_MEMORY_LIMIT = "512MiB"
+
+
+def blueprint(outputs) -> rrb.Blueprint:
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Grid(*[rrb.TimeSeriesView(origin=f"/sensors/{o}", name=o) for o in outputs], name="sensors"),
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin="/innovations", name="normalized innovations (model in force)"),
+                rrb.TimeSeriesView(origin="/log_posterior", name="log posterior per hypothesis"),
+                rrb.TimeSeriesView(origin="/cusum", name="CUSUM statistic per hypothesis"),
+                rrb.TextLogView(origin="/events", name="model in force and detections"),
+            ),
+            column_shares=[2, 3],
+        ),
+        collapse_panels=True,
+    )
+
+
+class Dashboard:
+    def __init__(self, rec: rr.RecordingStream, names, outputs, *, rate_hz: float = 10.0) -> None:
+        self.rec = rec
+        self.names = list(names)
+        self.outputs = list(outputs)
+        self.period = 1.0 / rate_hz
+        self._next_t = -np.inf
+        self._active = None
+        rec.log("/innovations", rr.SeriesLines(names=self.outputs), static=True)
+        rec.log("/log_posterior", rr.SeriesLines(names=self.names), static=True)
+        rec.log("/cusum", rr.SeriesLines(names=self.names), static=True)
+
+    @classmethod
+    def from_spec(cls, spec: str, names, outputs, *, out=print, application: str = "kfbank") -> "Dashboard":
+        rec = rr.RecordingStream(application)
+        bp = blueprint(outputs)
+        if spec.startswith("save:"):
+            rec.save(spec[5:], default_blueprint=bp, write_footer=False)
+        elif spec.startswith("connect:"):
+            rec.connect_grpc(spec[8:], default_blueprint=bp)
+        elif spec == "serve":
+            sink = rr.GrpcServerSink(bind_ip="127.0.0.1", server_memory_limit=SERVER_MEMORY_LIMIT)
+            rec.set_sinks(sink)
+            rec.send_blueprint(bp)
+            out(f"rerun: gRPC server at {sink.uri}; web viewer: rerun --web-viewer --bind 127.0.0.1 {sink.uri}")
+        else:
+            raise ConfigError(f"rerun must be off, save:PATH, serve or connect:URL, got {spec!r}")
+        return cls(rec, names, outputs)
+
+    def log(self, sample, res) -> None:
+        rec = self.rec
+        r = res.record
+        if res.detection is not None:
+            d = res.detection
+            rec.set_time("stand_time", duration=sample.t)
+            rec.log("/events", rr.TextLog(f"DETECTION {d.from_} -> {d.to} (onset {d.t_onset:.3f} s, "
+                                          f"llr {d.llr:.1f} nats)", level="WARN"))
+        if r["active"] != self._active:
+            self._active = r["active"]
+            rec.set_time("stand_time", duration=sample.t)
+            rec.log("/events", rr.TextLog(f"in force: {self._active}", level="INFO"))
+        if sample.t < self._next_t:
+            return
+        self._next_t = sample.t + self.period
+        rec.set_time("stand_time", duration=sample.t)
+        for o in self.outputs:
+            v = sample.y.get(o)
+            if v is not None:
+                rec.log(f"/sensors/{o}", rr.Scalars(float(v)))
+        if r["nis"] is not None and res.z is not None:
+            rec.log("/innovations", rr.Scalars(np.nan_to_num(res.z, nan=0.0)))
+        rec.log("/log_posterior", rr.Scalars(np.asarray(r["log_post"], float)))
+        rec.log("/cusum", rr.Scalars(np.asarray(r["cusum"], float)))
+
+    def close(self) -> None:
+        self.rec.flush()
+        self.rec.disconnect()

@@ -1,0 +1,244 @@
+"""`kfbank node`: the long-running daemon next to a test stand.
+
+Data path: zenoh subscriber callback -> bounded FIFO -> one worker thread running the
+pipeline (the same ``kfbank`` pipeline as ``kfbank replay``) -> sinks (zenoh publishers,
+MCAP recorder, Rerun dashboard). The callback never blocks and does no math: it stamps
+the receive time and hands the raw bytes over; when the FIFO is full the payload is
+counted as overflow and kept (bounded) for the recording's /rejects.
+"""
+from __future__ import annotations
+
+import json
+import os
+import queue
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import zenoh
+
+from kfbank import Turbofan
+from kfbank._pipeline import Pipeline, PipelineConfig
+from kfbank._samples import RejectedPayload, decode_sample
+from kfbank.models import hypotheses_to_data, load_hypotheses
+
+from .config import NodeConfig
+from .recording import McapRecorder, versions
+from .zsession import open_session
+
+__all__ = ["Node", "RotatingRecorder"]
+
+
+class RotatingRecorder:
+    """MCAP files in a directory, rotated by size or age, flushed about once a second."""
+
+    def __init__(self, directory: str | Path, stand: str, metadata: dict, *, rotate_mb: float, rotate_s: float) -> None:
+        self.dir = Path(directory)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.stand, self.meta = stand, metadata
+        self.rotate_bytes = rotate_mb * 2**20
+        self.rotate_s = rotate_s
+        self.files: list[Path] = []
+        self._rec: McapRecorder | None = None
+        self._opened = 0.0
+        self._flushed = 0.0
+        self.counts: dict[str, int] = {}
+        self._open()
+
+    def _open(self) -> None:
+        stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
+        path = self.dir / f"{self.stand}-{stamp}-{len(self.files):03d}.mcap"
+        self._rec = McapRecorder(path)
+        self._rec.metadata("kfbank", self.meta)
+        self.files.append(path)
+        self._opened = self._flushed = time.monotonic()
+
+    def write(self, topic: str, data, *, t: float, log_time_ns: int) -> None:
+        self._rec.write(topic, data, t=t, log_time_ns=log_time_ns)
+        self.counts[topic] = self.counts.get(topic, 0) + 1
+
+    def tick(self) -> None:
+        now = time.monotonic()
+        if now - self._flushed >= 1.0:
+            self._rec.flush()
+            self._flushed = now
+            if now - self._opened >= self.rotate_s or self.files[-1].stat().st_size >= self.rotate_bytes:
+                self._rec.close()
+                self._open()
+
+    def close(self) -> None:
+        if self._rec is not None:
+            self._rec.close()
+            self._rec = None
+
+
+class Node:
+    def __init__(self, cfg: NodeConfig, *, out=print) -> None:
+        self.cfg = cfg
+        self.out = out
+        self.engine = Turbofan()
+        self.hyps = load_hypotheses(cfg.hypotheses) if cfg.hypotheses else self.engine.default_hypotheses()
+        self.pipe = Pipeline(self.engine, self.hyps,
+                             PipelineConfig(dt=cfg.dt, false_alarms_per_hour=cfg.false_alarms_per_hour),
+                             stand=cfg.stand)
+        self.inputs = tuple(c.name for c in self.engine.inputs)
+        self.outputs = tuple(c.name for c in self.engine.outputs)
+        self.id = uuid.uuid4().hex[:12]
+        self.q: queue.Queue = queue.Queue(maxsize=cfg.queue_size)
+        self.overflow: list[tuple[int, bytes]] = []
+        self._overflow_lock = threading.Lock()
+        self.stop = threading.Event()
+        self.t_start = time.time()
+        self.counts = {"received": 0, "accepted": 0, "rejected": 0, "overflow": 0, "published": 0}
+        self.last_lag_s = 0.0
+        self.detections: list[dict] = []
+        self.recorder: RotatingRecorder | None = None
+        self.dashboard = None
+
+    # ---- zenoh callbacks (never block, no math) ------------------------------------
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        item = (time.time_ns(), sample.payload.to_bytes())
+        self.counts["received"] += 1
+        try:
+            self.q.put_nowait(item)
+        except queue.Full:
+            with self._overflow_lock:
+                self.counts["overflow"] += 1
+                if len(self.overflow) < 100_000:
+                    self.overflow.append(item)
+
+    def status(self) -> dict:
+        pc = self.pipe.counts
+        return {
+            "stand": self.cfg.stand, "node": self.id, "uptime_s": round(time.time() - self.t_start, 3),
+            "received": self.counts["received"], "accepted": self.counts["accepted"],
+            "rejected": self.counts["rejected"], "overflow": self.counts["overflow"],
+            "duplicates": pc["duplicates"], "late": pc["late"], "gaps": pc["gaps"], "gap_samples": pc["gap_samples"],
+            "dropouts": pc["dropouts"], "detections": pc["detections"], "queue_depth": self.q.qsize(),
+            "lag_s": round(self.last_lag_s, 6), "active": self.pipe.active,
+            "hypotheses": len(self.hyps), "config_digest": self.cfg.digest(), "model_digest": self.engine.digest(),
+            "recording": [str(p) for p in self.recorder.files] if self.recorder else [],
+        }
+
+    def _on_status(self, query: zenoh.Query) -> None:
+        query.reply(query.key_expr, json.dumps(self.status()))
+
+    def _on_hypotheses(self, query: zenoh.Query) -> None:
+        query.reply(query.key_expr, json.dumps(hypotheses_to_data(self.hyps)))
+
+    # ---- worker ------------------------------------------------------------------
+    def _reject(self, recv_ns: int, raw: bytes, reason: str) -> None:
+        self.counts["rejected"] += 1
+        if self.recorder:
+            self.recorder.write("/rejects", {"raw": raw[:1 << 20].decode("utf-8", "backslashreplace"),
+                                             "reason": reason, "size": len(raw)},
+                                t=recv_ns / 1e9, log_time_ns=recv_ns)
+
+    def _handle(self, recv_ns: int, raw: bytes, pubs) -> None:
+        try:
+            s = decode_sample(raw, stand=self.cfg.stand, inputs=self.inputs, outputs=self.outputs)
+        except RejectedPayload as exc:
+            self._reject(recv_ns, raw, str(exc))
+            return
+        try:
+            res = self.pipe.process(s)
+        except Exception as exc:  # a sample the pipeline cannot take must not stop the node
+            self._reject(recv_ns, raw, f"pipeline error: {type(exc).__name__}: {exc}")
+            return
+        if res.status != "processed":
+            self._reject(recv_ns, raw, f"{res.status} seq {s.seq} (last processed {self.pipe.last_seq})")
+            return
+        self.counts["accepted"] += 1
+        self.last_lag_s = time.time() - recv_ns / 1e9
+        if self.recorder:
+            self.recorder.write("/samples", raw, t=s.t, log_time_ns=recv_ns)
+            self.recorder.write("/bank", res.record, t=s.t, log_time_ns=recv_ns)
+        if res.detection is not None:
+            ev = res.detection.to_dict()
+            self.detections.append(ev)
+            payload = json.dumps(ev)
+            pubs["det"].put(payload)
+            self.counts["published"] += 1
+            if self.recorder:
+                self.recorder.write("/detections", ev, t=s.t, log_time_ns=time.time_ns())
+            self.out(f"detection: t = {ev['t_detect']:.3f} s {ev['from']} -> {ev['to']} "
+                     f"(onset {ev['t_onset']:.3f} s, llr {ev['llr']:.1f})")
+        if self.dashboard is not None:
+            self.dashboard.log(s, res)
+        now = time.monotonic()
+        if now - pubs["state_t"] >= 1.0 / self.cfg.state_hz:
+            pubs["state_t"] = now
+            d = self.pipe.dstate
+            pubs["state"].put(json.dumps({"stand": self.cfg.stand, "seq": s.seq, "t": s.t, "active": self.pipe.active,
+                                          "log_post": res.record["log_post"], "cusum": res.record["cusum"],
+                                          "names": list(self.pipe.bank.names), "scale": float(d.scale)}))
+
+    def _drain_overflow(self) -> None:
+        with self._overflow_lock:
+            items, self.overflow = self.overflow, []
+        for recv_ns, raw in items:
+            self._reject(recv_ns, raw, "queue overflow: node could not keep up")
+
+    def _worker(self, pubs) -> None:
+        while True:
+            try:
+                recv_ns, raw = self.q.get(timeout=0.1)
+            except queue.Empty:
+                if self.stop.is_set():
+                    break
+                if self.recorder:
+                    self.recorder.tick()
+                continue
+            self._handle(recv_ns, raw, pubs)
+            if self.overflow:
+                self._drain_overflow()
+            if self.recorder:
+                self.recorder.tick()
+        self._drain_overflow()
+
+    # ---- lifecycle -----------------------------------------------------------------
+    def run(self, ready: threading.Event | None = None) -> int:
+        cfg = self.cfg
+        meta = {"versions": versions(), "config": cfg.to_dict(), "config_digest": cfg.digest(),
+                "model": self.engine.describe(), "model_digest": self.engine.digest(),
+                "hypotheses": hypotheses_to_data(self.hyps), "stand": cfg.stand, "dt": repr(cfg.dt),
+                "source": "kfbank node", "node": self.id}
+        if cfg.record_dir:
+            self.recorder = RotatingRecorder(cfg.record_dir, cfg.stand, meta, rotate_mb=cfg.rotate_mb,
+                                             rotate_s=cfg.rotate_s)
+        if cfg.rerun != "off":
+            from .dashboard import Dashboard
+
+            self.dashboard = Dashboard.from_spec(cfg.rerun, self.pipe.bank.names, self.outputs, out=self.out)
+        session = open_session(listen=cfg.listen, connect=cfg.connect, multicast=cfg.multicast, extra=cfg.zenoh)
+        try:
+            base = f"kfbank/{cfg.stand}"
+            pubs = {"det": session.declare_publisher(f"{base}/detections", congestion_control=zenoh.CongestionControl.BLOCK),
+                    "state": session.declare_publisher(f"{base}/state"), "state_t": 0.0}
+            session.declare_queryable(f"{base}/status", self._on_status)
+            session.declare_queryable(f"{base}/hypotheses", self._on_hypotheses)
+            token = session.liveliness().declare_token(f"{base}/node/{self.id}")
+            worker = threading.Thread(target=self._worker, args=(pubs,), name="kfbank-worker", daemon=True)
+            worker.start()
+            sub = session.declare_subscriber(f"{base}/samples", self._on_sample)
+            self.out(f"kfbank node {self.id}: stand {cfg.stand}, {len(self.hyps)} hypotheses, listening on "
+                     f"{', '.join(cfg.listen) or '-'}, connecting to {', '.join(cfg.connect) or '-'}"
+                     + (f", recording to {cfg.record_dir}" if cfg.record_dir else ""))
+            if ready is not None:
+                ready.set()
+            while not self.stop.wait(0.25):  # wakes for signals
+                pass
+            sub.undeclare()  # stop taking samples, then drain what was taken
+            worker.join(timeout=60)
+            token.undeclare()
+        finally:
+            if self.recorder:
+                self.recorder.close()
+            if self.dashboard is not None:
+                self.dashboard.close()
+            session.close()
+        st = self.status()
+        self.out(f"kfbank node {self.id}: stopped; received {st['received']}, accepted {st['accepted']}, "
+                 f"rejected {st['rejected']}, detections {st['detections']}")
+        return 0

@@ -1,0 +1,34 @@
+"""Opening zenoh sessions the way DESIGN.md says: peer mode, explicit endpoints,
+multicast scouting off unless asked for, a [zenoh] section passed through as is."""
+from __future__ import annotations
+
+import json
+from typing import Iterable
+
+import zenoh
+
+from kfbank import ConfigError
+
+
+def zenoh_config(*, listen: Iterable[str] = (), connect: Iterable[str] = (), multicast: bool = False,
+                 extra: dict | None = None, mode: str = "peer") -> zenoh.Config:
+    conf = zenoh.Config()
+    try:
+        conf.insert_json5("mode", json.dumps(mode))
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
+        for key, value in (extra or {}).items():
+            conf.insert_json5(key, json.dumps(value))
+    except Exception as exc:  # zenoh raises its own ZError for bad keys/values
+        raise ConfigError(f"invalid zenoh configuration: {exc}") from None
+    return conf
+
+
+def open_session(**kw) -> zenoh.Session:
+    try:
+        return zenoh.open(zenoh_config(**kw))
+    except Exception as exc:
+        if isinstance(exc, ConfigError):
+            raise
+        raise ConfigError(f"cannot open zenoh session: {exc}") from None
