@@ -167,8 +167,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("file", help=".mcap recording with /samples")
     s.add_argument("--report", help="write the report JSON here")
     s.add_argument("--hypotheses", help="hypothesis file (.toml or .json; default: the 29 of the reference engine)")
-    s.add_argument("--false-alarms-per-hour", type=float, default=0.1,
-                   help="false-alarm rate the threshold is set for (default 0.1/h)")
+    s.add_argument("--false-alarms-per-hour", type=float, default=None,
+                   help="false-alarm rate the threshold is set for (default: the recording node's, else 0.1/h)")
     s.set_defaults(func=_cmd_replay)
 
     s = sub.add_parser("node", help="the long-running daemon: zenoh in, detections out, MCAP and Rerun")

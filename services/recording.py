@@ -25,7 +25,8 @@ from mcap.writer import CompressionType, Writer
 
 from kfbank import KfbankError
 
-__all__ = ["Recording", "RecordingError", "McapRecorder", "read_recording", "versions"]
+__all__ = ["McapRecorder", "Recording", "RecordingError", "iter_messages", "read_metadata", "read_recording",
+           "recover", "versions"]
 
 _NUM_OR_NULL = {"type": ["number", "null"]}
 SCHEMAS: dict[str, dict] = {
@@ -197,13 +198,20 @@ def read_recording(path: str | Path, topics: list[str] | None = None) -> Recordi
     rec = Recording()
     for topic, lt, pt, data in iter_messages(path, topics):
         rec.messages.setdefault(topic, []).append((lt, pt, _decode(data)))
-    try:
-        with open(path, "rb") as fh:
-            for m in make_reader(fh).iter_metadata():
-                rec.metadata[m.name] = dict(m.metadata)
-    except Exception:  # metadata is optional; recordings of other tools may lack a summary
-        pass
+    rec.metadata = read_metadata(path)
     return rec
+
+
+def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
+    """The metadata records of a recording ({} when it has none or no summary)."""
+    out: dict[str, dict[str, str]] = {}
+    with open(path, "rb") as fh:
+        try:
+            for m in make_reader(fh).iter_metadata():
+                out[m.name] = dict(m.metadata)
+        except Exception:  # mcap raises several error types on files without a summary  # noqa: BLE001
+            return {}
+    return out
 
 
 def recover(path: str | Path, out: str | Path) -> int:

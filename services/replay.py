@@ -13,19 +13,42 @@ from kfbank import Turbofan
 from kfbank._pipeline import Pipeline, PipelineConfig
 from kfbank._samples import RejectedPayload, decode_sample
 from kfbank.detect import evaluate
-from kfbank.models import load_hypotheses
+from kfbank.models import hypotheses_from_data, load_hypotheses
 
 from ._progress import Progress
-from .recording import RecordingError, iter_messages
+from .recording import RecordingError, iter_messages, read_metadata
 
 __all__ = ["replay"]
 
 
-def replay(path: str | Path, *, hypotheses: str | Path | None = None, false_alarms_per_hour: float = 0.1,
+def _node_settings(path) -> dict:
+    """dt, false-alarm rate and hypotheses of the node that wrote a recording, if it did."""
+    meta = read_metadata(path).get("kfbank", {})
+    if meta.get("source") != "kfbank node":
+        return {}
+    cfg = json.loads(meta.get("config", "{}"))
+    out = {"dt": cfg.get("dt"), "false_alarms_per_hour": cfg.get("false_alarms_per_hour")}
+    if "hypotheses" in meta:
+        out["hypotheses"] = hypotheses_from_data(json.loads(meta["hypotheses"]), f"{path} metadata")
+    return out
+
+
+def replay(path: str | Path, *, hypotheses: str | Path | None = None, false_alarms_per_hour: float | None = None,
            dt: float | None = None, progress: bool | None = None, bank_sink=None) -> dict:
-    """Replay a recording; returns the report ``{"detections": [...], "metrics": {...}}``."""
+    """Replay a recording; returns the report ``{"detections": [...], "metrics": {...}}``.
+
+    A recording written by ``kfbank node`` is replayed with that node's sample time,
+    false-alarm rate and hypotheses unless others are given, so replay reproduces the
+    node's detections."""
     engine = Turbofan()
-    hyps = load_hypotheses(hypotheses) if hypotheses else engine.default_hypotheses()
+    node = _node_settings(path)
+    if hypotheses:
+        hyps = load_hypotheses(hypotheses)
+    else:
+        hyps = node.get("hypotheses") or engine.default_hypotheses()
+    if false_alarms_per_hour is None:
+        false_alarms_per_hour = node.get("false_alarms_per_hour") or 0.1
+    dt = dt if dt is not None else node.get("dt")
     raw = []
     truth = []
     for topic, _lt, _pt, data in iter_messages(path, ["/samples", "/truth"]):

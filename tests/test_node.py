@@ -1,0 +1,128 @@
+"""The streaming node, end to end: real processes, real zenoh sessions on loopback, real
+MCAP files."""
+import json
+import signal
+import threading
+
+import pytest
+
+from services.recording import read_recording, recover
+from services.replay import replay
+from services.teststand import scenario_payloads
+from services.zsession import open_session
+
+from nodeutil import Proc, node, query_json, wait_for
+
+STAND = "t-1"
+
+
+def test_teststand_to_node_to_subscriber_and_replay_agrees(tmp_path):
+    got, arrived = [], threading.Event()
+    with node(tmp_path, stand=STAND) as (proc, ep, rec_dir):
+        sess = open_session(connect=[ep])
+        try:
+            def on_det(s):
+                got.append(json.loads(s.payload.to_bytes()))
+                arrived.set()
+
+            sess.declare_subscriber(f"kfbank/{STAND}/detections", on_det)
+            ts = Proc(["teststand", "--scenario", "fault-and-recover", "--stand", STAND, "--connect", ep,
+                       "--speed", "6", "--start", "75", "--stop", "90"])
+            try:
+                assert ts.p.wait(timeout=120) == 0, "".join(ts.all)
+            finally:
+                ts.stop()
+            assert arrived.wait(timeout=20), "no detection arrived"
+            status = wait_for(lambda: (s := query_json(sess, f"kfbank/{STAND}/status"))["accepted"] >= 1001 and s,
+                              30, "node to process every sample")
+            hyps = query_json(sess, f"kfbank/{STAND}/hypotheses")
+        finally:
+            sess.close()
+        assert proc.stop() == 0
+    assert [(d["from"], d["to"]) for d in got] == [("nominal", "sensor_bias:N2:+5sigma")]
+    assert 80.17 <= got[0]["t_detect"] < 80.67 and got[0]["stand"] == STAND
+    assert status["received"] == 1001 and status["rejected"] == 0 and status["hypotheses"] == 29
+    assert status["active"] == "sensor_bias:N2:+5sigma" and len(status["config_digest"]) == 16
+    assert len(hyps["hypotheses"]) == 29
+    files = sorted(rec_dir.glob("*.mcap"))
+    assert len(files) == 1
+    rec = read_recording(files[0])
+    sent = [p for t, p in scenario_payloads("fault-and-recover", stand=STAND) if 75 <= t <= 90]
+    recorded = [m for m in rec.messages["/samples"]]
+    assert [json.dumps(m[2], separators=(",", ":")).encode() for m in recorded] == sent
+    assert len(rec.messages["/bank"]) == len(sent)
+    assert rec.topic("/detections") == got
+    # replaying the node's own recording gives the same detections, field for field
+    assert replay(files[0])["detections"] == got
+
+
+MALFORMED = [
+    (b"{not json", "not JSON"),
+    (b"[1, 2, 3]", "must be a JSON object"),
+    (b'{"stand": "t-1", "seq": "7", "t": 1.0, "u": {"Wf": 1.0}, "y": {}}', "'seq' must be a non-negative integer"),
+    (b'{"stand": "t-1", "seq": 7, "t": NaN, "u": {"Wf": 1.0}, "y": {}}', "not JSON"),
+    (b'{"stand": "t-1", "seq": 7, "t": 1.0, "u": {"Wf": Infinity}, "y": {}}', "not JSON"),
+    (b'{"stand": "t-1", "seq": 7, "t": 1.0, "u": {"Wf": 1e999}, "y": {}}', "'u.Wf' is not finite"),
+    (b'{"stand": "t-1", "seq": 7, "t": 1.0, "u": {"Wf": 1.0}, "y": {"N9": 3.0}}', "unknown channel 'y.N9'"),
+    (b'{"stand": "t-1", "seq": 7, "t": 1.0, "u": {"Wf": true}, "y": {}}', "'u.Wf' must be a number or null"),
+    (b'{"stand": "cell-9", "seq": 7, "t": 1.0, "u": {"Wf": 1.0}, "y": {}}', "is not this node's stand"),
+    (b'{"stand": "t-1", "seq": 7, "t": 1.0, "u": {"Wf": 1.0}}', "missing field 'y'"),
+    (b'{"stand": "t-1", "seq": 7, "t": 1.0, "u": 5, "y": {}}', "'u' must be an object"),
+    (b'{"x": "' + b"a" * 2_000_000 + b'"}', "exceeds"),
+    (b"\xff\xfe\x00garbage", "not JSON"),
+]
+
+
+def test_malformed_payloads_are_rejected_recorded_and_the_node_stays_up(tmp_path):
+    good = [p for t, p in scenario_payloads("sensor-bias", stand=STAND)][:3]
+    with node(tmp_path, stand=STAND) as (proc, ep, rec_dir):
+        sess = open_session(connect=[ep])
+        try:
+            key = f"kfbank/{STAND}/samples"
+            wait_for(lambda: list(sess.liveliness().get(f"kfbank/{STAND}/node/*", timeout=1.0)), 20, "node token")
+            sess.put(key, good[0])
+            for raw, _ in MALFORMED:
+                sess.put(key, raw)
+            sess.put(key, good[1])
+            sess.put(key, good[1])  # a duplicate
+            sess.put(key, good[2])
+            st = wait_for(lambda: (s := query_json(sess, f"kfbank/{STAND}/status"))["received"] == len(MALFORMED) + 4
+                          and s["accepted"] + s["rejected"] == s["received"] and s, 30, "every payload handled")
+        finally:
+            sess.close()
+        assert proc.p.poll() is None  # still running
+        assert proc.stop() == 0
+    assert st["accepted"] == 3 and st["rejected"] == len(MALFORMED) + 1 and st["duplicates"] == 1
+    rec = read_recording(sorted(rec_dir.glob("*.mcap"))[0])
+    rejects = rec.topic("/rejects")
+    assert len(rejects) == len(MALFORMED) + 1
+    for (raw, reason), r in zip(MALFORMED, rejects[: len(MALFORMED)]):
+        assert reason in r["reason"], (reason, r)
+        assert r["size"] == len(raw)
+        assert r["raw"] == raw.decode("utf-8", "backslashreplace")[: 1 << 20]
+    assert "duplicate seq 1" in rejects[-1]["reason"]
+    assert len(rec.samples) == 3
+
+
+def test_kill_9_then_recover_gets_every_flushed_sample_back(tmp_path):
+    payloads = [p for t, p in scenario_payloads("sensor-bias", stand=STAND)][:400]
+    with node(tmp_path, stand=STAND) as (proc, ep, rec_dir):
+        sess = open_session(connect=[ep])
+        try:
+            wait_for(lambda: list(sess.liveliness().get(f"kfbank/{STAND}/node/*", timeout=1.0)), 20, "node token")
+            for p in payloads:
+                sess.put(f"kfbank/{STAND}/samples", p)
+            wait_for(lambda: query_json(sess, f"kfbank/{STAND}/status")["accepted"] == 400, 30, "400 accepted")
+            # the writer flushes about once a second: wait for two flush periods
+            threading.Event().wait(2.5)
+        finally:
+            sess.close()
+        proc.stop(sig=signal.SIGKILL)
+    path = sorted(rec_dir.glob("*.mcap"))[0]
+    with pytest.raises(Exception):
+        read_recording(path)  # no footer: the plain reader gives up
+    out = tmp_path / "recovered.mcap"
+    recover(path, out)
+    rec = read_recording(out)
+    assert [json.dumps(s, separators=(",", ":")).encode() for s in rec.samples] == payloads
+    assert rec.metadata["kfbank"]["source"] == "kfbank node"
