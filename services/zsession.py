@@ -18,11 +18,22 @@ def zenoh_config(*, listen: Iterable[str] = (), connect: Iterable[str] = (), mul
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
-        for key, value in (extra or {}).items():
+        for key, value in _leaves(extra or {}):
             conf.insert_json5(key, json.dumps(value))
     except Exception as exc:  # zenoh raises its own ZError for bad keys/values
         raise ConfigError(f"invalid zenoh configuration: {exc}") from None
     return conf
+
+
+def _leaves(d: dict, prefix: str = ""):
+    """(path, value) for every non-table value: tables merge into zenoh's defaults key by
+    key instead of replacing whole sections."""
+    for k, v in d.items():
+        path = f"{prefix}{k}"
+        if isinstance(v, dict) and v:
+            yield from _leaves(v, path + "/")
+        else:
+            yield path, v
 
 
 def open_session(**kw) -> zenoh.Session:
