@@ -63,7 +63,8 @@ def _cmd_replay(args) -> int:
 
     from .replay import replay, report_text
 
-    rep = replay(args.file, hypotheses=args.hypotheses, false_alarms_per_hour=args.false_alarms_per_hour)
+    rep = replay(args.file, hypotheses=args.hypotheses, false_alarms_per_hour=args.false_alarms_per_hour,
+                 rrd=args.rrd)
     if args.report:
         try:
             Path(args.report).write_text(json.dumps(rep, indent=1) + "\n")
@@ -166,6 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("replay", help="run the pipeline offline over a recording; evaluate against /truth")
     s.add_argument("file", help=".mcap recording with /samples")
     s.add_argument("--report", help="write the report JSON here")
+    s.add_argument("--rrd", help="write the Rerun dashboard of the replay to this .rrd file")
     s.add_argument("--hypotheses", help="hypothesis file (.toml or .json; default: the 29 of the reference engine)")
     s.add_argument("--false-alarms-per-hour", type=float, default=None,
                    help="false-alarm rate the threshold is set for (default: the recording node's, else 0.1/h)")

@@ -64,8 +64,10 @@ class NodeConfig:
                 raise ConfigError(f"{name} must be a list of zenoh endpoints like 'tcp/127.0.0.1:7447', got {v!r}")
             object.__setattr__(self, name, tuple(v))
         r = self.rerun
-        if not (r == "off" or r == "serve" or r.startswith("save:") or r.startswith("connect:")):
-            raise ConfigError(f"rerun must be off, save:PATH, serve or connect:URL, got {r!r}")
+        ok = r in ("off", "serve") or r.startswith(("save:", "connect:")) or (
+            r.startswith("serve:") and r[6:].isdigit())
+        if not ok:
+            raise ConfigError(f"rerun must be off, save:PATH, serve[:PORT] or connect:URL, got {r!r}")
         if not isinstance(self.zenoh, dict):
             raise ConfigError("[zenoh] must be a table")
 

@@ -47,15 +47,19 @@ class Dashboard:
         rec.log("/cusum", rr.SeriesLines(names=self.names), static=True)
 
     @classmethod
-    def from_spec(cls, spec: str, names, outputs, *, out=print, application: str = "kfbank") -> "Dashboard":
+    def from_spec(cls, spec: str, names, outputs, *, out=print, application: str = "kfbank",
+                  footer: bool = False) -> "Dashboard":
+        """``save:PATH`` (footerless by default: flat memory on a long-running node),
+        ``connect:URL``, ``serve`` or ``serve:PORT`` (gRPC on 127.0.0.1)."""
         rec = rr.RecordingStream(application)
         bp = blueprint(outputs)
         if spec.startswith("save:"):
-            rec.save(spec[5:], default_blueprint=bp, write_footer=False)
+            rec.save(spec[5:], default_blueprint=bp, write_footer=footer)
         elif spec.startswith("connect:"):
             rec.connect_grpc(spec[8:], default_blueprint=bp)
-        elif spec == "serve":
-            sink = rr.GrpcServerSink(bind_ip="127.0.0.1", server_memory_limit=SERVER_MEMORY_LIMIT)
+        elif spec == "serve" or spec.startswith("serve:"):
+            port = int(spec[6:]) if spec.startswith("serve:") else 9876
+            sink = rr.GrpcServerSink(bind_ip="127.0.0.1", port=port, server_memory_limit=SERVER_MEMORY_LIMIT)
             rec.set_sinks(sink)
             rec.send_blueprint(bp)
             out(f"rerun: gRPC server at {sink.uri}; web viewer: rerun --web-viewer --bind 127.0.0.1 {sink.uri}")

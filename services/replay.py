@@ -34,7 +34,7 @@ def _node_settings(path) -> dict:
 
 
 def replay(path: str | Path, *, hypotheses: str | Path | None = None, false_alarms_per_hour: float | None = None,
-           dt: float | None = None, progress: bool | None = None, bank_sink=None) -> dict:
+           dt: float | None = None, progress: bool | None = None, bank_sink=None, rrd: str | Path | None = None) -> dict:
     """Replay a recording; returns the report ``{"detections": [...], "metrics": {...}}``.
 
     A recording written by ``kfbank node`` is replayed with that node's sample time,
@@ -74,6 +74,17 @@ def replay(path: str | Path, *, hypotheses: str | Path | None = None, false_alar
         dt = round(dts[len(dts) // 2], 9) if dts else 0.015
     cfg = PipelineConfig(dt=dt, false_alarms_per_hour=false_alarms_per_hour)
     pipe = Pipeline(engine, hyps, cfg, stand=samples[0].stand)
+    dash = None
+    if rrd is not None:
+        from .dashboard import Dashboard
+
+        dash = Dashboard.from_spec(f"save:{rrd}", pipe.bank.names, outputs, footer=True)
+        inner = bank_sink
+
+        def bank_sink(s, res):  # noqa: F811 - the dashboard is one more sink
+            dash.log(s, res)
+            if inner is not None:
+                inner(s, res)
     bar = Progress(f"replay {Path(path).name}", enabled=progress)
     detections = []
     n = len(samples)
@@ -82,9 +93,11 @@ def replay(path: str | Path, *, hypotheses: str | Path | None = None, false_alar
         if res.detection is not None:
             detections.append(res.detection.to_dict())
         if bank_sink is not None and res.record is not None:
-            bank_sink(s, res.record)
+            bank_sink(s, res)
         if i % 500 == 0 or i == n - 1:
             bar(i + 1, n)
+    if dash is not None:
+        dash.close()
     metrics = {"samples": n, "rejected": len(rejects), "dt": dt, **pipe.counts,
                "threshold": pipe.detector.h, "false_alarm_rate_per_hour_set": false_alarms_per_hour}
     if truth:
