@@ -8,6 +8,8 @@ from services.dashboard import Dashboard
 from services.recording import iter_messages
 
 from conftest import ROOT
+import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -38,7 +40,7 @@ def test_web_viewer_shows_the_dashboard(tmp_path):
     rerun = Path(sys.executable).with_name("rerun")
     viewer = subprocess.Popen([str(rerun), str(rrd), "--web-viewer", "--bind", "127.0.0.1",
                                "--web-viewer-port", str(web), "--port", str(grpc), "--renderer", "webgl"],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     browser = Chromium(cdp)
     try:
         browser.connect()
@@ -68,9 +70,31 @@ def test_web_viewer_shows_the_dashboard(tmp_path):
         (ROOT / "out" / "webviewer.png").write_bytes(png)
     finally:
         browser.close()
-        viewer.terminate()
+        # `rerun` is a launcher with the viewer binary as its child: stop the whole group
+        for sig in (signal.SIGTERM, signal.SIGKILL):
+            try:
+                os.killpg(viewer.pid, sig)
+            except ProcessLookupError:
+                break
+            try:
+                viewer.wait(timeout=10)
+                break
+            except subprocess.TimeoutExpired:
+                continue
+        assert not _group_alive(viewer.pid), "the rerun viewer outlived the test"
+
+
+def _group_alive(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return False
+    # zombies of the group count as gone once reaped; give the kernel a moment
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline:
         try:
-            viewer.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            viewer.kill()
-            viewer.wait(timeout=5)
+            os.killpg(pgid, 0)
+        except ProcessLookupError:
+            return False
+        time.sleep(0.1)
+    return True

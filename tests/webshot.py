@@ -1,6 +1,8 @@
 """Drive headless Chromium over the DevTools protocol: open a page, wait until it shows
 more than a loading screen, take a screenshot."""
 import base64
+import os
+import signal
 import io
 import json
 import shutil
@@ -54,7 +56,7 @@ class Chromium:
         self.profile = tempfile.mkdtemp(prefix="kfbank-chromium-")
         self.p = subprocess.Popen([chromium_path(), *CHROMIUM_FLAGS, f"--remote-debugging-port={port}",
                                    f"--user-data-dir={self.profile}", "about:blank"],
-                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
         self.port = port
         self.ws = None
         self._id = 0
@@ -92,10 +94,14 @@ class Chromium:
             if self.ws is not None:
                 self.ws.close()
         finally:
-            self.p.terminate()
-            try:
-                self.p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.p.kill()
-                self.p.wait(timeout=5)
+            for sig in (signal.SIGTERM, signal.SIGKILL):  # the browser and its child processes
+                try:
+                    os.killpg(self.p.pid, sig)
+                except ProcessLookupError:
+                    break
+                try:
+                    self.p.wait(timeout=10)
+                    break
+                except subprocess.TimeoutExpired:
+                    continue
             shutil.rmtree(self.profile, ignore_errors=True)
