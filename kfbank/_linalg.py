@@ -7,10 +7,11 @@ All functions take a leading batch axis (the bank axis ``M``) and broadcast over
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from ._errors import DimensionError, NumericalError
 
-__all__ = ["LOG_2PI", "chol", "chol_logdet", "chol_solve", "gauss_logpdf", "logpdf_whitened",
+__all__ = ["LOG_2PI", "chol", "chol_logdet", "chol_solve", "gauss_logpdf", "logpdf_white_row", "logpdf_whitened",
            "symmetrize", "tri_inverse", "whiten"]
 
 LOG_2PI = float(np.log(2.0 * np.pi))
@@ -66,8 +67,13 @@ def tri_inverse(L: np.ndarray) -> np.ndarray:
     return np.linalg.solve(L, eye)
 
 
+@njit(cache=True)
+def logpdf_white_row(zz: float, logdet: float, m: int) -> float:
+    """log N(nu; 0, S) from |L^-1 nu|^2, log det S and the dimension m. The one place the
+    Gaussian log-density is written; everything else calls it."""
+    return -0.5 * (zz + logdet + m * LOG_2PI)
+
+
 def logpdf_whitened(z: np.ndarray, logdet: np.ndarray) -> np.ndarray:
-    """log N(nu; 0, S) from the whitened innovation z = L^-1 nu and log det S. The one
-    place the Gaussian log-density is written."""
-    m = z.shape[-1]
-    return -0.5 * (np.einsum("...i,...i->...", z, z) + logdet + m * LOG_2PI)
+    """log N(nu; 0, S) from whitened innovations z = L^-1 nu (..., m) and log det S."""
+    return logpdf_white_row(np.einsum("...i,...i->...", z, z), logdet, z.shape[-1])

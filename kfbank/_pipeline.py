@@ -101,11 +101,32 @@ class Pipeline:
                 self.bstate = self.bank.predict(self.bstate, self.bstate.u)
         self.bstate, out = self.bank.step(self.bstate, u, y, mask)
         self.dstate, det = self.detector.step(self.dstate, out.ll, s.t, s.seq, w=out.w, logdet=out.logdet)
+        self.bstate = self._resync(self.bstate)
         self.last_seq = s.seq
         self.counts["processed"] += 1
         if det is not None:
             self.counts["detections"] += 1
         return PipelineResult(self._record(s, out), det, "processed", out.z[self.dstate.active])
+
+    def _resync(self, st):
+        """Restart every alternative whose CUSUM restarted from the estimate of the model in
+        force. A CUSUM restart says: no change before now; the alternative filter then
+        hypothesizes a change from now on, so it starts where the in-force filter is,
+        instead of from the biased estimate its wrong model carried so far (which would
+        make it lose evidence to a static look-alike for a spool time constant after a
+        real change)."""
+        c = self.dstate.active
+        sel = self.dstate.g == 0.0
+        sel[c] = False
+        if not sel.any():
+            return st
+        x = st.x.copy()
+        x[sel] = st.x[c]
+        if self.config.bank.mode == "ekf":
+            P = st.P.copy()
+            P[sel] = st.P[c]
+            return st._replace(x=x, P=P)
+        return st._replace(x=x)
 
     def _record(self, s: Sample, out) -> dict:
         d = self.dstate

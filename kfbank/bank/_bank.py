@@ -27,6 +27,7 @@ from .._errors import ConfigError, NumericalError
 from .._linalg import chol, chol_logdet, chol_solve, logpdf_whitened, symmetrize, tri_inverse, whiten
 from ..models._discretize import check_dt, zoh
 from ..models._hypotheses import Hypothesis
+from ._kernels import cg_update, hold, next_band
 
 __all__ = ["Bank", "BankConfig", "BankState", "StepOutput"]
 
@@ -69,6 +70,7 @@ class BankState(NamedTuple):
     P: np.ndarray
     band: np.ndarray
     u: np.ndarray
+    gains: object = None  # the gains of the last full-channel update (reused while the band holds)
 
 
 class StepOutput(NamedTuple):
@@ -119,6 +121,7 @@ class Bank:
         self._band_lin: dict[int, tuple] = {}
         self._gains: dict[tuple, _Gains] = {}
         self._all = np.ones(self.m, bool)
+        self._mean_hold = self.config.input_hold == "mean"
 
     # ---- gain schedule ---------------------------------------------------------
     def band_of(self, sigma: np.ndarray) -> np.ndarray:
@@ -177,7 +180,8 @@ class Bank:
             S = symmetrize(H @ P @ np.swapaxes(H, 1, 2) + Rr)
             L = chol(S, "innovation covariance S")
             K = np.swapaxes(chol_solve(L, H @ P), 1, 2)  # P H^T S^-1
-            g = _Gains(K, tri_inverse(L), chol_logdet(L), np.sqrt(np.diagonal(S, axis1=1, axis2=2)), idx)
+            g = _Gains(np.ascontiguousarray(K), np.ascontiguousarray(np.tril(tri_inverse(L))), chol_logdet(L),
+                       np.ascontiguousarray(np.sqrt(np.diagonal(S, axis1=1, axis2=2))), idx.astype(np.int64))
             self._gains[key] = g
         return g
 
@@ -194,15 +198,7 @@ class Bank:
         return BankState(X, P, band, np.asarray(u, float).copy())
 
     def _hold(self, state: BankState, u: np.ndarray) -> np.ndarray:
-        uh = 0.5 * (state.u + u) if self.config.input_hold == "mean" else state.u
-        return np.broadcast_to(uh, (self.M, self.nu)).copy()
-
-    def _next_band(self, band: np.ndarray, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        sigma = self.model.operating_point(x, u)
-        w, hy = self.config.band_width, self.config.hysteresis
-        lo, hi = band * w - hy, (band + 1) * w + hy
-        leave = (sigma < lo) | (sigma >= hi)
-        return np.where(leave, self.band_of(sigma), band)
+        return hold(state.u, u, self.M, self._mean_hold)
 
     def predict(self, state: BankState, u: np.ndarray) -> BankState:
         """Advance one sample interval without a measurement (a gap in ``seq``)."""
@@ -231,29 +227,36 @@ class Bank:
 
         ``u`` (nu,), ``y`` (m,) as measured; ``mask`` (m,) True where y is present
         (default: where y is finite)."""
-        u = np.asarray(u, float)
+        u = np.array(u, float)
         y = np.asarray(y, float)
         if mask is None:
             mask = np.isfinite(y)
         mask = np.asarray(mask, bool)
+        if self.config.mode == "ekf" or not mask.any():
+            return self._step_general(state, u, y, mask)
+        # constant gain: a handful of calls per sample, the arithmetic in compiled kernels
+        uh = hold(state.u, u, self.M, self._mean_hold)
+        xp = self.model.predict(state.x, uh, self.params, self.dt)
+        U = np.repeat(u[None, :], self.M, axis=0)
+        yhat = self.model.h(xp, U, self.params)
+        band, changed = next_band(state.band, self.model.operating_point(xp, U),
+                                  self.config.band_width, self.config.hysteresis)
+        full = mask.all()
+        g = state.gains if (full and not changed and state.gains is not None) else self._gains_for(band, mask)
+        x, ll, nis, w, z = cg_update(xp, yhat, y, g.idx, g.K, g.W, g.logdet, g.sd, self.m)
+        P = self._band_prior(band) if changed else state.P
+        return BankState(x, P, band, u, g if full else None), StepOutput(ll, nis, z, w, g.logdet)
+
+    def _step_general(self, state: BankState, u: np.ndarray, y: np.ndarray, mask: np.ndarray):
+        """EKF mode, and samples with nothing measured."""
         pred = self.predict(state, u)
         U = np.broadcast_to(u, (self.M, self.nu)).copy()
-        yhat = self.model.h(pred.x, U, self.params)
         z_full = np.full((self.M, self.m), np.nan)
         if not mask.any():  # nothing measured: the prediction stands
             return pred, StepOutput(np.zeros(self.M), np.zeros(self.M), z_full,
                                     np.zeros((self.M, 0)), np.zeros(self.M))
-        if self.config.mode == "ekf":
-            return self._ekf_update(pred, U, y, yhat, mask, z_full)
-        band = self._next_band(pred.band, pred.x, U)
-        g = self._gains_for(band, mask)
-        nu = y[g.idx] - yhat[:, g.idx]
-        w = np.einsum("mij,mj->mi", g.W, nu)
-        ll = logpdf_whitened(w, g.logdet)
-        x = pred.x + np.einsum("mij,mj->mi", g.K, nu)
-        z_full[:, g.idx] = nu / g.sd
-        P = pred.P if np.array_equal(band, pred.band) else self._band_prior(band)
-        return BankState(x, P, band, pred.u), StepOutput(ll, np.einsum("mi,mi->m", w, w), z_full, w, g.logdet)
+        yhat = self.model.h(pred.x, U, self.params)
+        return self._ekf_update(pred, U, y, yhat, mask, z_full)
 
     def _band_prior(self, band: np.ndarray) -> np.ndarray:
         P = np.empty((self.M, self.n, self.n))

@@ -18,6 +18,18 @@ gains), so with whitened innovations ``w`` the estimate is
 (with a prior of ``PRIOR_SAMPLES`` samples at a = 1), clipped to [0.05, 20]. The reference
 log-likelihood is that of the sized model; the scale is reported in the state.
 
+Isolation (Nikiforov's multi-hypothesis rule with pairwise statistics): alongside
+``g_j`` the detector keeps ``G[j, i] = max(0, G[j, i] + ll_j - ll_i)`` for every pair.
+A change is detected when some ``g_j >= h``; j is declared when it also beats every other
+alternative i by ``G[j, i] >= h_iso`` (default ``ln(100 (M - 2))``, about 1 %
+misisolation by the union bound). A health change first looks like a sensor bias (its
+instant output effect) and shows its dynamics only later: this waits for them. If no j
+isolates within ``isolation_wait_s`` (1 s) of the alarm, the best separated j is declared.
+
+Warm-up: the filters start from a single sample and need a moment to converge; for
+``warmup_s`` (2 s) after the first sample all statistics are held at zero, so every
+alternative restarts from the model in force.
+
 Settling: right after a change every filter whose model is wrong is in a transient, and
 for a few tenths of a second another wrong model can fit better than the right one. For
 ``settle_s`` after a declaration the statistics keep accumulating but nothing is declared;
@@ -43,7 +55,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .._errors import ConfigError
-from .._linalg import logpdf_whitened
+from ._kernels import detector_step
 
 __all__ = ["Detection", "Detector", "DetectorState", "threshold_for_rate"]
 
@@ -97,13 +109,18 @@ class DetectorState(NamedTuple):
     fit_dd: float = 0.0
     fit_bd: float = 0.0
     scale: float = 1.0
+    G: np.ndarray | None = None
+    alarm_since: float = math.inf
+    armed_at: float = -math.inf
 
 
 class Detector:
     """The CUSUM bank detector over ``names`` (hypothesis names, bank order)."""
 
     def __init__(self, names, dt: float, *, false_alarms_per_hour: float = 0.1,
-                 initial: str | None = None, stand: str = "", settle_s: float = 1.0) -> None:
+                 initial: str | None = None, stand: str = "", settle_s: float = 1.0,
+                 isolation_nats: float | None = None, isolation_wait_s: float = 1.0,
+                 warmup_s: float = 2.0) -> None:
         self.names = tuple(names)
         self.M = len(self.names)
         self.dt = dt
@@ -116,10 +133,24 @@ class Detector:
         if not (settle_s >= 0 and math.isfinite(settle_s)):
             raise ConfigError(f"settle_s must be >= 0 s, got {settle_s!r}")
         self.settle_s = float(settle_s)
+        # isolation: the declared j must also beat every other alternative i by this many
+        # nats (pairwise CUSUM); default ln(100 (M - 2)): a misisolation probability of
+        # about 1 % by the union bound
+        self.h_iso = float(isolation_nats) if isolation_nats is not None else (
+            math.log(100.0 * (self.M - 2)) if self.M > 2 else 0.0)
+        if not (isolation_wait_s >= 0 and math.isfinite(isolation_wait_s)):
+            raise ConfigError(f"isolation_wait_s must be >= 0 s, got {isolation_wait_s!r}")
+        self.iso_wait = float(isolation_wait_s)
+        if not (warmup_s >= 0 and math.isfinite(warmup_s)):
+            raise ConfigError(f"warmup_s must be >= 0 s, got {warmup_s!r}")
+        self.warmup_s = float(warmup_s)
 
     def init(self, t: float) -> DetectorState:
         lp = np.full(self.M, -math.log(self.M))
-        return DetectorState(self.initial, np.zeros(self.M), np.full(self.M, t), lp)
+        # warm-up: the filters start from one sample and converge first; statistics are
+        # held at zero (so every alternative is restarted from the model in force)
+        return DetectorState(self.initial, np.zeros(self.M), np.full(self.M, t), lp,
+                             G=np.zeros((self.M, self.M)), armed_at=t + self.warmup_s)
 
     def step(self, state: DetectorState, ll: np.ndarray, t: float, seq: int, *,
              w: np.ndarray | None = None, logdet: np.ndarray | None = None) -> tuple[DetectorState, Detection | None]:
@@ -128,31 +159,17 @@ class Detector:
         hypothesis in force is taken at its own size."""
         c = state.active
         b = self.initial
-        ref = ll[c]
-        dd, bd, scale = state.fit_dd, state.fit_bd, state.scale
-        if c != b and w is not None and w.shape[1] > 0:
-            d = w[c] - w[b]
-            dd += float(d @ d)
-            bd += float(w[b] @ d)
-            scale = min(max(-bd / dd, SCALE_RANGE[0]), SCALE_RANGE[1]) if dd > 0 else 1.0
-            ref = float(logpdf_whitened(w[b] + scale * d, logdet[c]))
-        g = np.maximum(0.0, state.g + (ll - ref))
-        g[c] = 0.0
-        # onset: the last time g was zero (the sample before it started to climb)
-        onset = np.where(g == 0.0, t, state.onset_t)
-        # log posterior: a Markov switching prior keeps every model reachable
-        lp = state.log_post
-        mx = lp.max()
-        prior = mx + np.log(np.exp(lp - mx) * (1 - (self.M - 1) * math.exp(SWITCH_LOGPROB))
-                            + math.exp(SWITCH_LOGPROB) * np.exp(lp - mx).sum())
-        post = prior + ll
-        post = post - _logsumexp(post)
-        post = np.maximum(post, LOG_POST_FLOOR)
-        post = post - _logsumexp(post)
-        hit = np.flatnonzero(g >= self.h)
-        if hit.size == 0 or t < state.quiet_until:
-            return DetectorState(c, g, onset, post, state.quiet_until, dd, bd, scale), None
-        j = int(hit[np.argmax(g[hit])])
+        if w is None:
+            w, logdet = _NO_W, np.zeros(self.M)
+        G0 = state.G if state.G is not None else np.zeros((self.M, self.M))
+        G, g, onset, post, j, since, dd, bd, scale = detector_step(
+            G0, state.onset_t, state.log_post, np.asarray(ll, float), w, logdet, c, b, float(t), self.h,
+            self.h_iso, t >= state.armed_at, t < state.quiet_until, state.alarm_since, self.iso_wait,
+            state.fit_dd, state.fit_bd, state.scale, SCALE_RANGE[0], SCALE_RANGE[1],
+            math.exp(SWITCH_LOGPROB), LOG_POST_FLOOR)
+        if j < 0:
+            return DetectorState(c, g, onset, post, state.quiet_until, dd, bd, scale, G, since,
+                                 state.armed_at), None
         det = Detection(self.stand, int(seq), float(t), float(onset[j]), self.names[c], self.names[j],
                         float(g[j]), float(self.h), self.rate, float(t - onset[j]))
         dd0 = 0.0
@@ -161,9 +178,7 @@ class Detector:
             dd0 = PRIOR_SAMPLES * max(float(d @ d), 1e-12)
         # prior: PRIOR_SAMPLES samples' worth of evidence at scale 1 (bd = -dd)
         return DetectorState(j, np.zeros(self.M), np.full(self.M, t), post, t + self.settle_s,
-                             dd0, -dd0, 1.0), det
+                             dd0, -dd0, 1.0, np.zeros((self.M, self.M))), det
 
 
-def _logsumexp(a: np.ndarray) -> float:
-    mx = float(a.max())
-    return mx + math.log(float(np.exp(a - mx).sum()))
+_NO_W = np.zeros((1, 0))

@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 
 import numpy as np
+from numba import njit
 
 from .._errors import HypothesisError, ModelError
 from ._discretize import zoh
@@ -18,6 +19,27 @@ from ._hypotheses import Hypothesis
 from ._protocol import Channel, check_shape
 
 __all__ = ["LinearModel"]
+
+
+@njit(cache=True)
+def _affine_rows(x, u, p, A, B, G, nu, n, off):
+    """out[m] = A x[m] + B (u[m] - p[m, :nu]) + G p[m, off:off + G.shape[1]]: the one
+    implementation of the linear model's state and output maps (G maps the additive
+    parameter block starting at ``off``)."""
+    M = x.shape[0]
+    r = A.shape[0]
+    out = np.empty((M, r))
+    for m in range(M):
+        for i in range(r):
+            acc = 0.0
+            for j in range(n):
+                acc += A[i, j] * x[m, j]
+            for j in range(nu):
+                acc += B[i, j] * (u[m, j] - p[m, j])
+            for j in range(G.shape[1]):
+                acc += G[i, j] * p[m, off + j]
+            out[m, i] = acc
+    return out
 
 
 class LinearModel:
@@ -41,21 +63,16 @@ class LinearModel:
                             + tuple(f"dx_{c.name}" for c in self.states)
                             + tuple(f"bias_{c.name}" for c in self.outputs))
         self._n, self._nu, self._m = n, nu, m
+        self._eye_n, self._eye_m = np.eye(n), np.eye(m)
         self._zoh: dict[float, tuple[np.ndarray, np.ndarray]] = {}
-
-    def _split(self, p):
-        n, nu = self._n, self._nu
-        return p[:, :nu], p[:, nu:nu + n], p[:, nu + n:]
 
     def f(self, x, u, p):
         if self.discrete:
             raise ModelError(f"{self.name} is a discrete model: use predict()")
-        ub, dx, _ = self._split(p)
-        return x @ self.A.T + (u - ub) @ self.B.T + dx
+        return _affine_rows(x, u, p, self.A, self.B, self._eye_n, self._nu, self._n, self._nu)
 
     def h(self, x, u, p):
-        ub, _, yb = self._split(p)
-        return x @ self.C.T + (u - ub) @ self.D.T + yb
+        return _affine_rows(x, u, p, self.C, self.D, self._eye_m, self._nu, self._n, self._nu + self._n)
 
     def jacobians(self, x, u, p):
         M = x.shape[0]
@@ -74,13 +91,10 @@ class LinearModel:
         return self._zoh[dt]
 
     def predict(self, x, u, p, dt):
-        ub, dx, _ = self._split(p)
         Ad, Bd = self.discrete_matrices(dt)
-        if self.discrete:
-            return x @ Ad.T + (u - ub) @ Bd.T + dx
-        # the offset dx is a constant input: through the same ZOH as B
-        _, Gd = self.discrete_matrices_offset(dt)
-        return x @ Ad.T + (u - ub) @ Bd.T + dx @ Gd.T
+        # the state offset dx is a constant input: through the same ZOH as B
+        Gd = self._eye_n if self.discrete else self.discrete_matrices_offset(dt)[1]
+        return _affine_rows(x, u, p, Ad, Bd, Gd, self._nu, self._n, self._nu)
 
     def discrete_matrices_offset(self, dt: float):
         key = ("offset", dt)

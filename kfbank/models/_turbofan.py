@@ -28,7 +28,8 @@ import numpy as np
 
 from .._errors import ConfigError, HypothesisError
 from ._hypotheses import Hypothesis
-from ._protocol import Channel, check_shape, rk4_predict
+from . import _tf_kernels as _k
+from ._protocol import Channel, check_shape
 
 __all__ = [
     "NOISE_PROFILES",
@@ -142,6 +143,9 @@ class Turbofan:
         edges = np.cumsum([0] + [p.shape[1] for p in parts])
         self._slices = [slice(a, b) for a, b in zip(edges[:-1], edges[1:])]
         self._dk = 1.0 / np.diff(t.knots)
+        self._kernel_tables = (SIGMA_REF_N1, SIGMA_MIN, SIGMA_MAX, np.ascontiguousarray(t.knots),
+                               np.ascontiguousarray(self._dk), np.ascontiguousarray(self._flat),
+                               np.ascontiguousarray(self._dflat))
         self.states = (Channel("N1", "rpm"), Channel("N2", "rpm"),
                        Channel("T25_sensed", "degR"), Channel("T3_sensed", "degR"),
                        Channel("T5_sensed", "degR"))
@@ -189,11 +193,8 @@ class Turbofan:
         return np.minimum(np.maximum(s, SIGMA_MIN), SIGMA_MAX)
 
     def _interp(self, sigma: np.ndarray):
-        kn = self.tables.knots
-        i = np.searchsorted(kn, sigma, side="right") - 1
-        i = np.minimum(np.maximum(i, 0), len(kn) - 2)
-        w = (sigma - kn[i]) * self._dk[i]
-        row = self._flat[i] + w[:, None] * self._dflat[i]
+        _, _, _, kn, dk, flat, dflat = self._kernel_tables
+        row = _k.sched_rows(np.ascontiguousarray(sigma, dtype=float), kn, dk, flat, dflat)
         sa, sb, sc, sd, sx, su, sy = self._slices
         M = row.shape[0]
         return (row[:, sa].reshape(M, 2, 2), row[:, sb], row[:, sc].reshape(M, 8, 2), row[:, sd],
@@ -217,30 +218,18 @@ class Turbofan:
         p = check_shape("p", p, (M, 19))
         return x, u, p
 
-    def true_outputs(self, x: np.ndarray, u: np.ndarray, p: np.ndarray, _sched=None) -> np.ndarray:
+    def true_outputs(self, x: np.ndarray, u: np.ndarray, p: np.ndarray) -> np.ndarray:
         """Engine outputs before the sensors (temperatures before their lag); (M, 8)."""
-        A, B, C, D, xt, ut, yt = _sched if _sched is not None else self._interp(self.operating_point(x))
-        dN = x[:, :2] - xt
-        dwf = u[:, 0] - p[:, 0] - ut
-        return yt + (C @ dN[:, :, None])[:, :, 0] + D * dwf[:, None] + p[:, 3:11]
+        x, u, p = self._check(x, u, p)
+        return _k.ytrue_rows(x, u, p, *self._kernel_tables)
 
     def f(self, x: np.ndarray, u: np.ndarray, p: np.ndarray, *, tau: float = SENSOR_TAU) -> np.ndarray:
         x, u, p = self._check(x, u, p)
-        sched = self._interp(self.operating_point(x))
-        A, B, _, _, xt, ut, _ = sched
-        dN = x[:, :2] - xt
-        dwf = u[:, 0] - p[:, 0] - ut
-        xdot = np.empty_like(x)
-        xdot[:, :2] = (A @ dN[:, :, None])[:, :, 0] + B * dwf[:, None] + p[:, 1:3]
-        yv = self.true_outputs(x, u, p, sched)
-        xdot[:, 2:] = (yv[:, self._temp_out] - x[:, 2:]) / tau
-        return xdot
+        return _k.f_rows(x, u, p, float(tau), *self._kernel_tables)
 
     def h(self, x: np.ndarray, u: np.ndarray, p: np.ndarray) -> np.ndarray:
         x, u, p = self._check(x, u, p)
-        y = self.true_outputs(x, u, p)
-        y[:, self._temp_out] = x[:, 2:]
-        return y + p[:, 11:19]
+        return _k.h_rows(x, u, p, *self._kernel_tables)
 
     def jacobians(self, x: np.ndarray, u: np.ndarray, p: np.ndarray, *, tau: float = SENSOR_TAU):
         """Frozen-schedule linearization: A(sigma), B(sigma), C(sigma), D(sigma) at the
@@ -305,7 +294,9 @@ class Turbofan:
     # ---- filtering helpers --------------------------------------------------------
     def predict(self, x: np.ndarray, u: np.ndarray, p: np.ndarray, dt: float) -> np.ndarray:
         """State after ``dt`` with the input held: classical RK4, steps of at most 20 ms."""
-        return rk4_predict(self.f, x, u, p, dt, 0.02)
+        x, u, p = self._check(x, u, p)
+        nsteps = max(1, int(np.ceil(dt / 0.02 - 1e-9)))
+        return _k.rk4_rows(x, u, p, float(dt), nsteps, SENSOR_TAU, *self._kernel_tables)
 
     def schedule_point(self, sigma: float) -> tuple[np.ndarray, np.ndarray]:
         """A state (n,) and input (nu,) on the trim line at operating point ``sigma``: the

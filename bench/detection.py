@@ -1,0 +1,166 @@
+"""Detection quality over the fault catalogue, against the optimum.
+
+For every fault hypothesis of the default bank, at several power levels and onset times,
+a seeded truth run (ENGINE.md simulator) steady at that power with fuel excitation, the
+fault switching on at the onset; the pipeline (bank + detector, default settings) runs on
+it. Figures:
+
+- mean delay over the optimal delay. The optimum is computed exactly from the linearized
+  models, not from this Monte Carlo: with the nominal constant-gain filter (A_d, H, K, S)
+  of that operating point, an additive change gives the innovation mean
+  rho_k = H e_k + b, e_{k+1} = A_d (e_k - K rho_k) + g, e_0 = 0 (g, b: the change's
+  per-step state offset and output offset), the KL increments I_k = rho_k' S^-1 rho_k / 2
+  (the hypotheses share K and S, the matched filter's innovations are white), and the
+  optimal delay d* is the first d with I_0 + ... + I_(d-1) >= ln(gamma), gamma = 3600 /
+  (rate * dt) (Lorden). Reported beside it: the same with the bank's threshold h.
+- correct isolation in percent (the declared hypothesis is the fault).
+- false alarms per hour on simulated nominal running (10 h in full mode).
+
+Targets (issue 3): delay within 1.1x of the optimum, isolation >= 99 %, false alarms no
+more than the set rate. Ends with one JSON line.
+"""
+import math
+import time
+
+import numpy as np
+
+from _common import args, emit, row, verdict
+
+from kfbank import Turbofan
+from kfbank._pipeline import Pipeline
+from kfbank._samples import Sample
+from kfbank.detect import threshold_for_rate
+from kfbank.models import zoh
+from kfbank.sim import FUEL_VALVE, Change, simulate
+
+DT = 0.015
+RATE = 0.1
+
+
+def kl_increments(pipe: Pipeline, hyp_index: int, sigma: float, n: int = 400) -> np.ndarray:
+    """I_k (nats per sample) after the onset of hypothesis ``hyp_index`` at ``sigma``."""
+    bank = pipe.bank
+    band = int(bank.band_of(np.array([sigma]))[0])
+    Ad, _, H, _, _, _ = bank._linearization(band)
+    P = bank.band_covariance(band)[0]
+    H0 = H[0]
+    S = H0 @ P @ H0.T + bank._linearization(band)[5][0]
+    K = P @ H0.T @ np.linalg.solve(S, np.eye(len(S)))
+    x0, u0 = bank.model.schedule_point(sigma)
+    X, U = x0[None], u0[None]
+    p0, pj = np.zeros((1, bank.params.shape[1])), bank.params[hyp_index][None]
+    fp = (bank.model.f(X, U, pj) - bank.model.f(X, U, p0))[0]
+    b = (bank.model.h(X, U, pj) - bank.model.h(X, U, p0))[0]
+    Fx, _, _, _ = bank.model.jacobians(X, U, p0)
+    _, Gd = zoh(Fx[0], np.eye(len(x0)), DT)
+    g = Gd @ fp
+    Sinv = np.linalg.solve(S, np.eye(len(S)))
+    e = np.zeros(len(x0))
+    out = np.empty(n)
+    for k in range(n):
+        rho = H0 @ e + b
+        out[k] = 0.5 * rho @ Sinv @ rho
+        e = Ad[0] @ (e - K @ rho) + g
+    return out
+
+
+def first_crossing(inc: np.ndarray, level: float) -> float:
+    c = np.cumsum(inc)
+    hit = np.flatnonzero(c >= level)
+    return float(hit[0] + 1) if hit.size else math.inf  # samples
+
+
+def run_pipeline(engine, hyps, u, y, t):
+    pipe = Pipeline(engine, hyps)
+    outs = tuple(c.name for c in engine.outputs)
+    dets = []
+    for k in range(len(t)):
+        s = Sample("mc", k, float(t[k]), {"Wf": float(u[k, 0])}, dict(zip(outs, map(float, y[k]))))
+        r = pipe.process(s)
+        if r.detection is not None:
+            dets.append(r.detection)
+    return dets
+
+
+def main():
+    a = args(__doc__)
+    engine = Turbofan()
+    hyps = engine.default_hypotheses()
+    faults = [i for i, h in enumerate(hyps) if h.kind != "nominal"]
+    levels = [1.25, 2.2] if a.quick else [0.86, 1.52, 2.56]
+    onsets = [6.0] if a.quick else [6.0, 6.37, 6.71]
+    nominal_hours = 1 / 6 if a.quick else 10.0
+    print("detection benchmark" + (" (quick)" if a.quick else ""))
+    t0 = time.time()
+    ref = Pipeline(engine, hyps)
+    gamma = 3600.0 / (RATE * DT)
+    h = threshold_for_rate(RATE, DT, len(hyps))
+    ratios, ratios_h, isolated, missed = [], [], 0, 0
+    confused = []
+    worst = []
+    for wf in levels:
+        x_eq = engine.equilibrium(wf)
+        sigma = float(engine.operating_point(x_eq[None])[0])
+        for j in faults:
+            inc = kl_increments(ref, j, sigma)
+            d_opt = first_crossing(inc, math.log(gamma))
+            d_h = first_crossing(inc, h)
+            for k_on, t_on in enumerate(onsets):
+                T = t_on + 3.0
+                K = int(round(T / DT)) + 1
+                rng = np.random.default_rng([j, k_on, int(wf * 100)])
+                cmd = wf * (1 + 0.01 * np.sign(np.sin(2 * np.pi * 0.7 * np.arange(K) * DT + rng.uniform(0, 6))))[:, None]
+                run = simulate(engine, cmd, DT, changes=[Change(hyps[j], t_on)], actuator=FUEL_VALVE,
+                               seed=int(rng.integers(1 << 30)), x0=x_eq)
+                dets = [d for d in run_pipeline(engine, hyps, run.u[0], run.y[0], run.t) if d.t_detect >= t_on]
+                if not dets:
+                    missed += 1
+                    continue
+                d = dets[0]
+                k_on = math.ceil(t_on / DT - 1e-9)  # the first sample that carries the change
+                delay = d.seq - k_on + 1  # faulty samples seen when the change is declared
+                isolated += d.to == hyps[j].name
+                if d.to != hyps[j].name:
+                    confused.append((hyps[j].name, d.to, wf))
+                if math.isfinite(d_opt):
+                    ratios.append(delay / d_opt)
+                    ratios_h.append(delay / d_h)
+                    worst.append((delay / d_opt, hyps[j].name, wf))
+    n_runs = len(levels) * len(faults) * len(onsets)
+    iso_pct = 100.0 * isolated / n_runs
+    mean_ratio = float(np.mean(ratios)) if ratios else math.inf
+    mean_ratio_h = float(np.mean(ratios_h)) if ratios_h else math.inf
+
+    # false alarms on nominal running: batched truth runs of 10 min, each replayed
+    minutes = 10.0
+    n_nom = max(1, int(round(nominal_hours * 60 / minutes)))
+    K = int(round(minutes * 60 / DT)) + 1
+    fa = 0
+    for r in range(n_nom):
+        wf = [0.5, 0.86, 1.25, 1.7, 2.2, 2.56][r % 6]
+        cmd = wf * (1 + 0.01 * np.sign(np.sin(2 * np.pi * 0.7 * np.arange(K) * DT + r)))[:, None]
+        run = simulate(engine, cmd, DT, actuator=FUEL_VALVE, seed=1000 + r, x0=engine.equilibrium(wf))
+        fa += len(run_pipeline(engine, hyps, run.u[0], run.y[0], run.t))
+    hours = n_nom * minutes / 60
+    fa_rate = fa / hours
+    print(f"  {'figure':<44} {'kfbank':>22}   {'optimum / target':<26} verdict")
+    row("mean delay / optimal delay ln(gamma)/I", f"{mean_ratio:8.2f}", "target <= 1.1", verdict(mean_ratio, 1.1, False))
+    row("mean delay / delay at the bank threshold h", f"{mean_ratio_h:8.2f}", f"h = {h:.1f} nats", "")
+    row("correct isolation", f"{iso_pct:8.1f} %", "target >= 99 %", verdict(iso_pct, 99.0))
+    row("missed changes", f"{missed:8d} of {n_runs}", "", "")
+    row(f"false alarms on {hours:.1f} h nominal", f"{fa:8d} ({fa_rate:.2f}/h)", f"set rate {RATE}/h",
+        verdict(fa_rate, RATE, False) if hours >= 10 else "(too short to verify the rate)")
+    worst.sort(reverse=True)
+    for r_, name, wf in worst[:3]:
+        print(f"    slowest relative to optimum: {name} at Wf {wf}: {r_:.2f}x")
+    for true, declared, wf in confused:
+        print(f"    isolated wrong: {true} declared as {declared} at Wf {wf}")
+    print(f"  ({time.time() - t0:.0f} s)")
+    emit("detection", {"delay_over_optimal": mean_ratio, "delay_over_threshold_optimal": mean_ratio_h,
+                       "isolation_pct": iso_pct, "missed": missed, "runs": n_runs,
+                       "false_alarms": fa, "nominal_hours": hours, "false_alarms_per_hour": fa_rate,
+                       "set_rate_per_hour": RATE, "quick": a.quick})
+
+
+if __name__ == "__main__":
+    main()

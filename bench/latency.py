@@ -1,0 +1,107 @@
+"""Detection latency through the real node: time from a sample's publication to the
+arrival of the detection it triggers at a subscriber (one zenoh session of this process
+publishes and subscribes; the node is a separate `kfbank node` process on loopback,
+recording to MCAP as in production). At 67 Hz and at 1 kHz, with the default bank, on a
+stream whose N2 sensor bias switches on and off every 2 s; then the highest sustained rate
+(samples published as fast as the BLOCK publisher allows, counted by the node).
+Ends with one JSON line. Target (issue 4): p99 under 2 ms at 1 kHz.
+"""
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from _common import ROOT, args, emit, row, verdict
+
+from kfbank import Turbofan
+from kfbank.sim import FUEL_VALVE, Change, simulate
+from services.zsession import open_session
+
+sys.path.insert(0, str(ROOT / "tests"))
+from nodeutil import Proc, free_port, query_json, wait_for  # noqa: E402
+
+
+def stream(dt: float, seconds: float, stand: str) -> list[bytes]:
+    engine = Turbofan()
+    hyp = next(h for h in engine.default_hypotheses() if h.name == "sensor_bias:N2:+5sigma")
+    changes = [Change(hyp, 2.0 + 4.0 * i, 4.0 + 4.0 * i) for i in range(int(seconds // 4))]
+    K = int(round(seconds / dt)) + 1
+    wf = 1.7
+    cmd = wf * (1 + 0.01 * np.sign(np.sin(2 * np.pi * 0.7 * np.arange(K) * dt)))[:, None]
+    run = simulate(engine, cmd, dt, changes=changes, actuator=FUEL_VALVE, seed=5, x0=engine.equilibrium(wf))
+    outs = [c.name for c in engine.outputs]
+    return [json.dumps({"stand": stand, "seq": k, "t": round(float(run.t[k]), 9), "u": {"Wf": float(run.u[0, k, 0])},
+                        "y": dict(zip(outs, map(float, run.y[0, k])))}).encode() for k in range(K)]
+
+
+def measure(dt: float, seconds: float, tmp: Path, rate_hz: float | None) -> dict:
+    stand = f"lat{int(round(1 / dt))}"
+    payloads = stream(dt, seconds, stand)
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    cfg = tmp / f"{stand}.toml"
+    cfg.write_text(f'stand = "{stand}"\nlisten = ["{ep}"]\ndt = {dt}\nrecord_dir = "{tmp / stand}"\n')
+    node = Proc(["node", "--config", str(cfg)])
+    arrivals: dict[int, int] = {}
+    sent: dict[int, int] = {}
+    try:
+        node.wait_line("kfbank node", timeout=60)
+        sess = open_session(connect=[ep])
+        try:
+            sess.declare_subscriber(f"kfbank/{stand}/detections",
+                                    lambda s: arrivals.setdefault(json.loads(s.payload.to_bytes())["seq"],
+                                                                  time.monotonic_ns()))
+            pub = sess.declare_publisher(f"kfbank/{stand}/samples", congestion_control=zenoh.CongestionControl.BLOCK)
+            wait_for(lambda: list(sess.liveliness().get(f"kfbank/{stand}/node/*", timeout=1.0)), 20, "node token")
+            t0 = time.monotonic()
+            for k, p in enumerate(payloads):
+                if rate_hz is not None:
+                    wait = t0 + k / rate_hz - time.monotonic()
+                    if wait > 0:
+                        time.sleep(wait)
+                sent[k] = time.monotonic_ns()
+                pub.put(p)
+            t_pub = time.monotonic() - t0
+            st = wait_for(lambda: (s := query_json(sess, f"kfbank/{stand}/status"))["accepted"] >= len(payloads) and s,
+                          600, "the node to take every sample")
+            t_all = time.monotonic() - t0
+        finally:
+            sess.close()
+    finally:
+        node.stop()
+    lat = np.array([(arrivals[k] - sent[k]) / 1e6 for k in arrivals if k in sent])
+    return {"n": len(payloads), "detections": len(lat), "p50_ms": float(np.percentile(lat, 50)) if lat.size else None,
+            "p99_ms": float(np.percentile(lat, 99)) if lat.size else None, "publish_s": t_pub, "done_s": t_all,
+            "rate": len(payloads) / t_all, "lag_s": st["lag_s"]}
+
+
+def main():
+    a = args(__doc__)
+    secs = 16.0 if a.quick else 60.0
+    tmp = Path(tempfile.mkdtemp(prefix="kfbank-latency-"))
+    print("latency benchmark" + (" (quick)" if a.quick else ""))
+    r67 = measure(0.015, secs, tmp, 1 / 0.015)
+    r1k = measure(0.001, secs / 4, tmp, 1000.0)
+    sus = measure(0.001, secs / 4, tmp, None)
+    print(f"  {'figure':<44} {'kfbank':>22}   {'target':<26} verdict")
+    row("67 Hz: detection latency p50 / p99", f"{r67['p50_ms']:.2f} / {r67['p99_ms']:.2f} ms",
+        f"{r67['detections']} detections", "")
+    row("1 kHz: detection latency p50 / p99", f"{r1k['p50_ms']:.2f} / {r1k['p99_ms']:.2f} ms", "p99 < 2 ms",
+        verdict(r1k["p99_ms"], 2.0, False))
+    row("1 kHz: time to take every sample", f"{r1k['done_s']:.1f} s for {r1k['publish_s']:.1f} s", "no backlog",
+        verdict(r1k["publish_s"] / r1k["done_s"], 0.95))
+    row("highest sustained rate (default bank)", f"{sus['rate']:8.0f} samples/s", "peer: 1 kHz stand", verdict(sus["rate"], 1000))
+    emit("latency", {"p50_ms_67hz": r67["p50_ms"], "p99_ms_67hz": r67["p99_ms"], "p50_ms_1khz": r1k["p50_ms"],
+                     "p99_ms_1khz": r1k["p99_ms"], "sustained_rate_per_s": sus["rate"], "quick": a.quick})
+
+
+if __name__ == "__main__":
+    main()
