@@ -13,6 +13,7 @@ sys.path.insert(0, str(ROOT))
 def args(description: str) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=description)
     p.add_argument("--quick", action="store_true", help="small sizes, for CI")
+    p.add_argument("--no-resync", action="store_true", help="(detection) filters do not restart from the model in force")
     return p.parse_args()
 
 

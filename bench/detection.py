@@ -20,6 +20,7 @@ Targets (issue 3): delay within 1.1x of the optimum, isolation >= 99 %, false al
 more than the set rate. Ends with one JSON line.
 """
 import math
+import sys
 import time
 
 import numpy as np
@@ -27,7 +28,7 @@ import numpy as np
 from _common import args, emit, row, verdict
 
 from kfbank import Turbofan
-from kfbank._pipeline import Pipeline
+from kfbank._pipeline import Pipeline, PipelineConfig
 from kfbank._samples import Sample
 from kfbank.detect import threshold_for_rate
 from kfbank.models import zoh
@@ -70,8 +71,11 @@ def first_crossing(inc: np.ndarray, level: float) -> float:
     return float(hit[0] + 1) if hit.size else math.inf  # samples
 
 
+RESYNC = "--no-resync" not in sys.argv
+
+
 def run_pipeline(engine, hyps, u, y, t):
-    pipe = Pipeline(engine, hyps)
+    pipe = Pipeline(engine, hyps, PipelineConfig(resync=RESYNC))
     outs = tuple(c.name for c in engine.outputs)
     dets = []
     for k in range(len(t)):

@@ -2,7 +2,7 @@
 arrival of the detection it triggers at a subscriber (one zenoh session of this process
 publishes and subscribes; the node is a separate `kfbank node` process on loopback,
 recording to MCAP as in production). At 67 Hz and at 1 kHz, with the default bank, on a
-stream whose N2 sensor bias switches on and off every 2 s; then the highest sustained rate
+stream whose N2 sensor bias switches on and off every 1.5 s; then the highest sustained rate
 (samples published as fast as the BLOCK publisher allows, counted by the node).
 Ends with one JSON line. Target (issue 4): p99 under 2 ms at 1 kHz.
 """
@@ -32,7 +32,8 @@ from nodeutil import Proc, free_port, query_json, wait_for  # noqa: E402
 def stream(dt: float, seconds: float, stand: str) -> list[bytes]:
     engine = Turbofan()
     hyp = next(h for h in engine.default_hypotheses() if h.name == "sensor_bias:N2:+5sigma")
-    changes = [Change(hyp, 2.0 + 4.0 * i, 4.0 + 4.0 * i) for i in range(int(seconds // 4))]
+    # on for 1.5 s, off for 1.5 s, after a 3 s start: a detection every 1.5 s
+    changes = [Change(hyp, 3.0 + 3.0 * i, 4.5 + 3.0 * i) for i in range(int((seconds - 3.0) // 3))]
     K = int(round(seconds / dt)) + 1
     wf = 1.7
     cmd = wf * (1 + 0.01 * np.sign(np.sin(2 * np.pi * 0.7 * np.arange(K) * dt)))[:, None]
@@ -86,16 +87,17 @@ def measure(dt: float, seconds: float, tmp: Path, rate_hz: float | None) -> dict
 def main():
     a = args(__doc__)
     secs = 16.0 if a.quick else 60.0
+    secs_1k = 10.0 if a.quick else 30.0
     tmp = Path(tempfile.mkdtemp(prefix="kfbank-latency-"))
     print("latency benchmark" + (" (quick)" if a.quick else ""))
     r67 = measure(0.015, secs, tmp, 1 / 0.015)
-    r1k = measure(0.001, secs / 4, tmp, 1000.0)
-    sus = measure(0.001, secs / 4, tmp, None)
+    r1k = measure(0.001, secs_1k, tmp, 1000.0)
+    sus = measure(0.001, secs_1k, tmp, None)
     print(f"  {'figure':<44} {'kfbank':>22}   {'target':<26} verdict")
     row("67 Hz: detection latency p50 / p99", f"{r67['p50_ms']:.2f} / {r67['p99_ms']:.2f} ms",
         f"{r67['detections']} detections", "")
-    row("1 kHz: detection latency p50 / p99", f"{r1k['p50_ms']:.2f} / {r1k['p99_ms']:.2f} ms", "p99 < 2 ms",
-        verdict(r1k["p99_ms"], 2.0, False))
+    row("1 kHz: detection latency p50 / p99", f"{r1k['p50_ms']:.2f} / {r1k['p99_ms']:.2f} ms",
+        f"p99 < 2 ms ({r1k['detections']} detections)", verdict(r1k["p99_ms"], 2.0, False))
     row("1 kHz: time to take every sample", f"{r1k['done_s']:.1f} s for {r1k['publish_s']:.1f} s", "no backlog",
         verdict(r1k["publish_s"] / r1k["done_s"], 0.95))
     row("highest sustained rate (default bank)", f"{sus['rate']:8.0f} samples/s", "peer: 1 kHz stand", verdict(sus["rate"], 1000))

@@ -30,6 +30,7 @@ class PipelineConfig:
     false_alarms_per_hour: float = 0.1
     settle_s: float = 1.0
     initial: str | None = None
+    resync: bool = True
     bank: BankConfig = field(default_factory=BankConfig)
 
 
@@ -101,7 +102,8 @@ class Pipeline:
                 self.bstate = self.bank.predict(self.bstate, self.bstate.u)
         self.bstate, out = self.bank.step(self.bstate, u, y, mask)
         self.dstate, det = self.detector.step(self.dstate, out.ll, s.t, s.seq, w=out.w, logdet=out.logdet)
-        self.bstate = self._resync(self.bstate)
+        if self.config.resync:
+            self.bstate = self._resync(self.bstate)
         self.last_seq = s.seq
         self.counts["processed"] += 1
         if det is not None:
