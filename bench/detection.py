@@ -140,11 +140,18 @@ def main():
     n_nom = max(1, int(round(nominal_hours * 60 / minutes)))
     K = int(round(minutes * 60 / DT)) + 1
     fa = 0
-    for r in range(n_nom):
-        wf = [0.5, 0.86, 1.25, 1.7, 2.2, 2.56][r % 6]
-        cmd = wf * (1 + 0.01 * np.sign(np.sin(2 * np.pi * 0.7 * np.arange(K) * DT + r)))[:, None]
-        run = simulate(engine, cmd, DT, actuator=FUEL_VALVE, seed=1000 + r, x0=engine.equilibrium(wf))
-        fa += len(run_pipeline(engine, hyps, run.u[0], run.y[0], run.t))
+    levels_nom = [0.5, 0.86, 1.25, 1.7, 2.2, 2.56]
+    done = 0
+    for li, wf in enumerate(levels_nom):
+        runs = n_nom // len(levels_nom) + (1 if li < n_nom % len(levels_nom) else 0)
+        if runs == 0:
+            continue
+        cmd = wf * (1 + 0.01 * np.sign(np.sin(2 * np.pi * 0.7 * np.arange(K) * DT + li)))[:, None]
+        batch = simulate(engine, cmd, DT, actuator=FUEL_VALVE, seed=1000 + li, x0=engine.equilibrium(wf), runs=runs)
+        for r in range(runs):  # independent noise per run, one pipeline each
+            fa += len(run_pipeline(engine, hyps, batch.u[r], batch.y[r], batch.t))
+        done += runs
+    n_nom = done
     hours = n_nom * minutes / 60
     fa_rate = fa / hours
     print(f"  {'figure':<44} {'kfbank':>22}   {'optimum / target':<26} verdict")

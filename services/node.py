@@ -8,8 +8,8 @@ counted as overflow and kept (bounded) for the recording's /rejects.
 """
 from __future__ import annotations
 
+import base64
 import json
-import os
 import queue
 import threading
 import time
@@ -28,6 +28,16 @@ from .recording import McapRecorder, versions
 from .zsession import open_session
 
 __all__ = ["Node", "RotatingRecorder"]
+
+
+def reject_record(raw: bytes, reason: str) -> dict:
+    """The /rejects message of a payload: its text (UTF-8), or for bytes that are not UTF-8
+    the exact bytes in base64 (and a readable rendering). Nothing is truncated."""
+    try:
+        return {"raw": raw.decode("utf-8"), "reason": reason, "size": len(raw)}
+    except UnicodeDecodeError:
+        return {"raw": raw.decode("utf-8", "backslashreplace"), "raw_base64": base64.b64encode(raw).decode(),
+                "reason": reason, "size": len(raw)}
 
 
 class RotatingRecorder:
@@ -131,9 +141,7 @@ class Node:
     def _reject(self, recv_ns: int, raw: bytes, reason: str) -> None:
         self.counts["rejected"] += 1
         if self.recorder:
-            self.recorder.write("/rejects", {"raw": raw[:1 << 20].decode("utf-8", "backslashreplace"),
-                                             "reason": reason, "size": len(raw)},
-                                t=recv_ns / 1e9, log_time_ns=recv_ns)
+            self.recorder.write("/rejects", reject_record(raw, reason), t=recv_ns / 1e9, log_time_ns=recv_ns)
 
     def _handle(self, recv_ns: int, raw: bytes, pubs) -> None:
         try:

@@ -41,8 +41,9 @@ SCHEMAS: dict[str, dict] = {
     },
     "/rejects": {
         "title": "kfbank.Reject", "type": "object", "required": ["raw", "reason"],
-        "properties": {"raw": {"type": "string", "description": "payload as received (UTF-8, "
-                               "invalid bytes backslash-escaped)"},
+        "properties": {"raw": {"type": "string", "description": "payload as received (UTF-8; "
+                               "invalid bytes backslash-escaped, the exact bytes then in raw_base64)"},
+                       "raw_base64": {"type": "string"},
                        "reason": {"type": "string"}, "size": {"type": "integer"}},
     },
     "/bank": {"title": "kfbank.BankStep", "type": "object"},

@@ -1,5 +1,6 @@
 """The streaming node, end to end: real processes, real zenoh sessions on loopback, real
 MCAP files."""
+import base64
 import json
 import signal
 import threading
@@ -99,7 +100,9 @@ def test_malformed_payloads_are_rejected_recorded_and_the_node_stays_up(tmp_path
     for (raw, reason), r in zip(MALFORMED, rejects[: len(MALFORMED)]):
         assert reason in r["reason"], (reason, r)
         assert r["size"] == len(raw)
-        assert r["raw"] == raw.decode("utf-8", "backslashreplace")[: 1 << 20]
+        # every payload comes back byte for byte
+        back = base64.b64decode(r["raw_base64"]) if "raw_base64" in r else r["raw"].encode("utf-8")
+        assert back == raw
     assert "duplicate seq 1" in rejects[-1]["reason"]
     assert len(rec.samples) == 3
 
