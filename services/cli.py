@@ -132,6 +132,21 @@ def _cmd_recover(args) -> int:
     return 0
 
 
+def _cmd_msd(args) -> int:
+    from .msd import run_msd
+
+    rep = run_msd(args.file, args.out, alpha=args.alpha)
+    if not rep["effects"]:
+        print(f"{args.file}: no effect found; report in {args.out}/report.md")
+    for e in rep["effects"]:
+        print(f"{e['label']}  [{e['term']} in {e['equation']}, F = {e['f_ratio']:.0f}]")
+    for ch, g in rep["gap"].items():
+        if g["before"] > 1.05 * g["after"]:
+            print(f"  gap {ch}: {g['before']:.4g} -> {g['after']:.4g}")
+    print(f"report: {args.out}/report.json, {args.out}/report.md; augmented model: {args.out}/model.json")
+    return 0
+
+
 def _cmd_demo(args) -> int:
     from .demo import run_demo
 
@@ -203,6 +218,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("file", help="truncated .mcap")
     s.add_argument("out", help="output .mcap")
     s.set_defaults(func=_cmd_recover)
+
+    s = sub.add_parser("msd", help="the gap workflow: what the model is missing, and the gap before/after")
+    s.add_argument("file", help=".mcap recording with /samples (its /truth is never read)")
+    s.add_argument("--out", required=True, help="output directory (report.json, report.md, model.json)")
+    s.add_argument("--alpha", type=float, default=1e-6, help="entry level of the F test (default 1e-6)")
+    s.set_defaults(func=_cmd_msd)
 
     s = sub.add_parser("demo", help="the embedded default: test stand + node on loopback, a scripted fault")
     s.add_argument("--scenario", default="sensor-bias", help="scenario (default sensor-bias)")

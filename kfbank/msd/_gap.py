@@ -1,0 +1,305 @@
+"""The gap workflow: where the model and the data disagree, which term explains it, and
+how much of the gap it closes on data not used for fitting.
+
+1. The nominal constant-gain filter runs over the recording; its whitened innovations are
+   the gap (white under the right model).
+2. Candidate terms (steps and ramps on a coarse time grid in every dynamic state
+   equation and every output equation, health-direction steps and ramps, Legendre
+   polynomials of the normalized states and input, sensor scale errors) are seen through
+   the same filter (``_sensitivity``); forward stepwise regression on their cross
+   products at a small alpha selects terms (F-ratio ranking, BIC on the path).
+3. Change times of the selected steps and ramps are refined continuously (bounded
+   scalar minimization of the residual sum of squares, around the coarse knot).
+4. The gap before and after, per channel, on the validation segment (the last part of
+   the recording, not used for fitting), and the whiteness of what is left (Ljung-Box).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import stats
+from scipy.optimize import minimize_scalar
+
+from .._errors import HypothesisError
+from ..bank import Bank
+from ..models._discretize import zoh
+from ..models._hypotheses import Hypothesis
+from ._regress import stepwise
+from ._sensitivity import RAMP, SIGNAL, STEP, signatures
+
+__all__ = ["Effect", "GapReport", "analyze"]
+
+HEALTH = ("fan_eta", "fan_flow", "booster_eta", "booster_flow", "hpc_eta", "hpc_flow", "hpt_eta",
+          "hpt_flow", "lpt_eta", "lpt_flow")
+
+
+@dataclass(frozen=True)
+class Effect:
+    equation: str
+    kind: str
+    term: str
+    label: str
+    coefficient: float
+    unit: str
+    ci95: tuple[float, float]
+    f_ratio: float
+    t_change: float | None
+
+    def to_dict(self) -> dict:
+        return {"equation": self.equation, "kind": self.kind, "term": self.term, "label": self.label,
+                "coefficient": self.coefficient, "unit": self.unit, "ci95": list(self.ci95),
+                "f_ratio": self.f_ratio, "t_change": self.t_change}
+
+
+@dataclass(frozen=True)
+class GapReport:
+    effects: tuple[Effect, ...]
+    gap: dict
+    validation: dict
+    path: tuple[dict, ...] = field(default_factory=tuple)
+    candidates: int = 0
+
+    def to_dict(self) -> dict:
+        return {"effects": [e.to_dict() for e in self.effects], "gap": self.gap, "validation": self.validation,
+                "path": list(self.path), "candidates": self.candidates}
+
+
+@dataclass
+class _Cand:
+    equation: str
+    kind: str  # step | ramp | poly | scale | health
+    shape: int  # STEP | RAMP | SIGNAL
+    fvec: np.ndarray
+    hvec: np.ndarray
+    tau: float = 0.0
+    sig: int = 0
+    term: str = ""
+    unit: str = ""
+    label: str = ""
+
+
+def _run_filter(model, t, u, y, dt):
+    bank = Bank(model, (Hypothesis("nominal", "nominal"),), dt)
+    N, m = y.shape
+    st = bank.init(u[0], y[0])
+    band = np.zeros(N, np.int64)
+    w = np.zeros((N, m))
+    xs = np.zeros((N, len(model.states)))
+    valid = np.zeros(N, bool)
+    xs[0] = st.x[0]
+    band[0] = st.band[0]
+    for k in range(1, N):
+        st, out = bank.step(st, u[k], y[k])
+        band[k] = st.band[0]
+        xs[k] = st.x[0]
+        if out.w.shape[1] == m:
+            w[k] = out.w[0]
+            valid[k] = True
+    bands = sorted(set(band.tolist()))
+    index = {b: i for i, b in enumerate(bands)}
+    n = len(model.states)
+    A = np.empty((len(bands), n, n))
+    G = np.empty((len(bands), n, n))
+    H = np.empty((len(bands), m, n))
+    K = np.empty((len(bands), n, m))
+    W = np.empty((len(bands), m, m))
+    for b, i in index.items():
+        Ad, _, Hb, _, _, _ = bank._linearization(b)
+        gains = bank._gains_for(np.array([b]), np.ones(m, bool))
+        sigma = (b + 0.5) * bank.config.band_width
+        x0, u0 = model.schedule_point(sigma)
+        Fx, _, _, _ = model.jacobians(x0[None], u0[None], bank.params)
+        A[i], G[i] = Ad[0], zoh(Fx[0], np.eye(n), dt)[1]
+        H[i], K[i], W[i] = Hb[0], gains.K[0], gains.W[0]
+    bidx = np.array([index[b] for b in band.tolist()], np.int64)
+    return bank, bidx, A, G, H, K, W, w, xs, valid
+
+
+def _legendre(v, deg):
+    return {1: v, 2: 0.5 * (3 * v * v - 1), 3: 0.5 * (5 * v ** 3 - 3 * v)}[deg]
+
+
+def _candidates(model, bank, t, u, y, xs, grid_s):
+    n, m = len(model.states), len(model.outputs)
+    states = [c.name for c in model.states]
+    outs = [c.name for c in model.outputs]
+    units_x = {c.name: c.unit for c in model.states}
+    units_y = {c.name: c.unit for c in model.outputs}
+    Qd = np.diag(model.process_noise(bank.dt))
+    dyn = [i for i in range(n) if Qd[i] > 0]
+    taus = np.arange(t[0] + grid_s, t[-1] - grid_s / 2, grid_s)
+    cands: list[_Cand] = []
+    signals: list[np.ndarray] = []
+    zero_n, zero_m = np.zeros(n), np.zeros(m)
+    for i in dyn:
+        eq = f"d({states[i]})/dt"
+        e = np.zeros(n)
+        e[i] = 1.0
+        for tau in taus:
+            cands.append(_Cand(eq, "step", STEP, e, zero_m, tau, unit=f"{units_x[states[i]]}/s"))
+            cands.append(_Cand(eq, "ramp", RAMP, e, zero_m, tau, unit=f"{units_x[states[i]]}/s^2"))
+    # polynomials of the normalized dynamic states and the inputs (Legendre, degree <= 3)
+    vars_ = [(states[i], xs[:, i]) for i in dyn] + [(c.name, u[:, j]) for j, c in enumerate(model.inputs)]
+    norm = {}
+    for name, v in vars_:
+        lo, hi = np.percentile(v, [1, 99])
+        c, h = 0.5 * (lo + hi), max(0.5 * (hi - lo), 1e-9)
+        norm[name] = ((v - c) / h, c, h)
+    poly_terms = []
+    for a in range(len(vars_)):
+        for deg in (2, 3):
+            poly_terms.append(((vars_[a][0], deg),))
+        for b in range(a + 1, len(vars_)):
+            poly_terms.append(((vars_[a][0], 1), (vars_[b][0], 1)))
+    for i in dyn:
+        eq = f"d({states[i]})/dt"
+        e = np.zeros(n)
+        e[i] = 1.0
+        for pt in poly_terms:
+            sig = np.ones(len(t))
+            for name, deg in pt:
+                sig = sig * _legendre(norm[name][0], deg)
+            signals.append(sig)
+            term = "*".join(f"P{deg}({name}; {norm[name][1]:.6g}, {norm[name][2]:.6g})" for name, deg in pt)
+            cands.append(_Cand(eq, "poly", SIGNAL, e, zero_m, sig=len(signals) - 1, term=term,
+                               unit=f"{units_x[states[i]]}/s"))
+    for j, o in enumerate(outs):
+        e = np.zeros(m)
+        e[j] = 1.0
+        for tau in taus:
+            cands.append(_Cand(o, "step", STEP, zero_n, e, tau, unit=units_y[o]))
+        signals.append(np.where(np.isfinite(y[:, j]), y[:, j], 0.0))
+        cands.append(_Cand(o, "scale", SIGNAL, zero_n, e, sig=len(signals) - 1, term=f"scale({o})", unit="1"))
+    # health directions (models that have them), steps and ramps
+    x0, u0 = model.schedule_point(float(np.median(model.operating_point(xs, u))))
+    for sc in HEALTH:
+        try:
+            p1 = model.parameters(Hypothesis(f"health:{sc}", "health", sc, 1.0))[None]
+        except HypothesisError:
+            continue
+        p0 = np.zeros_like(p1)
+        fv = (model.f(x0[None], u0[None], p1) - model.f(x0[None], u0[None], p0))[0]
+        hv = (model.h(x0[None], u0[None], p1) - model.h(x0[None], u0[None], p0))[0]
+        for tau in taus:
+            cands.append(_Cand(f"health:{sc}", "health", STEP, fv, hv, tau, unit="%"))
+            cands.append(_Cand(f"health:{sc}", "health_ramp", RAMP, fv, hv, tau, unit="%/s"))
+    sigs = np.array(signals) if signals else np.zeros((1, len(t)))
+    return cands, sigs
+
+
+def _pack(cands):
+    return (np.array([c.fvec for c in cands]), np.array([c.hvec for c in cands]),
+            np.array([c.shape for c in cands], np.int64), np.array([c.tau for c in cands], float),
+            np.array([c.sig for c in cands], np.int64))
+
+
+def _describe(c: _Cand, coef: float, se: float, f: float) -> Effect:
+    ci = (coef - 1.96 * se, coef + 1.96 * se)
+    if c.kind in ("step", "ramp"):
+        term = f"{c.kind}(t-{c.tau:.2f})"
+        what = "a step" if c.kind == "step" else "a ramp"
+        label = f"{what} of {coef:.4g} {c.unit} in {c.equation} from {c.tau:.2f} s"
+        return Effect(c.equation, c.kind, term, label, coef, c.unit, ci, f, round(c.tau, 3))
+    if c.kind in ("health", "health_ramp"):
+        sc = c.equation.split(":", 1)[1]
+        kind = "health" if c.kind == "health" else "ramp"
+        term = f"{'step' if c.kind == 'health' else 'ramp'}(t-{c.tau:.2f})*health({sc})"
+        label = (f"{sc.replace('_', ' ')} changed by {coef:.3g} % at {c.tau:.2f} s" if c.kind == "health"
+                 else f"{sc.replace('_', ' ')} degrading at {coef:.3g} %/s from {c.tau:.2f} s")
+        return Effect(c.equation, kind, term, label, coef, c.unit, ci, f, round(c.tau, 3))
+    if c.kind == "scale":
+        return Effect(c.equation, "scale", c.term, f"{c.equation} sensor reads {100 * coef:.3g} % off scale",
+                      coef, c.unit, ci, f, None)
+    return Effect(c.equation, "poly", c.term, f"missing polynomial term {c.term} in {c.equation}", coef, c.unit,
+                  ci, f, None)
+
+
+def _ljung_box(x, lags=20):
+    x = x - x.mean()
+    n = len(x)
+    d = float(x @ x)
+    if d <= 0:
+        return 1.0
+    q = sum((float(x[:-k] @ x[k:]) / d) ** 2 / (n - k) for k in range(1, lags + 1)) * n * (n + 2)
+    return float(stats.chi2.sf(q, lags))
+
+
+def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fit_fraction: float = 0.7,
+            max_terms: int = 6) -> GapReport:
+    t, u, y = np.asarray(t, float), np.asarray(u, float), np.asarray(y, float)
+    bank, bidx, A, G, H, K, W, w, xs, valid = _run_filter(model, t, u, y, dt)
+    cands, sigs = _candidates(model, bank, t, u, y, xs, grid_s)
+    N = len(t)
+    k_fit = int(N * fit_fraction)
+    fit = valid.copy()
+    fit[k_fit:] = False
+    val = valid.copy()
+    val[:k_fit] = False
+    args = (t, dt, bidx, A, G, H, K, W)
+    XtX, Xtw, wtw, n_obs = signatures(*args, *_pack(cands), sigs, w, fit)
+    res = stepwise(XtX, Xtw, wtw, n_obs, alpha=alpha, max_terms=max_terms)
+    chosen = [cands[i] for i in res.selected]
+
+    def refit(cs):
+        X2, Xw2, ww2, n2 = signatures(*args, *_pack(cs), sigs, w, fit)
+        beta = np.linalg.solve(X2, Xw2)
+        return ww2 - float(beta @ Xw2), X2, Xw2
+
+    # refine the change times of steps and ramps around their knot
+    for c in chosen:
+        if c.shape in (STEP, RAMP):
+            lo, hi = c.tau - grid_s, c.tau + grid_s
+
+            def rss_at(tau, c=c):
+                c.tau = float(tau)
+                return refit(chosen)[0]
+
+            r = minimize_scalar(rss_at, bounds=(lo, hi), method="bounded", options={"xatol": 1e-3})
+            c.tau = float(r.x)
+    # after refinement, drop what no longer passes the entry level (one at a time)
+    f_crit = stats.f.isf(alpha, 1, max(n_obs - max_terms - 1, 1))
+    while chosen:
+        rss, X2, Xw2 = refit(chosen)
+        beta = np.linalg.solve(X2, Xw2)
+        s2 = rss / max(n_obs - len(chosen), 1)
+        fpar = beta ** 2 / (s2 * np.diag(np.linalg.inv(X2)))
+        worst = int(np.argmin(fpar))
+        if fpar[worst] >= f_crit:
+            break
+        chosen.pop(worst)
+    effects = []
+    if chosen:
+        rss, X2, Xw2 = refit(chosen)
+        beta = np.linalg.solve(X2, Xw2)
+        s2 = rss / max(n_obs - len(chosen), 1)
+        cov = s2 * np.linalg.inv(X2)
+        for i, c in enumerate(chosen):
+            se = math.sqrt(cov[i, i])
+            effects.append(_describe(c, float(beta[i]), se, float(beta[i] ** 2 / cov[i, i])))
+    # gap before/after on the validation segment, per channel, in channel units
+    m = y.shape[1]
+    outs = [o.name for o in model.outputs]
+    p_ = len(chosen)
+    gap = {}
+    if val.any():
+        e_state = np.zeros((max(p_, 1), A.shape[1]))
+        Z = np.zeros((max(p_, 1), N * m))
+        if p_:
+            fv, hv, kind, tau, sig = _pack(chosen)
+            from ._sensitivity import _block
+            _block(0, N, t, dt, bidx, A, G, H, K, W, fv, hv, kind, tau, sig, sigs, e_state, Z)
+        resid_after = w.reshape(-1) - (beta @ Z[:p_] if p_ else 0.0)
+        wa = resid_after.reshape(N, m)
+        for j, o in enumerate(outs):
+            # whitened units back to the channel: scale by the band's sqrt(S_jj) ~ 1 / W_jj
+            sd = 1.0 / W[bidx[val], j, j]
+            gap[o] = {"before": float(np.sqrt(np.mean((w[val, j] * sd) ** 2))),
+                      "after": float(np.sqrt(np.mean((wa[val, j] * sd) ** 2)))}
+        worst = max(range(m), key=lambda j: gap[outs[j]]["before"] / max(gap[outs[j]]["after"], 1e-12))
+        wp = _ljung_box(wa[val, worst])
+    else:
+        wp = float("nan")
+    validation = {"t_start": float(t[k_fit]) if k_fit < N else None, "t_end": float(t[-1]), "whiteness_p": wp}
+    return GapReport(tuple(effects), gap, validation, res.path, len(cands))

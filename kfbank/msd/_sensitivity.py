@@ -1,0 +1,97 @@
+"""Candidate terms seen through the nominal filter.
+
+If the true engine has an extra term theta * phi(t) in a state equation (forcing g) or an
+output equation (offset b), the nominal constant-gain filter's innovations are its white
+innovations plus theta times the term's *innovation signature* r(k):
+
+    r(k) = H_k e(k) + b(k),   e(k+1) = A_k (e(k) - K_k r(k)) + G_k g(k),   e(0) = 0
+
+(A_k, H_k, K_k the filter's band at sample k, G_k the ZOH of a constant forcing over a
+step). With the innovations whitened by S_k^-1/2, the regression w = sum theta_i W r_i +
+white unit noise is ordinary least squares: no prewhitening is needed because the filter's
+innovations are white under the right model (coloured process noise included).
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+__all__ = ["signatures"]
+
+STEP, RAMP, SIGNAL = 0, 1, 2
+
+
+@njit(cache=True)
+def _block(k0, k1, t, dt, band, A, G, H, K, W, fvec, hvec, kind, tau, sig_idx, signals, e, out):
+    """Whitened signatures of every candidate for samples k0..k1-1 into out (p, (k1-k0)*m);
+    e (p, n) carries the error states across blocks."""
+    p, n = e.shape
+    m = H.shape[1]
+    r = np.empty(m)
+    tmp = np.empty(n)
+    for k in range(k0, k1):
+        bi = band[k]
+        tk = t[k]
+        for c in range(p):
+            # forcing over (t_k, t_k + dt] and output offset at t_k
+            if kind[c] == STEP:
+                a = (tk + dt - max(tau[c], tk)) / dt
+                a = 0.0 if a < 0.0 else (1.0 if a > 1.0 else a)
+                cc = 1.0 if tk >= tau[c] else 0.0
+            elif kind[c] == RAMP:
+                a = tk + 0.5 * dt - tau[c]
+                a = a if a > 0.0 else 0.0
+                cc = tk - tau[c]
+                cc = cc if cc > 0.0 else 0.0
+            else:
+                a = signals[sig_idx[c], k]
+                cc = a
+            for i in range(m):
+                acc = hvec[c, i] * cc
+                for j in range(n):
+                    acc += H[bi, i, j] * e[c, j]
+                r[i] = acc
+            col = (k - k0) * m
+            for i in range(m):
+                acc = 0.0
+                for j in range(i + 1):
+                    acc += W[bi, i, j] * r[j]
+                out[c, col + i] = acc
+            # e <- A (e - K r) + G f a
+            for j in range(n):
+                acc = e[c, j]
+                for i in range(m):
+                    acc -= K[bi, j, i] * r[i]
+                tmp[j] = acc
+            for j in range(n):
+                acc = 0.0
+                for l in range(n):
+                    acc += A[bi, j, l] * tmp[l] + G[bi, j, l] * fvec[c, l] * a
+                e[c, j] = acc
+
+
+def signatures(t, dt, band, A, G, H, K, W, fvec, hvec, kind, tau, sig_idx, signals, w, valid, *,
+               block: int = 400):
+    """Cross products of the whitened signatures with themselves and with the whitened
+    innovations ``w`` (N, m): (XtX (p, p), Xtw (p,), wtw, n_obs). Rows where ``valid`` is
+    False (the first sample, dropouts) are left out of the sums (the recursion runs on)."""
+    N = len(t)
+    p, n = fvec.shape
+    m = H.shape[1]
+    e = np.zeros((p, n))
+    XtX = np.zeros((p, p))
+    Xtw = np.zeros(p)
+    wtw = 0.0
+    n_obs = 0
+    for k0 in range(0, N, block):
+        k1 = min(N, k0 + block)
+        out = np.empty((p, (k1 - k0) * m))
+        _block(k0, k1, t, dt, band, A, G, H, K, W, fvec, hvec, kind, tau, sig_idx, signals, e, out)
+        keep = np.repeat(valid[k0:k1], m)
+        Z = out[:, keep]
+        wz = w[k0:k1].reshape(-1)[keep]
+        XtX += Z @ Z.T
+        Xtw += Z @ wz
+        wtw += float(wz @ wz)
+        n_obs += int(keep.sum())
+    return XtX, Xtw, wtw, n_obs

@@ -1,0 +1,65 @@
+"""`kfbank msd FILE.mcap --out DIR`: the gap workflow on a recording; never reads /truth."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from kfbank import KfbankError, Turbofan
+from kfbank._samples import RejectedPayload, decode_sample
+from kfbank.msd import analyze
+
+from .recording import iter_messages
+
+__all__ = ["run_msd"]
+
+
+def load_arrays(path, model):
+    ins = tuple(c.name for c in model.inputs)
+    outs = tuple(c.name for c in model.outputs)
+    S = []
+    for _topic, _lt, _pt, data in iter_messages(path, ["/samples"]):
+        try:
+            S.append(decode_sample(data, stand=None, inputs=ins, outputs=outs))
+        except RejectedPayload:
+            continue
+    if len(S) < 100:
+        raise KfbankError(f"{path}: {len(S)} valid samples, too few for the gap workflow")
+    t = np.array([s.t for s in S])
+    u = np.array([[np.nan if s.u.get(n) is None else s.u[n] for n in ins] for s in S], float)
+    y = np.array([[np.nan if s.y.get(n) is None else s.y[n] for n in outs] for s in S], float)
+    dts = np.diff(t)
+    return t, u, y, float(np.round(np.median(dts), 9))
+
+
+def run_msd(path, out_dir, *, alpha: float = 1e-6, grid_s: float = 10.0) -> dict:
+    model = Turbofan()
+    t, u, y, dt = load_arrays(path, model)
+    rep = analyze(model, t, u, y, dt=dt, alpha=alpha, grid_s=grid_s).to_dict()
+    rep["recording"] = str(path)
+    rep["model"] = {"name": model.name, "digest": model.digest()}
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise KfbankError(f"cannot create {out}: {exc.strerror}") from None
+    (out / "report.json").write_text(json.dumps(rep, indent=1) + "\n")
+    augmented = {"base": model.name, "base_digest": model.digest(),
+                 "terms": [{k: e[k] for k in ("equation", "kind", "term", "coefficient", "unit", "t_change")}
+                           for e in rep["effects"]]}
+    (out / "model.json").write_text(json.dumps(augmented, indent=1) + "\n")
+    lines = [f"# Gap report: {path}", ""]
+    if not rep["effects"]:
+        lines.append("No effect found: the model explains the data within noise.")
+    for e in rep["effects"]:
+        lines.append(f"- **{e['label']}**: `{e['term']}` in `{e['equation']}`, coefficient {e['coefficient']:.4g} "
+                     f"{e['unit']} (95 % {e['ci95'][0]:.4g} .. {e['ci95'][1]:.4g}), F = {e['f_ratio']:.1f}")
+    lines += ["", "| channel | gap before | gap after |", "|---|---|---|"]
+    for ch, g in rep["gap"].items():
+        lines.append(f"| {ch} | {g['before']:.4g} | {g['after']:.4g} |")
+    v = rep["validation"]
+    lines += ["", f"Validation segment {v['t_start']} .. {v['t_end']} s (not used for fitting); "
+                  f"whiteness of the residual (Ljung-Box p): {v['whiteness_p']:.3f}."]
+    (out / "report.md").write_text("\n".join(lines) + "\n")
+    return rep

@@ -1,0 +1,79 @@
+"""The gap workflow on data in which the effect is hidden (simulator, seeded), and the
+stepwise regression against statsmodels."""
+import dataclasses
+
+import numpy as np
+import pytest
+import statsmodels.api as sm
+
+from kfbank import Turbofan
+from kfbank.msd import analyze, stepwise
+from kfbank.sim import Term, get_scenario, run_scenario
+
+from conftest import ROOT, run_cli
+
+
+def test_stepwise_selects_the_true_terms_and_matches_statsmodels():
+    rng = np.random.default_rng(0)
+    N, p = 5000, 40
+    X = rng.normal(size=(N, p))
+    beta = np.zeros(p)
+    beta[[3, 17, 29]] = [0.5, -0.3, 0.2]
+    y = X @ beta + rng.normal(size=N)
+    res = stepwise(X.T @ X, X.T @ y, float(y @ y), N, alpha=1e-6)
+    assert sorted(res.selected) == [3, 17, 29]
+    ols = sm.OLS(y, X[:, list(res.selected)]).fit()
+    np.testing.assert_allclose(res.coef, ols.params, rtol=1e-9)
+    np.testing.assert_allclose(res.se, ols.bse, rtol=1e-9)
+    np.testing.assert_allclose(res.f_ratio, ols.tvalues ** 2, rtol=1e-9)
+    # the path's AIC/BIC are statsmodels' up to its additive constant
+    const = N * (1 + np.log(2 * np.pi))  # -2 llf = N log(RSS/N) + N (1 + log 2 pi)
+    assert res.path[-1]["aic"] + const == pytest.approx(ols.aic, rel=1e-9)
+    assert res.path[-1]["bic"] + const == pytest.approx(ols.bic, rel=1e-9)
+    assert res.path[-1]["rss"] == pytest.approx(ols.ssr, rel=1e-9)
+
+
+def _run(terms, seed=3, duration=200.0):
+    sc = dataclasses.replace(get_scenario("hidden-power-extraction"), terms=tuple(terms), changes=(),
+                             duration=duration)
+    r = run_scenario(sc, seed=seed)
+    return analyze(Turbofan(), r.t, r.u[0], r.y[0], dt=0.015)
+
+
+def test_a_step_in_a_spool_equation_off_any_knot_grid():
+    rep = _run([Term("d(N2)/dt", "step", -150.0, 47.31)])
+    assert len(rep.effects) == 1
+    e = rep.effects[0]
+    assert (e.equation, e.kind) == ("d(N2)/dt", "step")
+    assert e.t_change == pytest.approx(47.31, abs=0.05)
+    assert e.ci95[0] <= -150.0 <= e.ci95[1]
+    assert rep.gap["N2"]["after"] < 0.7 * rep.gap["N2"]["before"]
+    assert rep.gap["N2"]["after"] < 1.15 * 7.3  # down to the sensor noise
+    assert rep.validation["whiteness_p"] > 0.01
+
+
+def test_a_sensor_scale_error():
+    rep = _run([Term("T5", "scale", 0.01, 0.0)])
+    assert [(e.equation, e.kind) for e in rep.effects] == [("T5", "scale")]
+    e = rep.effects[0]
+    assert e.ci95[0] <= 0.01 <= e.ci95[1] or abs(e.coefficient - 0.01) < 2e-4
+    assert rep.gap["T5"]["after"] < 0.5 * rep.gap["T5"]["before"]
+
+
+def test_no_effect_names_nothing():
+    rep = _run([], seed=11, duration=150.0)
+    assert rep.effects == ()
+
+
+def test_msd_command_on_the_shipped_recording(tmp_path):
+    r = run_cli("msd", str(ROOT / "recordings" / "hidden-power-extraction.mcap"), "--out", str(tmp_path), timeout=600)
+    assert r.returncode == 0, r.stderr
+    import json
+
+    rep = json.loads((tmp_path / "report.json").read_text())
+    assert [(e["equation"], e["kind"], e["term"]) for e in rep["effects"]] == [("d(N2)/dt", "step", "step(t-47.31)")]
+    e = rep["effects"][0]
+    assert e["ci95"][0] <= -150.0 <= e["ci95"][1] and e["unit"] == "rpm/s"
+    assert (tmp_path / "report.md").read_text().startswith("# Gap report")
+    model = json.loads((tmp_path / "model.json").read_text())
+    assert model["terms"][0]["term"] == "step(t-47.31)"
