@@ -7,9 +7,7 @@ stream whose N2 sensor bias switches on and off every 1.5 s; then the highest su
 Ends with one JSON line. Target (issue 4): p99 under 2 ms at 1 kHz.
 """
 import json
-import os
-import signal
-import subprocess
+import statistics
 import sys
 import tempfile
 import threading
@@ -89,10 +87,17 @@ def main():
     secs = 16.0 if a.quick else 60.0
     secs_1k = 10.0 if a.quick else 30.0
     tmp = Path(tempfile.mkdtemp(prefix="kfbank-latency-"))
-    print("latency benchmark" + (" (quick)" if a.quick else ""))
-    r67 = measure(0.015, secs, tmp, 1 / 0.015)
-    r1k = measure(0.001, secs_1k, tmp, 1000.0)
-    sus = measure(0.001, secs_1k, tmp, None)
+    print("latency benchmark" + (" (quick)" if a.quick else " (median of 3 runs per figure)"))
+    reps = 1 if a.quick else 3
+
+    def med(dt, s, rate):  # the machine is shared: the median of repeated runs, figure by figure
+        runs = [measure(dt, s, tmp, rate) for _ in range(reps)]
+        return {k: (statistics.median(r[k] for r in runs) if isinstance(runs[0][k], (int, float)) else runs[0][k])
+                for k in runs[0]}
+
+    r67 = med(0.015, secs, 1 / 0.015)
+    r1k = med(0.001, secs_1k, 1000.0)
+    sus = med(0.001, secs_1k, None)
     print(f"  {'figure':<44} {'kfbank':>22}   {'target':<26} verdict")
     row("67 Hz: detection latency p50 / p99", f"{r67['p50_ms']:.2f} / {r67['p99_ms']:.2f} ms",
         f"{r67['detections']} detections", "")

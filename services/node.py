@@ -9,6 +9,7 @@ counted as overflow and kept (bounded) for the recording's /rejects.
 from __future__ import annotations
 
 import base64
+import gc
 import json
 import queue
 import threading
@@ -41,7 +42,11 @@ def reject_record(raw: bytes, reason: str) -> dict:
 
 
 class RotatingRecorder:
-    """MCAP files in a directory, rotated by size or age, flushed about once a second."""
+    """MCAP files in a directory, rotated by size or age, flushed about once a second.
+
+    Writing (JSON encoding, zstd compression, file I/O) happens on a thread of its own:
+    ``write`` only enqueues, so the pipeline's latency never waits for a chunk to
+    compress. ``close`` drains the queue and finishes the file."""
 
     def __init__(self, directory: str | Path, stand: str, metadata: dict, *, rotate_mb: float, rotate_s: float) -> None:
         self.dir = Path(directory)
@@ -54,7 +59,10 @@ class RotatingRecorder:
         self._opened = 0.0
         self._flushed = 0.0
         self.counts: dict[str, int] = {}
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
         self._open()
+        self._thread = threading.Thread(target=self._run, name="kfbank-recorder", daemon=True)
+        self._thread.start()
 
     def _open(self) -> None:
         stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
@@ -65,10 +73,9 @@ class RotatingRecorder:
         self._opened = self._flushed = time.monotonic()
 
     def write(self, topic: str, data, *, t: float, log_time_ns: int) -> None:
-        self._rec.write(topic, data, t=t, log_time_ns=log_time_ns)
-        self.counts[topic] = self.counts.get(topic, 0) + 1
+        self._q.put((topic, data, t, log_time_ns))
 
-    def tick(self) -> None:
+    def _tick(self) -> None:
         now = time.monotonic()
         if now - self._flushed >= 1.0:
             self._rec.flush()
@@ -77,10 +84,30 @@ class RotatingRecorder:
                 self._rec.close()
                 self._open()
 
+    def _run(self) -> None:
+        while True:
+            try:
+                item = self._q.get(timeout=0.2)
+            except queue.Empty:
+                self._tick()
+                continue
+            if item is None:
+                break
+            topic, data, t, lt = item
+            self._rec.write(topic, data, t=t, log_time_ns=lt)
+            self.counts[topic] = self.counts.get(topic, 0) + 1
+            self._tick()
+
+    def tick(self) -> None:  # kept for callers; flushing is the writer thread's job
+        pass
+
     def close(self) -> None:
-        if self._rec is not None:
-            self._rec.close()
-            self._rec = None
+        if self._rec is None:
+            return
+        self._q.put(None)
+        self._thread.join(timeout=120)
+        self._rec.close()
+        self._rec = None
 
 
 class Node:
@@ -159,17 +186,18 @@ class Node:
             return
         self.counts["accepted"] += 1
         self.last_lag_s = time.time() - recv_ns / 1e9
+        ev = None
+        if res.detection is not None:  # publish first: nothing else waits in front of it
+            ev = res.detection.to_dict()
+            pubs["det"].put(json.dumps(ev))
+            self.counts["published"] += 1
+            self.detections.append(ev)
         if self.recorder:
             self.recorder.write("/samples", raw, t=s.t, log_time_ns=recv_ns)
             self.recorder.write("/bank", res.record, t=s.t, log_time_ns=recv_ns)
-        if res.detection is not None:
-            ev = res.detection.to_dict()
-            self.detections.append(ev)
-            payload = json.dumps(ev)
-            pubs["det"].put(payload)
-            self.counts["published"] += 1
-            if self.recorder:
+            if ev is not None:
                 self.recorder.write("/detections", ev, t=s.t, log_time_ns=time.time_ns())
+        if ev is not None:
             self.out(f"detection: t = {ev['t_detect']:.3f} s {ev['from']} -> {ev['to']} "
                      f"(onset {ev['t_onset']:.3f} s, llr {ev['llr']:.1f})")
         if self.dashboard is not None:
@@ -229,6 +257,8 @@ class Node:
             token = session.liveliness().declare_token(f"{base}/node/{self.id}")
             worker = threading.Thread(target=self._worker, args=(pubs,), name="kfbank-worker", daemon=True)
             worker.start()
+            gc.collect()
+            gc.freeze()  # long-lived objects out of the collector's way: shorter pauses
             sub = session.declare_subscriber(f"{base}/samples", self._on_sample)
             self.out(f"kfbank node {self.id}: stand {cfg.stand}, {len(self.hyps)} hypotheses, listening on "
                      f"{', '.join(cfg.listen) or '-'}, connecting to {', '.join(cfg.connect) or '-'}"
