@@ -36,7 +36,8 @@ def load_arrays(path, model):
 def run_msd(path, out_dir, *, alpha: float = 1e-6, grid_s: float = 10.0) -> dict:
     model = Turbofan()
     t, u, y, dt = load_arrays(path, model)
-    rep = analyze(model, t, u, y, dt=dt, alpha=alpha, grid_s=grid_s).to_dict()
+    result = analyze(model, t, u, y, dt=dt, alpha=alpha, grid_s=grid_s)
+    rep = result.to_dict()
     rep["recording"] = str(path)
     rep["model"] = {"name": model.name, "digest": model.digest()}
     out = Path(out_dir)
@@ -62,4 +63,57 @@ def run_msd(path, out_dir, *, alpha: float = 1e-6, grid_s: float = 10.0) -> dict
     lines += ["", f"Validation segment {v['t_start']} .. {v['t_end']} s (not used for fitting); "
                   f"whiteness of the residual (Ljung-Box p): {v['whiteness_p']:.3f}."]
     (out / "report.md").write_text("\n".join(lines) + "\n")
+    write_plots(result, out / "plots")
     return rep
+
+
+def write_plots(result, directory: Path) -> list[Path]:
+    """The gap before/after per channel, the criteria against the number of terms (the
+    seed's Fig. 3), the residual with the chosen change times."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    directory.mkdir(parents=True, exist_ok=True)
+    s = result.series
+    t, before, after, sd = s["t"], s["before"], s["after"], s["sd"]
+    written = []
+    # 1. gap per channel, before and after (innovations in channel units, smoothed over 1 s)
+    n = len(s["channels"])
+    fig, axes = plt.subplots(n, 1, figsize=(10, 1.6 * n), sharex=True)
+    win = max(1, int(round(1.0 / max(np.median(np.diff(t)), 1e-9))))
+    kernel = np.ones(win) / win
+    for j, (ax, ch) in enumerate(zip(np.atleast_1d(axes), s["channels"])):
+        ax.plot(t, np.convolve(before[:, j] * sd[:, j], kernel, "same"), lw=0.8, label="before")
+        ax.plot(t, np.convolve(after[:, j] * sd[:, j], kernel, "same"), lw=0.8, label="after")
+        ax.set_ylabel(ch)
+        for e in result.effects:
+            if e.t_change is not None:
+                ax.axvline(e.t_change, color="k", lw=0.6, ls="--")
+    np.atleast_1d(axes)[0].legend(loc="upper right", fontsize=7)
+    np.atleast_1d(axes)[-1].set_xlabel("t (s)")
+    fig.suptitle("innovation of the nominal filter (1 s mean): before and after the found terms")
+    fig.tight_layout()
+    p = directory / "gap.png"
+    fig.savefig(p, dpi=90)
+    plt.close(fig)
+    written.append(p)
+    # 2. criteria against the number of terms
+    if result.path:
+        k = np.arange(1, len(result.path) + 1)
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        for key in ("aic", "bic"):
+            ax.plot(k, [r[key] for r in result.path], "o-", label=key.upper())
+        ax2 = ax.twinx()
+        ax2.semilogy(k, [r["f_enter"] for r in result.path], "s--", color="gray", label="F to enter")
+        ax.set_xlabel("number of terms")
+        ax.set_xticks(k)
+        ax.legend(loc="upper center")
+        ax2.legend(loc="upper right")
+        fig.tight_layout()
+        p = directory / "criteria.png"
+        fig.savefig(p, dpi=90)
+        plt.close(fig)
+        written.append(p)
+    return written

@@ -75,5 +75,7 @@ def test_msd_command_on_the_shipped_recording(tmp_path):
     e = rep["effects"][0]
     assert e["ci95"][0] <= -150.0 <= e["ci95"][1] and e["unit"] == "rpm/s"
     assert (tmp_path / "report.md").read_text().startswith("# Gap report")
+    for png in ("gap.png", "criteria.png"):
+        assert (tmp_path / "plots" / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     model = json.loads((tmp_path / "model.json").read_text())
     assert model["terms"][0]["term"] == "step(t-47.31)"

@@ -60,6 +60,7 @@ class GapReport:
     validation: dict
     path: tuple[dict, ...] = field(default_factory=tuple)
     candidates: int = 0
+    series: dict = field(default_factory=dict, repr=False)  # arrays for plots; not in to_dict
 
     def to_dict(self) -> dict:
         return {"effects": [e.to_dict() for e in self.effects], "gap": self.gap, "validation": self.validation,
@@ -302,4 +303,6 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
     else:
         wp = float("nan")
     validation = {"t_start": float(t[k_fit]) if k_fit < N else None, "t_end": float(t[-1]), "whiteness_p": wp}
-    return GapReport(tuple(effects), gap, validation, res.path, len(cands))
+    series = {"t": t, "before": w, "after": wa if val.any() else w, "channels": outs,
+              "sd": 1.0 / np.array([W[bidx, j, j] for j in range(m)]).T}
+    return GapReport(tuple(effects), gap, validation, res.path, len(cands), series)
