@@ -35,16 +35,16 @@ def load_arrays(path, model):
 
 def run_msd(path, out_dir, *, alpha: float = 1e-6, grid_s: float = 10.0) -> dict:
     model = Turbofan()
+    out = Path(out_dir)
+    try:  # before the work: a bad output path fails at once
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise KfbankError(f"cannot create {out}: {exc.strerror}") from None
     t, u, y, dt = load_arrays(path, model)
     result = analyze(model, t, u, y, dt=dt, alpha=alpha, grid_s=grid_s)
     rep = result.to_dict()
     rep["recording"] = str(path)
     rep["model"] = {"name": model.name, "digest": model.digest()}
-    out = Path(out_dir)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise KfbankError(f"cannot create {out}: {exc.strerror}") from None
     (out / "report.json").write_text(json.dumps(rep, indent=1) + "\n")
     augmented = {"base": model.name, "base_digest": model.digest(),
                  "terms": [{k: e[k] for k in ("equation", "kind", "term", "coefficient", "unit", "t_change")}

@@ -183,8 +183,8 @@ def iter_messages(path: str | Path, topics: list[str] | None = None, *, salvage:
     except OSError as exc:
         raise RecordingError(f"cannot read {p}: {exc.strerror}") from None
     with fh:
-        reader = NonSeekingReader(fh) if salvage else make_reader(fh)
         try:
+            reader = NonSeekingReader(fh) if salvage else make_reader(fh)
             it = reader.iter_messages(topics=topics, log_time_order=False)
             for _schema, channel, msg in it:
                 yield channel.topic, msg.log_time, msg.publish_time, msg.data
@@ -206,7 +206,11 @@ def read_recording(path: str | Path, topics: list[str] | None = None) -> Recordi
 def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
     """The metadata records of a recording ({} when it has none or no summary)."""
     out: dict[str, dict[str, str]] = {}
-    with open(path, "rb") as fh:
+    try:
+        fh = open(path, "rb")
+    except OSError as exc:
+        raise RecordingError(f"cannot read {path}: {exc.strerror}") from None
+    with fh:
         try:
             for m in make_reader(fh).iter_metadata():
                 out[m.name] = dict(m.metadata)

@@ -113,3 +113,19 @@ def test_shipped_recordings_are_small_and_complete():
     files = {p.stem: p for p in (ROOT / "recordings").glob("*.mcap")}
     assert set(files) == set(SCENARIOS)
     assert sum(p.stat().st_size for p in files.values()) < 15 * 2**20
+
+
+@pytest.mark.parametrize("args, msg", [
+    (["replay", "/no/such.mcap"], "cannot read /no/such.mcap"),
+    (["msd", "/no/such.mcap", "--out", "{tmp}/o"], "cannot read /no/such.mcap"),
+    (["msd", "{root}/recordings/sensor-bias.mcap", "--out", "/proc/nope/o"], "cannot create /proc/nope/o"),
+    (["inspect", "{root}/README.md"], "not a readable MCAP file"),
+    (["teststand", "--scenario", "sensor-bias", "--speed", "0"], "--speed must be > 0"),
+    (["node", "--rerun", "bogus"], "rerun must be off"),
+    (["node", "--config", "/no/such.toml"], "cannot read config /no/such.toml"),
+])
+def test_commands_fail_with_one_line_on_bad_input(tmp_path, args, msg):
+    r = run_cli(*[a.format(tmp=tmp_path, root=ROOT) for a in args], timeout=120)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and msg in lines[0], r.stderr
