@@ -68,8 +68,14 @@ def measure(dt: float, seconds: float, tmp: Path, rate_hz: float | None) -> dict
                 sent[k] = time.monotonic_ns()
                 pub.put(p)
             t_pub = time.monotonic() - t0
-            st = wait_for(lambda: (s := query_json(sess, f"kfbank/{stand}/status"))["accepted"] >= len(payloads) and s,
-                          600, "the node to take every sample")
+            def done():
+                try:  # a node busy with a backlog may answer late: ask again
+                    s = query_json(sess, f"kfbank/{stand}/status")
+                except TimeoutError:
+                    return None
+                return s if s["accepted"] >= len(payloads) else None
+
+            st = wait_for(done, 600, "the node to take every sample")
             t_all = time.monotonic() - t0
         finally:
             sess.close()

@@ -254,12 +254,13 @@ class Node:
                     "state": session.declare_publisher(f"{base}/state"), "state_t": 0.0}
             session.declare_queryable(f"{base}/status", self._on_status)
             session.declare_queryable(f"{base}/hypotheses", self._on_hypotheses)
-            token = session.liveliness().declare_token(f"{base}/node/{self.id}")
             worker = threading.Thread(target=self._worker, args=(pubs,), name="kfbank-worker", daemon=True)
             worker.start()
             gc.collect()
             gc.freeze()  # long-lived objects out of the collector's way: shorter pauses
             sub = session.declare_subscriber(f"{base}/samples", self._on_sample)
+            # the token last: a client that sees it finds the subscriber in place
+            token = session.liveliness().declare_token(f"{base}/node/{self.id}")
             self.out(f"kfbank node {self.id}: stand {cfg.stand}, {len(self.hyps)} hypotheses, listening on "
                      f"{', '.join(cfg.listen) or '-'}, connecting to {', '.join(cfg.connect) or '-'}"
                      + (f", recording to {cfg.record_dir}" if cfg.record_dir else ""))

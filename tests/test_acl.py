@@ -3,6 +3,8 @@ an allow-list ACL under default deny. Only the stand's client may publish sample
 import json
 import textwrap
 
+import zenoh
+
 from services.recording import read_recording
 from services.teststand import scenario_payloads
 from services.zsession import open_session
@@ -52,10 +54,11 @@ def test_only_the_allowed_client_can_publish_samples(tmp_path):
         # both may ask for status: the sessions are up and authenticated
         wait_for(lambda: query_json(stand, f"kfbank/{STAND}/status", timeout=1.0), 20, "status for the stand")
         wait_for(lambda: query_json(viewer, f"kfbank/{STAND}/status", timeout=1.0), 20, "status for the viewer")
+        block = zenoh.CongestionControl.BLOCK
         for p in payloads[:5]:
-            viewer.put(f"kfbank/{STAND}/samples", p)  # denied by the ACL
+            viewer.put(f"kfbank/{STAND}/samples", p, congestion_control=block)  # denied by the ACL
         for p in payloads[5:]:
-            stand.put(f"kfbank/{STAND}/samples", p)
+            stand.put(f"kfbank/{STAND}/samples", p, congestion_control=block)
         st = wait_for(lambda: (s := query_json(stand, f"kfbank/{STAND}/status"))["accepted"] >= 5 and s, 20,
                       "the stand's samples")
     finally:

@@ -110,7 +110,7 @@ def test_dropouts_update_with_the_channels_present_and_gaps_predict():
     assert np.all(out3.ll == 0) and not np.allclose(st3.x, st2.x)
 
 
-@settings(max_examples=15, deadline=None)
+@settings(max_examples=15, deadline=None, derandomize=True)
 @given(perm=st.permutations(range(5)), mode=st.sampled_from(["constant-gain", "ekf"]))
 def test_reordering_hypotheses_reorders_outputs_and_nothing_else(perm, mode):
     engine = Turbofan()

@@ -79,3 +79,19 @@ def test_msd_command_on_the_shipped_recording(tmp_path):
         assert (tmp_path / "plots" / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     model = json.loads((tmp_path / "model.json").read_text())
     assert model["terms"][0]["term"] == "step(t-47.31)"
+
+
+def test_a_ramp_degradation_along_one_health_direction():
+    from kfbank.models import Hypothesis
+    from kfbank.sim import Change
+
+    sc = dataclasses.replace(get_scenario("hidden-power-extraction"), terms=(), duration=200.0,
+                             changes=(Change(Hypothesis("hpc", "health", "hpc_eta", -0.02), 63.7, ramp=True),))
+    r = run_scenario(sc, seed=3)
+    rep = analyze(Turbofan(), r.t, r.u[0], r.y[0], dt=0.015)
+    assert [(e.equation, e.kind) for e in rep.effects] == [("health:hpc_eta", "ramp")]
+    e = rep.effects[0]
+    assert e.ci95[0] <= -0.02 <= e.ci95[1], e
+    assert abs(e.t_change - 63.7) < 1.5
+    for ch in ("N2", "T3", "Ps3"):
+        assert rep.gap[ch]["after"] < 0.5 * rep.gap[ch]["before"]

@@ -6,6 +6,7 @@ import signal
 import threading
 
 import pytest
+import zenoh
 
 from services.recording import read_recording, recover
 from services.replay import replay
@@ -79,14 +80,14 @@ def test_malformed_payloads_are_rejected_recorded_and_the_node_stays_up(tmp_path
     with node(tmp_path, stand=STAND) as (proc, ep, rec_dir):
         sess = open_session(connect=[ep])
         try:
-            key = f"kfbank/{STAND}/samples"
+            pub = sess.declare_publisher(f"kfbank/{STAND}/samples", congestion_control=zenoh.CongestionControl.BLOCK)
             wait_for(lambda: list(sess.liveliness().get(f"kfbank/{STAND}/node/*", timeout=1.0)), 20, "node token")
-            sess.put(key, good[0])
+            pub.put(good[0])
             for raw, _ in MALFORMED:
-                sess.put(key, raw)
-            sess.put(key, good[1])
-            sess.put(key, good[1])  # a duplicate
-            sess.put(key, good[2])
+                pub.put(raw)
+            pub.put(good[1])
+            pub.put(good[1])  # a duplicate
+            pub.put(good[2])
             st = wait_for(lambda: (s := query_json(sess, f"kfbank/{STAND}/status"))["received"] == len(MALFORMED) + 4
                           and s["accepted"] + s["rejected"] == s["received"] and s, 30, "every payload handled")
         finally:
@@ -112,9 +113,10 @@ def test_kill_9_then_recover_gets_every_flushed_sample_back(tmp_path):
     with node(tmp_path, stand=STAND) as (proc, ep, rec_dir):
         sess = open_session(connect=[ep])
         try:
+            pub = sess.declare_publisher(f"kfbank/{STAND}/samples", congestion_control=zenoh.CongestionControl.BLOCK)
             wait_for(lambda: list(sess.liveliness().get(f"kfbank/{STAND}/node/*", timeout=1.0)), 20, "node token")
-            for p in payloads:
-                sess.put(f"kfbank/{STAND}/samples", p)
+            for p in payloads:  # BLOCK: losing samples is worse than slowing down
+                pub.put(p)
             wait_for(lambda: query_json(sess, f"kfbank/{STAND}/status")["accepted"] == 400, 30, "400 accepted")
             # the writer flushes about once a second: wait for two flush periods
             threading.Event().wait(2.5)

@@ -222,23 +222,30 @@ class Bank:
         return zoh(Fx, Fu, self.dt)
 
     def step(self, state: BankState, u: np.ndarray, y: np.ndarray,
-             mask: np.ndarray | None = None) -> tuple[BankState, StepOutput]:
+             mask: np.ndarray | None = None, *, known: tuple[np.ndarray, np.ndarray] | None = None
+             ) -> tuple[BankState, StepOutput]:
         """One sample: predict over the interval, update with the channels present.
 
         ``u`` (nu,), ``y`` (m,) as measured; ``mask`` (m,) True where y is present
-        (default: where y is finite)."""
+        (default: where y is finite). ``known``: (dx (n,), dy (m,)) effects known to be in
+        the data and not in the model (the gap workflow's found terms), added to every
+        filter's predicted state over this interval and predicted outputs."""
         u = np.array(u, float)
         y = np.asarray(y, float)
         if mask is None:
             mask = np.isfinite(y)
         mask = np.asarray(mask, bool)
         if self.config.mode == "ekf" or not mask.any():
-            return self._step_general(state, u, y, mask)
+            return self._step_general(state, u, y, mask, known)
         # constant gain: a handful of calls per sample, the arithmetic in compiled kernels
         uh = hold(state.u, u, self.M, self._mean_hold)
         xp = self.model.predict(state.x, uh, self.params, self.dt)
         U = np.repeat(u[None, :], self.M, axis=0)
+        if known is not None:
+            xp = xp + known[0]
         yhat = self.model.h(xp, U, self.params)
+        if known is not None:
+            yhat = yhat + known[1]
         band, changed = next_band(state.band, self.model.operating_point(xp, U),
                                   self.config.band_width, self.config.hysteresis)
         full = mask.all()
@@ -247,15 +254,19 @@ class Bank:
         P = self._band_prior(band) if changed else state.P
         return BankState(x, P, band, u, g if full else None), StepOutput(ll, nis, z, w, g.logdet)
 
-    def _step_general(self, state: BankState, u: np.ndarray, y: np.ndarray, mask: np.ndarray):
+    def _step_general(self, state: BankState, u: np.ndarray, y: np.ndarray, mask: np.ndarray, known=None):
         """EKF mode, and samples with nothing measured."""
         pred = self.predict(state, u)
+        if known is not None:
+            pred = pred._replace(x=pred.x + known[0])
         U = np.broadcast_to(u, (self.M, self.nu)).copy()
         z_full = np.full((self.M, self.m), np.nan)
         if not mask.any():  # nothing measured: the prediction stands
             return pred, StepOutput(np.zeros(self.M), np.zeros(self.M), z_full,
                                     np.zeros((self.M, 0)), np.zeros(self.M))
         yhat = self.model.h(pred.x, U, self.params)
+        if known is not None:
+            yhat = yhat + known[1]
         return self._ekf_update(pred, U, y, yhat, mask, z_full)
 
     def _band_prior(self, band: np.ndarray) -> np.ndarray:

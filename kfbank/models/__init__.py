@@ -8,7 +8,7 @@ from ._hypotheses import (
     hypotheses_to_data,
     load_hypotheses,
 )
-from ._protocol import Channel, Model, check_shape
+from ._protocol import Channel, Model, check_shape, rk4_predict
 from ._turbofan import NOISE_PROFILES, SENSOR_TAU, Turbofan, load_engine_data, load_health_data
 
 __all__ = sorted([
@@ -27,5 +27,6 @@ __all__ = sorted([
     "load_engine_data",
     "load_health_data",
     "load_hypotheses",
+    "rk4_predict",
     "zoh",
 ])

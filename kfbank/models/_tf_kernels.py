@@ -97,12 +97,8 @@ def ytrue_rows(x, u, p, ref, smin, smax, knots, dk, flat, dflat):
 def h_rows(x, u, p, ref, smin, smax, knots, dk, flat, dflat):
     """Measured outputs: true outputs, the temperatures from their sensor states, plus
     the sensor biases."""
-    M = x.shape[0]
-    out = np.empty((M, 8))
-    r = np.empty(flat.shape[1])
-    for m in range(M):
-        sched_row(_sigma(x[m, 0], ref, smin, smax), knots, dk, flat, dflat, r)
-        ytrue_row(x[m], u[m, 0], p[m], r, out[m])
+    out = ytrue_rows(x, u, p, ref, smin, smax, knots, dk, flat, dflat)
+    for m in range(x.shape[0]):
         out[m, 3] = x[m, 2]
         out[m, 5] = x[m, 3]
         out[m, 6] = x[m, 4]

@@ -27,7 +27,7 @@ from ..bank import Bank
 from ..models._discretize import zoh
 from ..models._hypotheses import Hypothesis
 from ._regress import stepwise
-from ._sensitivity import RAMP, SIGNAL, STEP, signatures
+from ._sensitivity import RAMP, SIGNAL, STEP, _block, forcing_series, signatures
 
 __all__ = ["Effect", "GapReport", "analyze"]
 
@@ -81,7 +81,9 @@ class _Cand:
     label: str = ""
 
 
-def _run_filter(model, t, u, y, dt):
+def _run_filter(model, t, u, y, dt, known=None):
+    """The nominal filter over the recording; ``known`` (dx (N, n), dy (N, m)): effects
+    already found, entered as known offsets (so the next round sees what is left)."""
     bank = Bank(model, (Hypothesis("nominal", "nominal"),), dt)
     N, m = y.shape
     st = bank.init(u[0], y[0])
@@ -92,7 +94,7 @@ def _run_filter(model, t, u, y, dt):
     xs[0] = st.x[0]
     band[0] = st.band[0]
     for k in range(1, N):
-        st, out = bank.step(st, u[k], y[k])
+        st, out = bank.step(st, u[k], y[k], known=None if known is None else (known[0][k], known[1][k]))
         band[k] = st.band[0]
         xs[k] = st.x[0]
         if out.w.shape[1] == m:
@@ -227,82 +229,140 @@ def _ljung_box(x, lags=20):
     return float(stats.chi2.sf(q, lags))
 
 
-def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fit_fraction: float = 0.7,
-            max_terms: int = 6) -> GapReport:
-    t, u, y = np.asarray(t, float), np.asarray(u, float), np.asarray(y, float)
-    bank, bidx, A, G, H, K, W, w, xs, valid = _run_filter(model, t, u, y, dt)
-    cands, sigs = _candidates(model, bank, t, u, y, xs, grid_s)
+def _known(terms, t, dt, bidx, G, sigs, n, m):
+    """Per-sample offsets of found terms with their coefficients: the state effect over
+    the interval before sample k (through that band's ZOH) and the output effect at k."""
     N = len(t)
+    dx, dy = np.zeros((N, n)), np.zeros((N, m))
+    for c, theta in terms:
+        a, cc = forcing_series(c.shape, c.tau, t, dt, sigs[c.sig])
+        dx[1:] += theta * np.einsum("kij,j->ki", G[bidx[:-1]], c.fvec) * a[:-1, None]
+        dy += theta * c.hvec[None, :] * cc[:, None]
+    return dx, dy
+
+
+def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fit_fraction: float = 0.7,
+            max_terms: int = 6, rounds: int = 3) -> GapReport:
+    """Find the terms the model is missing (see the module docstring). Each round runs the
+    filter with the terms found so far entered as known effects, re-estimates their
+    coefficients on what is left (a correction, so the linearization of a large effect
+    does not leave a residue that looks like other terms) and adds new terms if any pass."""
+    t, u, y = np.asarray(t, float), np.asarray(u, float), np.asarray(y, float)
+    N, m = y.shape
+    n = len(model.states)
     k_fit = int(N * fit_fraction)
-    fit = valid.copy()
-    fit[k_fit:] = False
-    val = valid.copy()
-    val[:k_fit] = False
-    args = (t, dt, bidx, A, G, H, K, W)
-    XtX, Xtw, wtw, n_obs = signatures(*args, *_pack(cands), sigs, w, fit)
-    res = stepwise(XtX, Xtw, wtw, n_obs, alpha=alpha, max_terms=max_terms)
-    chosen = [cands[i] for i in res.selected]
+    known: list[tuple[_Cand, float]] = []
+    library = sigs = None
+    f_crit = None
+    path: tuple = ()
+    for _round in range(rounds):
+        kx = None
+        if known:
+            kx = _known(known, t, dt, bidx, G, sigs, n, m)
+        bank, bidx, A, G, H, K, W, w, xs, valid = _run_filter(model, t, u, y, dt, kx)
+        if library is None:
+            library, sigs = _candidates(model, bank, t, u, y, xs, grid_s)
+        fit = valid.copy()
+        fit[k_fit:] = False
+        val = valid.copy()
+        val[:k_fit] = False
+        args = (t, dt, bidx, A, G, H, K, W)
+        cands = [c for c, _ in known] + library
+        XtX, Xtw, wtw, n_obs = signatures(*args, *_pack(cands), sigs, w, fit)
+        res = stepwise(XtX, Xtw, wtw, n_obs, alpha=alpha, max_terms=max_terms, include=tuple(range(len(known))))
+        f_crit = stats.f.isf(alpha, 1, max(n_obs - max_terms - 1, 1))
+        if _round == 0:
+            path = res.path
+        new = [cands[i] for i in res.selected if i >= len(known)]
+        chosen = [c for c, _ in known] + new
+        base = np.array([th for _, th in known] + [0.0] * len(new))
 
-    def refit(cs):
-        X2, Xw2, ww2, n2 = signatures(*args, *_pack(cs), sigs, w, fit)
-        beta = np.linalg.solve(X2, Xw2)
-        return ww2 - float(beta @ Xw2), X2, Xw2
+        def refit(cs):
+            X2, Xw2, ww2, _ = signatures(*args, *_pack(cs), sigs, w, fit)
+            beta = np.linalg.solve(X2, Xw2)
+            return ww2 - float(beta @ Xw2), X2, Xw2
 
-    # refine the change times of steps and ramps around their knot
-    for c in chosen:
-        if c.shape in (STEP, RAMP):
-            lo, hi = c.tau - grid_s, c.tau + grid_s
+        for c in new:  # refine the change times of new steps and ramps around their knot
+            if c.shape in (STEP, RAMP):
+                def rss_at(tau, c=c):
+                    c.tau = float(tau)
+                    return refit(chosen)[0]
 
-            def rss_at(tau, c=c):
-                c.tau = float(tau)
-                return refit(chosen)[0]
-
-            r = minimize_scalar(rss_at, bounds=(lo, hi), method="bounded", options={"xatol": 1e-3})
-            c.tau = float(r.x)
-    # after refinement, drop what no longer passes the entry level (one at a time)
-    f_crit = stats.f.isf(alpha, 1, max(n_obs - max_terms - 1, 1))
-    while chosen:
-        rss, X2, Xw2 = refit(chosen)
-        beta = np.linalg.solve(X2, Xw2)
-        s2 = rss / max(n_obs - len(chosen), 1)
-        fpar = beta ** 2 / (s2 * np.diag(np.linalg.inv(X2)))
-        worst = int(np.argmin(fpar))
-        if fpar[worst] >= f_crit:
+                r = minimize_scalar(rss_at, bounds=(c.tau - grid_s, c.tau + grid_s), method="bounded",
+                                    options={"xatol": 1e-3})
+                c.tau = float(r.x)
+        # drop new terms that no longer pass after refinement (one at a time)
+        while new:
+            rss, X2, Xw2 = refit(chosen)
+            beta = np.linalg.solve(X2, Xw2)
+            s2 = rss / max(n_obs - len(chosen), 1)
+            fpar = beta ** 2 / (s2 * np.diag(np.linalg.inv(X2)))
+            i_new = [i for i in range(len(known), len(chosen))]
+            worst = min(i_new, key=lambda i: fpar[i])
+            if fpar[worst] >= f_crit:
+                break
+            new.remove(chosen[worst])
+            chosen.pop(worst)
+            base = np.delete(base, worst)
+        if not chosen:
             break
-        chosen.pop(worst)
-    effects = []
-    if chosen:
         rss, X2, Xw2 = refit(chosen)
         beta = np.linalg.solve(X2, Xw2)
-        s2 = rss / max(n_obs - len(chosen), 1)
+        known = [(c, float(base[i] + beta[i])) for i, c in enumerate(chosen)]
+        if not new:
+            break
+    # final round's fit: coefficients are the accumulated ones; intervals and F from the
+    # last regression (on what was left with the terms entered)
+    effects = []
+    while known:
+        kx = _known(known, t, dt, bidx, G, sigs, n, m)
+        bank, bidx, A, G, H, K, W, w, xs, valid = _run_filter(model, t, u, y, dt, kx)
+        fit = valid.copy()
+        fit[k_fit:] = False
+        val = valid.copy()
+        val[:k_fit] = False
+        args = (t, dt, bidx, A, G, H, K, W)
+        cs = [c for c, _ in known]
+        X2, Xw2, ww2, n2 = signatures(*args, *_pack(cs), sigs, w, fit)
+        corr = np.linalg.solve(X2, Xw2)
+        rss = ww2 - float(corr @ Xw2)
+        s2 = rss / max(n2 - len(cs), 1)
         cov = s2 * np.linalg.inv(X2)
-        for i, c in enumerate(chosen):
-            se = math.sqrt(cov[i, i])
-            effects.append(_describe(c, float(beta[i]), se, float(beta[i] ** 2 / cov[i, i])))
-    # gap before/after on the validation segment, per channel, in channel units
-    m = y.shape[1]
+        coefs = np.array([th for _, th in known]) + corr
+        fs = coefs ** 2 / np.diag(cov)  # each term's whole coefficient against its standard error
+        worst = int(np.argmin(fs))
+        if fs[worst] < f_crit:  # a term that only absorbed another's linearization error
+            known.pop(worst)
+            continue
+        for i, c in enumerate(cs):
+            effects.append(_describe(c, float(coefs[i]), math.sqrt(cov[i, i]), float(fs[i])))
+        w_after = w - (corr @ _signature_rows(args, cs, sigs, N, m)).reshape(N, m)
+        w_before = _run_filter(model, t, u, y, dt)[7]
+        break
+    if not known:
+        bank, bidx, A, G, H, K, W, w, xs, valid = _run_filter(model, t, u, y, dt)
+        val = valid.copy()
+        val[:k_fit] = False
+        w_before = w_after = w
     outs = [o.name for o in model.outputs]
-    p_ = len(chosen)
     gap = {}
+    wp = float("nan")
     if val.any():
-        e_state = np.zeros((max(p_, 1), A.shape[1]))
-        Z = np.zeros((max(p_, 1), N * m))
-        if p_:
-            fv, hv, kind, tau, sig = _pack(chosen)
-            from ._sensitivity import _block
-            _block(0, N, t, dt, bidx, A, G, H, K, W, fv, hv, kind, tau, sig, sigs, e_state, Z)
-        resid_after = w.reshape(-1) - (beta @ Z[:p_] if p_ else 0.0)
-        wa = resid_after.reshape(N, m)
         for j, o in enumerate(outs):
-            # whitened units back to the channel: scale by the band's sqrt(S_jj) ~ 1 / W_jj
             sd = 1.0 / W[bidx[val], j, j]
-            gap[o] = {"before": float(np.sqrt(np.mean((w[val, j] * sd) ** 2))),
-                      "after": float(np.sqrt(np.mean((wa[val, j] * sd) ** 2)))}
+            gap[o] = {"before": float(np.sqrt(np.mean((w_before[val, j] * sd) ** 2))),
+                      "after": float(np.sqrt(np.mean((w_after[val, j] * sd) ** 2)))}
         worst = max(range(m), key=lambda j: gap[outs[j]]["before"] / max(gap[outs[j]]["after"], 1e-12))
-        wp = _ljung_box(wa[val, worst])
-    else:
-        wp = float("nan")
+        wp = _ljung_box(w_after[val, worst])
     validation = {"t_start": float(t[k_fit]) if k_fit < N else None, "t_end": float(t[-1]), "whiteness_p": wp}
-    series = {"t": t, "before": w, "after": wa if val.any() else w, "channels": outs,
+    series = {"t": t, "before": w_before, "after": w_after, "channels": outs,
               "sd": 1.0 / np.array([W[bidx, j, j] for j in range(m)]).T}
-    return GapReport(tuple(effects), gap, validation, res.path, len(cands), series)
+    return GapReport(tuple(effects), gap, validation, path, len(library), series)
+
+
+def _signature_rows(args, cs, sigs, N, m):
+    fv, hv, kind, tau, sig = _pack(cs)
+    e_state = np.zeros((len(cs), args[3].shape[1]))
+    Z = np.zeros((len(cs), N * m))
+    _block(0, N, *args, fv, hv, kind, tau, sig, sigs, e_state, Z)
+    return Z

@@ -37,18 +37,22 @@ def _fit(XtX, Xty, idx):
 
 
 def stepwise(XtX: np.ndarray, Xty: np.ndarray, yty: float, n_obs: int, *, alpha: float = 1e-6,
-             max_terms: int = 12, sigma2: float | None = None) -> StepwiseResult:
+             max_terms: int = 12, sigma2: float | None = None, include: tuple[int, ...] = ()) -> StepwiseResult:
     """Forward stepwise selection by partial F (ranked by F, not p-value), each entry
     tested at level ``alpha``, with a backward removal check after every entry.
 
-    ``sigma2``: known noise variance (1 for whitened innovations); else estimated."""
+    ``sigma2``: known noise variance (1 for whitened innovations); else estimated.
+    ``include``: terms kept in the model from the start (never removed)."""
     p = XtX.shape[0]
-    sel: list[int] = []
+    sel: list[int] = list(include)
     rss = yty
+    if sel:
+        beta, _ = _fit(XtX, Xty, sel)
+        rss = yty - float(beta @ Xty[sel])
     path = []
     f_crit = stats.f.isf(alpha, 1, max(n_obs - max_terms - 1, 1))
     diag = np.diag(XtX).copy()
-    for _ in range(max_terms):
+    for _ in range(max_terms - len(sel)):
         best, best_f, best_rss = -1, 0.0, rss
         for j in range(p):
             if j in sel or diag[j] <= 0:
@@ -78,7 +82,10 @@ def stepwise(XtX: np.ndarray, Xty: np.ndarray, yty: float, n_obs: int, *, alpha:
             s2 = sigma2 if sigma2 is not None else rss / (n_obs - len(sel))
             inv_diag = np.sum(np.linalg.solve(L, np.eye(len(sel))) ** 2, axis=0)
             fpar = beta ** 2 / (s2 * inv_diag)
-            worst = int(np.argmin(fpar))
+            free = [i for i in range(len(sel)) if sel[i] not in include]
+            if not free:
+                break
+            worst = min(free, key=lambda i: fpar[i])
             if fpar[worst] >= f_crit:
                 break
             sel.pop(worst)

@@ -22,6 +22,31 @@ STEP, RAMP, SIGNAL = 0, 1, 2
 
 
 @njit(cache=True)
+def forcing(kind, tau, tk, dt, sig):
+    """(a, c) of a term at sample time tk: its state forcing averaged over (tk, tk + dt]
+    and its output offset at tk. The one place the term shapes are written."""
+    if kind == STEP:
+        a = (tk + dt - max(tau, tk)) / dt
+        a = 0.0 if a < 0.0 else (1.0 if a > 1.0 else a)
+        return a, (1.0 if tk >= tau else 0.0)
+    if kind == RAMP:
+        a = tk + 0.5 * dt - tau
+        c = tk - tau
+        return (a if a > 0.0 else 0.0), (c if c > 0.0 else 0.0)
+    return sig, sig
+
+
+@njit(cache=True)
+def forcing_series(kind, tau, t, dt, signal):
+    N = t.shape[0]
+    a = np.empty(N)
+    c = np.empty(N)
+    for k in range(N):
+        a[k], c[k] = forcing(kind, tau, t[k], dt, signal[k])
+    return a, c
+
+
+@njit(cache=True)
 def _block(k0, k1, t, dt, band, A, G, H, K, W, fvec, hvec, kind, tau, sig_idx, signals, e, out):
     """Whitened signatures of every candidate for samples k0..k1-1 into out (p, (k1-k0)*m);
     e (p, n) carries the error states across blocks."""
@@ -33,19 +58,7 @@ def _block(k0, k1, t, dt, band, A, G, H, K, W, fvec, hvec, kind, tau, sig_idx, s
         bi = band[k]
         tk = t[k]
         for c in range(p):
-            # forcing over (t_k, t_k + dt] and output offset at t_k
-            if kind[c] == STEP:
-                a = (tk + dt - max(tau[c], tk)) / dt
-                a = 0.0 if a < 0.0 else (1.0 if a > 1.0 else a)
-                cc = 1.0 if tk >= tau[c] else 0.0
-            elif kind[c] == RAMP:
-                a = tk + 0.5 * dt - tau[c]
-                a = a if a > 0.0 else 0.0
-                cc = tk - tau[c]
-                cc = cc if cc > 0.0 else 0.0
-            else:
-                a = signals[sig_idx[c], k]
-                cc = a
+            a, cc = forcing(kind[c], tau[c], tk, dt, signals[sig_idx[c], k])
             for i in range(m):
                 acc = hvec[c, i] * cc
                 for j in range(n):
