@@ -85,7 +85,6 @@ def _node_config(args):
 
 
 def _cmd_node(args) -> int:
-    import json
     import signal
 
     from .node import Node

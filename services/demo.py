@@ -3,7 +3,6 @@ talking zenoh), a scripted fault, the detection with its delay, the recording.""
 from __future__ import annotations
 
 import json
-import os
 import signal
 import socket
 import subprocess

@@ -1,7 +1,6 @@
 """`kfbank inspect`: a human summary of a recording."""
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 

@@ -1,6 +1,5 @@
 """Start and stop `kfbank node` processes for tests; every wait has a timeout."""
 import json
-import os
 import queue
 import signal
 import socket

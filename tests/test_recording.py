@@ -2,7 +2,6 @@
 the shipped recordings regenerate byte for byte."""
 import io
 import json
-from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader

@@ -253,6 +253,7 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
     k_fit = int(N * fit_fraction)
     known: list[tuple[_Cand, float]] = []
     library = sigs = None
+    bidx = G = None  # the previous round's bands and ZOH tables
     f_crit = None
     path: tuple = ()
     for _round in range(rounds):

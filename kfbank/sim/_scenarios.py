@@ -47,11 +47,9 @@ class Scenario:
         bt, bw = zip(*self.profile)
         base = np.interp(t, bt, bw)
         rng = np.random.default_rng([self.seed if seed is None else seed, 7919])
-        prbs = np.zeros(K)
-        level, t_next = 1.0, 5.0
-        # switching times drawn in continuous time, so the excitation is the same
-        # signal at any sample time
-        switches, tt = [], t_next
+        # switching times drawn in continuous time from 5 s on, so the excitation is the
+        # same signal at any sample time
+        switches, tt = [], 5.0
         while tt < self.duration:
             switches.append(tt)
             tt += rng.uniform(*self.dwell)
