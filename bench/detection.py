@@ -101,6 +101,7 @@ def main():
     h = threshold_for_rate(RATE, DT, len(hyps))
     ratios, ratios_h, isolated, missed = [], [], 0, 0
     confused = []
+    family: dict[str, list[float]] = {}
     worst = []
     for wf in levels:
         x_eq = engine.equilibrium(wf)
@@ -130,6 +131,7 @@ def main():
                     ratios.append(delay / d_opt)
                     ratios_h.append(delay / d_h)
                     worst.append((delay / d_opt, hyps[j].name, wf))
+                    family.setdefault(hyps[j].kind, []).append(delay / d_opt)
     n_runs = len(levels) * len(faults) * len(onsets)
     iso_pct = 100.0 * isolated / n_runs
     mean_ratio = float(np.mean(ratios)) if ratios else math.inf
@@ -161,6 +163,8 @@ def main():
     row("missed changes", f"{missed:8d} of {n_runs}", "", "")
     row(f"false alarms on {hours:.1f} h nominal", f"{fa:8d} ({fa_rate:.2f}/h)", f"set rate {RATE}/h",
         verdict(fa_rate, RATE, False) if hours >= 10 else "(too short to verify the rate)")
+    for kind, rs in sorted(family.items()):
+        row(f"  {kind}: mean delay / optimal", f"{np.mean(rs):8.2f}", f"{len(rs)} runs", "")
     worst.sort(reverse=True)
     for r_, name, wf in worst[:3]:
         print(f"    slowest relative to optimum: {name} at Wf {wf}: {r_:.2f}x")
@@ -170,7 +174,8 @@ def main():
     emit("detection", {"delay_over_optimal": mean_ratio, "delay_over_threshold_optimal": mean_ratio_h,
                        "isolation_pct": iso_pct, "missed": missed, "runs": n_runs,
                        "false_alarms": fa, "nominal_hours": hours, "false_alarms_per_hour": fa_rate,
-                       "set_rate_per_hour": RATE, "quick": a.quick})
+                       "set_rate_per_hour": RATE, "quick": a.quick,
+                       "delay_over_optimal_by_kind": {k: float(np.mean(v)) for k, v in family.items()}})
 
 
 if __name__ == "__main__":

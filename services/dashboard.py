@@ -7,6 +7,15 @@ detections as a text log. The blueprint is code (below). Live logging is decimat
 """
 from __future__ import annotations
 
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from urllib.parse import quote
+
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
@@ -42,6 +51,8 @@ class Dashboard:
         self.period = 1.0 / rate_hz
         self._next_t = -np.inf
         self._active = None
+        self._viewer = None
+        self.url = None
         rec.log("/innovations", rr.SeriesLines(names=self.outputs), static=True)
         rec.log("/log_posterior", rr.SeriesLines(names=self.names), static=True)
         rec.log("/cusum", rr.SeriesLines(names=self.names), static=True)
@@ -50,7 +61,8 @@ class Dashboard:
     def from_spec(cls, spec: str, names, outputs, *, out=print, application: str = "kfbank",
                   footer: bool = False) -> "Dashboard":
         """``save:PATH`` (footerless by default: flat memory on a long-running node),
-        ``connect:URL``, ``serve`` or ``serve:PORT`` (gRPC on 127.0.0.1)."""
+        ``connect:URL``, ``serve`` or ``serve:PORT`` (a web viewer on 127.0.0.1:PORT,
+        default 9090, and its gRPC proxy on a free port; the URL is printed)."""
         rec = rr.RecordingStream(application)
         bp = blueprint(outputs)
         if spec.startswith("save:"):
@@ -58,11 +70,23 @@ class Dashboard:
         elif spec.startswith("connect:"):
             rec.connect_grpc(spec[8:], default_blueprint=bp)
         elif spec == "serve" or spec.startswith("serve:"):
-            port = int(spec[6:]) if spec.startswith("serve:") else 9876
-            sink = rr.GrpcServerSink(bind_ip="127.0.0.1", port=port, server_memory_limit=SERVER_MEMORY_LIMIT)
-            rec.set_sinks(sink)
-            rec.send_blueprint(bp)
-            out(f"rerun: gRPC server at {sink.uri}; web viewer: rerun --web-viewer --bind 127.0.0.1 {sink.uri}")
+            # the rerun CLI hosts the gRPC proxy and the web viewer, both on 127.0.0.1 (the SDK's
+            # own serve helpers bind every interface); the node streams to it
+            web = int(spec[6:]) if spec.startswith("serve:") else 9090
+            grpc = _free_port()
+            viewer = subprocess.Popen(
+                [str(Path(sys.executable).with_name("rerun")), "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc),
+                 "--web-viewer-port", str(web), "--server-memory-limit", SERVER_MEMORY_LIMIT],
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+            proxy = f"rerun+http://127.0.0.1:{grpc}/proxy"
+            _wait_port(grpc, viewer)
+            rec.connect_grpc(proxy, default_blueprint=bp)
+            url = f"http://127.0.0.1:{web}/?url={quote(proxy, safe='')}"
+            out(f"rerun: web viewer at {url}")
+            dash = cls(rec, names, outputs)
+            dash._viewer = viewer
+            dash.url = url
+            return dash
         else:
             raise ConfigError(f"rerun must be off, save:PATH, serve or connect:URL, got {spec!r}")
         return cls(rec, names, outputs)
@@ -95,3 +119,33 @@ class Dashboard:
     def close(self) -> None:
         self.rec.flush()
         self.rec.disconnect()
+        if self._viewer is not None:  # the viewer we started: its whole process group
+            for sig in (signal.SIGTERM, signal.SIGKILL):
+                try:
+                    os.killpg(self._viewer.pid, sig)
+                    self._viewer.wait(timeout=10)
+                    break
+                except ProcessLookupError:
+                    break
+                except subprocess.TimeoutExpired:
+                    continue
+            self._viewer = None
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait_port(port: int, proc, timeout: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise ConfigError("the rerun web viewer exited at start")
+        with socket.socket() as s:
+            s.settimeout(0.2)
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.1)
+    raise ConfigError(f"the rerun web viewer did not listen on 127.0.0.1:{port} within {timeout:.0f} s")

@@ -98,3 +98,24 @@ def _group_alive(pgid: int) -> bool:
             return False
         time.sleep(0.1)
     return True
+
+
+def test_node_serve_mode_hosts_the_web_viewer_on_loopback(tmp_path):
+    import urllib.request
+
+    from nodeutil import node
+
+    web = free_port()
+    with node(tmp_path, "--rerun", f"serve:{web}", stand="wv-1") as (proc, ep, rec):
+        # printed before the node's ready line, which the fixture waited for
+        line = next(ln for ln in proc.all if "rerun: web viewer at" in ln)
+        url = line.split("web viewer at", 1)[1].strip()
+        assert url.startswith(f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A")
+        with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10) as r:
+            assert b"Rerun" in r.read()
+        assert proc.stop() == 0
+    # the viewer the node started is gone with it
+    import socket
+
+    with socket.socket() as s:
+        assert s.connect_ex(("127.0.0.1", web)) != 0
