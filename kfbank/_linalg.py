@@ -11,7 +11,7 @@ from numba import njit
 
 from ._errors import DimensionError, NumericalError
 
-__all__ = ["LOG_2PI", "chol", "chol_logdet", "chol_solve", "gauss_logpdf", "logpdf_white_row", "logpdf_whitened",
+__all__ = ["LOG_2PI", "chol", "chol_logdet", "chol_solve", "logpdf_white_row", "logpdf_whitened",
            "symmetrize", "tri_inverse", "whiten"]
 
 LOG_2PI = float(np.log(2.0 * np.pi))
@@ -45,14 +45,6 @@ def chol_solve(L: np.ndarray, B: np.ndarray) -> np.ndarray:
     Z = np.linalg.solve(L, Bm)
     X = np.linalg.solve(np.swapaxes(L, -1, -2), Z)
     return X[..., 0] if vec else X
-
-
-def gauss_logpdf(nu: np.ndarray, L: np.ndarray, logdet: np.ndarray | None = None) -> np.ndarray:
-    """log N(nu; 0, S) with S = L L^T, over a leading batch axis.
-
-    The innovation log-likelihood of every filter in kfbank is this function.
-    """
-    return logpdf_whitened(whiten(L, nu), chol_logdet(L) if logdet is None else logdet)
 
 
 def whiten(L: np.ndarray, nu: np.ndarray) -> np.ndarray:

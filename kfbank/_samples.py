@@ -15,7 +15,7 @@ from typing import Iterator
 from ._errors import KfbankError
 from .sim._truth import SimResult
 
-__all__ = ["MAX_PAYLOAD", "RejectedPayload", "Sample", "decode_sample", "encode_samples", "sample_dict"]
+__all__ = ["MAX_PAYLOAD", "RejectedPayload", "Sample", "decode_sample", "encode_samples"]
 
 MAX_PAYLOAD = 64 * 1024  # bytes; a sample is about 200
 
@@ -85,10 +85,6 @@ def decode_sample(raw: bytes | str, *, stand: str | None, inputs: tuple[str, ...
 
 def _decimals(res: float) -> int:
     return max(0, -int(round(math.log10(res))))
-
-
-def sample_dict(stand: str, seq: int, t: float, u: dict, y: dict) -> dict:
-    return {"stand": stand, "seq": int(seq), "t": t, "u": u, "y": y}
 
 
 def encode_samples(run: SimResult, stand: str, *, index: int = 0, t0: float = 0.0) -> Iterator[tuple[int, float, bytes]]:

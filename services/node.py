@@ -98,9 +98,6 @@ class RotatingRecorder:
             self.counts[topic] = self.counts.get(topic, 0) + 1
             self._tick()
 
-    def tick(self) -> None:  # kept for callers; flushing is the writer thread's job
-        pass
-
     def close(self) -> None:
         if self._rec is None:
             return
@@ -223,14 +220,10 @@ class Node:
             except queue.Empty:
                 if self.stop.is_set():
                     break
-                if self.recorder:
-                    self.recorder.tick()
                 continue
             self._handle(recv_ns, raw, pubs)
             if self.overflow:
                 self._drain_overflow()
-            if self.recorder:
-                self.recorder.tick()
         self._drain_overflow()
 
     # ---- lifecycle -----------------------------------------------------------------

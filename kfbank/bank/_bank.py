@@ -120,7 +120,6 @@ class Bank:
         self._band_P: dict[int, np.ndarray] = {}
         self._band_lin: dict[int, tuple] = {}
         self._gains: dict[tuple, _Gains] = {}
-        self._all = np.ones(self.m, bool)
         self._mean_hold = self.config.input_hold == "mean"
 
     # ---- gain schedule ---------------------------------------------------------
