@@ -27,7 +27,7 @@ from .._errors import ConfigError, NumericalError
 from .._linalg import chol, chol_logdet, chol_solve, logpdf_whitened, symmetrize, tri_inverse, whiten
 from ..models._discretize import check_dt, zoh
 from ..models._hypotheses import Hypothesis
-from ._kernels import cg_update, hold, next_band
+from ._kernels import cg_update, hold, inputs, next_band
 
 __all__ = ["Bank", "BankConfig", "BankState", "StepOutput"]
 
@@ -121,6 +121,7 @@ class Bank:
         self._band_lin: dict[int, tuple] = {}
         self._gains: dict[tuple, _Gains] = {}
         self._mean_hold = self.config.input_hold == "mean"
+        self._scheduled = bool(getattr(model, "scheduled", True))
 
     # ---- gain schedule ---------------------------------------------------------
     def band_of(self, sigma: np.ndarray) -> np.ndarray:
@@ -231,23 +232,24 @@ class Bank:
         filter's predicted state over this interval and predicted outputs."""
         u = np.array(u, float)
         y = np.asarray(y, float)
-        if mask is None:
-            mask = np.isfinite(y)
-        mask = np.asarray(mask, bool)
-        if self.config.mode == "ekf" or not mask.any():
+        mask = np.isfinite(y) if mask is None else np.asarray(mask, bool)
+        present = np.count_nonzero(mask)
+        if self.config.mode == "ekf" or present == 0:
             return self._step_general(state, u, y, mask, known)
         # constant gain: a handful of calls per sample, the arithmetic in compiled kernels
-        uh = hold(state.u, u, self.M, self._mean_hold)
+        uh, U = inputs(state.u, u, self.M, self._mean_hold)
         xp = self.model.predict(state.x, uh, self.params, self.dt)
-        U = np.repeat(u[None, :], self.M, axis=0)
         if known is not None:
             xp = xp + known[0]
         yhat = self.model.h(xp, U, self.params)
         if known is not None:
             yhat = yhat + known[1]
-        band, changed = next_band(state.band, self.model.operating_point(xp, U),
-                                  self.config.band_width, self.config.hysteresis)
-        full = mask.all()
+        if self._scheduled:
+            band, changed = next_band(state.band, self.model.operating_point(xp, U),
+                                      self.config.band_width, self.config.hysteresis)
+        else:  # a model without a schedule has one band
+            band, changed = state.band, False
+        full = present == self.m
         g = state.gains if (full and not changed and state.gains is not None) else self._gains_for(band, mask)
         x, ll, nis, w, z = cg_update(xp, yhat, y, g.idx, g.K, g.W, g.logdet, g.sd, self.m)
         P = self._band_prior(band) if changed else state.P

@@ -21,6 +21,12 @@ def hold(u_prev, u, M, mean):
 
 
 @njit(cache=True)
+def inputs(u_prev, u, M, mean):
+    """(the input over the interval, the input at the sample) for every filter."""
+    return hold(u_prev, u, M, mean), hold(u, u, M, False)
+
+
+@njit(cache=True)
 def next_band(band, sigma, width, hyst):
     """Gain-schedule band of every filter: kept while sigma stays within its band widened
     by the hysteresis, else the band sigma is in. Returns (bands, changed)."""

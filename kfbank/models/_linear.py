@@ -43,6 +43,8 @@ def _affine_rows(x, u, p, A, B, G, nu, n, off):
 
 
 class LinearModel:
+    scheduled = False  # one operating point: the bank keeps one band
+
     def __init__(self, A, B, C, D=None, *, Q, R, discrete: bool = False, name: str = "linear",
                  states=None, inputs=None, outputs=None, input_noise=None) -> None:
         A = np.asarray(A, float); B = np.asarray(B, float); C = np.asarray(C, float)
@@ -64,6 +66,8 @@ class LinearModel:
                             + tuple(f"bias_{c.name}" for c in self.outputs))
         self._n, self._nu, self._m = n, nu, m
         self._eye_n, self._eye_m = np.eye(n), np.eye(m)
+        self._op: dict[int, np.ndarray] = {}
+        self._pred: dict[float, tuple] = {}
         self._zoh: dict[float, tuple[np.ndarray, np.ndarray]] = {}
 
     def f(self, x, u, p):
@@ -91,10 +95,13 @@ class LinearModel:
         return self._zoh[dt]
 
     def predict(self, x, u, p, dt):
-        Ad, Bd = self.discrete_matrices(dt)
-        # the state offset dx is a constant input: through the same ZOH as B
-        Gd = self._eye_n if self.discrete else self.discrete_matrices_offset(dt)[1]
-        return _affine_rows(x, u, p, Ad, Bd, Gd, self._nu, self._n, self._nu)
+        mats = self._pred.get(dt)
+        if mats is None:
+            Ad, Bd = self.discrete_matrices(dt)
+            # the state offset dx is a constant input: through the same ZOH as B
+            Gd = self._eye_n if self.discrete else self.discrete_matrices_offset(dt)[1]
+            mats = self._pred[dt] = (Ad, Bd, Gd)
+        return _affine_rows(x, u, p, *mats, self._nu, self._n, self._nu)
 
     def discrete_matrices_offset(self, dt: float):
         key = ("offset", dt)
@@ -113,7 +120,12 @@ class LinearModel:
         return self.Ru
 
     def operating_point(self, x, u=None):
-        return np.zeros(np.asarray(x).shape[0])
+        """No schedule: one band. (A cached array; callers do not write to it.)"""
+        M = np.asarray(x).shape[0]
+        op = self._op.get(M)
+        if op is None:
+            op = self._op[M] = np.zeros(M)
+        return op
 
     def schedule_point(self, sigma: float):
         return np.zeros(self._n), np.zeros(self._nu)

@@ -19,6 +19,7 @@ Conventions (one shape per quantity):
 - ``predict(x, u, p, dt)`` -> (M, n) the state after dt with u held (the discrete
   transition the filters use); ``rk4_predict`` serves models without a closed form.
 - ``initial_state(u, y)`` -> (n,) a starting state from the first sample.
+- optional ``scheduled = False``: the model has no operating-point schedule (one band).
 """
 from __future__ import annotations
 
