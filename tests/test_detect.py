@@ -102,3 +102,37 @@ def test_each_scenario_gives_the_right_events_in_time(name):
     assert m["processed"] == m["samples"] == 16001 or name == "nominal-cycle"
     if EXPECT[name]:
         assert m["false_alarms"] == 0 and m["isolated"] == len(EXPECT[name])
+
+
+def _stream(det, lls):
+    st = det.init(0.0)
+    for k, ll in enumerate(lls, start=1):
+        st, ev = det.step(st, np.asarray(ll, float), float(k), k)
+        if ev is not None:
+            return ev
+    return None
+
+
+def test_isolation_waits_until_the_declared_model_beats_every_other():
+    # after the change, A fits a little better than B for 10 samples, then B (the truth) wins
+    lls = [[0.0, 0.0, 0.0]] * 50 + [[0.0, 2.0, 1.8]] * 10 + [[0.0, -2.0, 2.0]] * 40
+    names = ["nominal", "A", "B"]
+    rate = 3600.0 / (math.exp(10.0 - math.log(2)) * 1.0)  # h = 10 nats with M = 3
+    plain = Detector(names, 1.0, false_alarms_per_hour=rate, warmup_s=0.0, isolation_nats=0.0)
+    assert plain.h == pytest.approx(10.0)
+    assert _stream(plain, lls).to == "A"  # first across h
+    # (dt is 1 s here: give the isolation 20 samples, as 1 s gives 67 at the stand's rate)
+    isolating = Detector(names, 1.0, false_alarms_per_hour=rate, warmup_s=0.0, isolation_wait_s=20.0)
+    ev = _stream(isolating, lls)
+    assert ev.to == "B" and ev.t_onset == pytest.approx(50.0) and ev.t_detect == pytest.approx(62.0)
+    # and if it never isolates within the wait, the best separated one is declared
+    hurried = Detector(names, 1.0, false_alarms_per_hour=rate, warmup_s=0.0, isolation_wait_s=1.0)
+    assert _stream(hurried, lls).t_detect == pytest.approx(56.0)
+
+
+def test_nothing_is_declared_during_warm_up():
+    lls = [[0.0, 5.0]] * 20  # overwhelming evidence from the first sample on
+    det = Detector(["nominal", "A"], 1.0, false_alarms_per_hour=_rate_for(8.0), warmup_s=10.0)
+    ev = _stream(det, lls)
+    # statistics are held at zero up to the last warm-up sample (t = 9), which is the onset
+    assert ev is not None and ev.t_detect == pytest.approx(11.0) and ev.t_onset == pytest.approx(9.0)

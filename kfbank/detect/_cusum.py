@@ -2,8 +2,8 @@
 
 With the model in force c, every sample gives each other hypothesis j the increment
 ``s_j = ll_j - ll_c`` (the log-likelihood ratio of the sample, from the bank's filters).
-``g_j = max(0, g_j + s_j)``; the first j with ``g_j >= h`` is declared (Nikiforov's
-multi-hypothesis rule), its onset estimate is the last sample at which ``g_j`` was 0.
+``g_j = max(0, g_j + s_j)``; a j with ``g_j >= h`` is declared once it is also isolated
+(below), its onset estimate is the last sample at which ``g_j`` was 0.
 Then j is in force and all statistics restart: the detector re-arms and can detect the
 next change, the return to nominal included.
 
