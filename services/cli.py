@@ -15,6 +15,11 @@ from kfbank import KfbankError
 __all__ = ["main"]
 
 
+def _endpoint_args(s, connect_help: str) -> None:
+    s.add_argument("--listen", action="append", help="zenoh endpoint to listen on (repeatable)")
+    s.add_argument("--connect", action="append", help=connect_help)
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str):  # one line, no usage dump
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
@@ -190,11 +195,10 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("node", help="the long-running daemon: zenoh in, detections out, MCAP and Rerun")
     s.add_argument("--stand", help="test stand id (default cell-1)")
     s.add_argument("--config", help="TOML config file; flags override it")
-    s.add_argument("--listen", action="append", help="zenoh endpoint to listen on (repeatable)")
-    s.add_argument("--connect", action="append", help="zenoh endpoint to connect to (repeatable)")
+    _endpoint_args(s, "zenoh endpoint to connect to (repeatable)")
     s.add_argument("--multicast", action="store_true", help="enable multicast scouting (off by default)")
     s.add_argument("--record", help="directory for the MCAP recording (rotated)")
-    s.add_argument("--rerun", help="off | save:PATH | serve | connect:URL")
+    s.add_argument("--rerun", help="off | save:PATH | serve[:PORT] | connect:URL")
     s.add_argument("--hypotheses", help="hypothesis file (.toml or .json)")
     s.add_argument("--false-alarms-per-hour", type=float, help="false-alarm rate (default 0.1/h)")
     s.add_argument("--print-config", action="store_true", help="print the effective config and exit")
@@ -204,8 +208,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--scenario", help="scenario name (see `kfbank scenarios`)")
     s.add_argument("--recording", help="publish the /samples of this recording instead")
     s.add_argument("--stand", default="cell-1", help="test stand id (default cell-1)")
-    s.add_argument("--connect", action="append", help="zenoh endpoint (default tcp/127.0.0.1:7447)")
-    s.add_argument("--listen", action="append", help="zenoh endpoint to listen on")
+    _endpoint_args(s, "zenoh endpoint to connect to (repeatable; default tcp/127.0.0.1:7447)")
     s.add_argument("--speed", type=float, default=1.0, help="times real rate (default 1)")
     s.add_argument("--start", type=float, help="first stand time to publish (s)")
     s.add_argument("--stop", type=float, help="last stand time to publish (s)")

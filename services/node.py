@@ -126,7 +126,6 @@ class Node:
         self.t_start = time.time()
         self.counts = {"received": 0, "accepted": 0, "rejected": 0, "overflow": 0, "published": 0}
         self.last_lag_s = 0.0
-        self.detections: list[dict] = []
         self.recorder: RotatingRecorder | None = None
         self.dashboard = None
 
@@ -188,7 +187,6 @@ class Node:
             ev = res.detection.to_dict()
             pubs["det"].put(json.dumps(ev))
             self.counts["published"] += 1
-            self.detections.append(ev)
         if self.recorder:
             self.recorder.write("/samples", raw, t=s.t, log_time_ns=recv_ns)
             self.recorder.write("/bank", res.record, t=s.t, log_time_ns=recv_ns)

@@ -85,3 +85,13 @@ def wait_for(pred, timeout: float, what: str, interval: float = 0.05):
             return v
         time.sleep(interval)
     raise TimeoutError(f"timed out after {timeout} s waiting for {what}")
+
+
+def stand_publisher(session, stand: str, timeout: float = 20.0):
+    """A BLOCK publisher on the stand's samples, once the node's liveliness token is seen
+    (the node declares it after its subscriber)."""
+    import zenoh
+
+    pub = session.declare_publisher(f"kfbank/{stand}/samples", congestion_control=zenoh.CongestionControl.BLOCK)
+    wait_for(lambda: list(session.liveliness().get(f"kfbank/{stand}/node/*", timeout=1.0)), timeout, "node token")
+    return pub

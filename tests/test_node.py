@@ -6,14 +6,13 @@ import signal
 import threading
 
 import pytest
-import zenoh
 
 from services.recording import read_recording, recover
 from services.replay import replay
 from services.teststand import scenario_payloads
 from services.zsession import open_session
 
-from nodeutil import Proc, node, query_json, wait_for
+from nodeutil import Proc, free_port, node, query_json, stand_publisher, wait_for
 
 STAND = "t-1"
 
@@ -80,8 +79,7 @@ def test_malformed_payloads_are_rejected_recorded_and_the_node_stays_up(tmp_path
     with node(tmp_path, stand=STAND) as (proc, ep, rec_dir):
         sess = open_session(connect=[ep])
         try:
-            pub = sess.declare_publisher(f"kfbank/{STAND}/samples", congestion_control=zenoh.CongestionControl.BLOCK)
-            wait_for(lambda: list(sess.liveliness().get(f"kfbank/{STAND}/node/*", timeout=1.0)), 20, "node token")
+            pub = stand_publisher(sess, STAND)
             pub.put(good[0])
             for raw, _ in MALFORMED:
                 pub.put(raw)
@@ -113,8 +111,7 @@ def test_kill_9_then_recover_gets_every_flushed_sample_back(tmp_path):
     with node(tmp_path, stand=STAND) as (proc, ep, rec_dir):
         sess = open_session(connect=[ep])
         try:
-            pub = sess.declare_publisher(f"kfbank/{STAND}/samples", congestion_control=zenoh.CongestionControl.BLOCK)
-            wait_for(lambda: list(sess.liveliness().get(f"kfbank/{STAND}/node/*", timeout=1.0)), 20, "node token")
+            pub = stand_publisher(sess, STAND)
             for p in payloads:  # BLOCK: losing samples is worse than slowing down
                 pub.put(p)
             wait_for(lambda: query_json(sess, f"kfbank/{STAND}/status")["accepted"] == 400, 30, "400 accepted")
@@ -131,3 +128,30 @@ def test_kill_9_then_recover_gets_every_flushed_sample_back(tmp_path):
     rec = read_recording(out)
     assert [json.dumps(s, separators=(",", ":")).encode() for s in rec.samples] == payloads
     assert rec.metadata["kfbank"]["source"] == "kfbank node"
+
+
+def test_recording_rotates_and_loses_nothing_across_files(tmp_path):
+    payloads = [p for t, p in scenario_payloads("sensor-bias", stand=STAND)][:300]
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    cfg = tmp_path / "node.toml"
+    cfg.write_text(f'stand = "{STAND}"\nlisten = ["{ep}"]\nrecord_dir = "{tmp_path / "rec"}"\nrotate_s = 1.0\n')
+    proc = Proc(["node", "--config", str(cfg)])
+    try:
+        proc.wait_line("kfbank node", timeout=60)
+        sess = open_session(connect=[ep])
+        try:
+            pub = stand_publisher(sess, STAND)
+            for i, p in enumerate(payloads):
+                pub.put(p)
+                if i % 100 == 99:  # spread over more than one rotation period
+                    threading.Event().wait(1.2)
+            wait_for(lambda: query_json(sess, f"kfbank/{STAND}/status")["accepted"] == 300, 30, "300 accepted")
+        finally:
+            sess.close()
+    finally:
+        assert proc.stop() == 0
+    files = sorted((tmp_path / "rec").glob("*.mcap"))
+    assert len(files) >= 2
+    got = [json.dumps(s, separators=(",", ":")).encode() for f in files for s in read_recording(f).samples]
+    assert got == payloads
+    assert all(read_recording(f).metadata["kfbank"]["source"] == "kfbank node" for f in files)

@@ -261,8 +261,9 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
         if known:
             kx = _known(known, t, dt, bidx, G, sigs, n, m)
         bank, bidx, A, G, H, K, W, w, xs, valid = _run_filter(model, t, u, y, dt, kx)
-        if library is None:
+        if library is None:  # round 0: the plain filter; its innovations are the gap before
             library, sigs = _candidates(model, bank, t, u, y, xs, grid_s)
+            w_before = w
         fit = valid.copy()
         fit[k_fit:] = False
         val = valid.copy()
@@ -338,13 +339,13 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
         for i, c in enumerate(cs):
             effects.append(_describe(c, float(coefs[i]), math.sqrt(cov[i, i]), float(fs[i])))
         w_after = w - (corr @ _signature_rows(args, cs, sigs, N, m)).reshape(N, m)
-        w_before = _run_filter(model, t, u, y, dt)[7]
         break
     if not known:
-        bank, bidx, A, G, H, K, W, w, xs, valid = _run_filter(model, t, u, y, dt)
-        val = valid.copy()
-        val[:k_fit] = False
-        w_before = w_after = w
+        if kx is not None:  # the last run had effects entered that were all dropped since
+            bank, bidx, A, G, H, K, W, w, xs, valid = _run_filter(model, t, u, y, dt)
+            val = valid.copy()
+            val[:k_fit] = False
+        w_after = w
     outs = [o.name for o in model.outputs]
     gap = {}
     wp = float("nan")
