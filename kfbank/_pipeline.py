@@ -2,7 +2,8 @@
 
 ``Pipeline.process(sample)`` returns what the sinks need: the bank record of the sample
 (per-hypothesis log-likelihood increments, innovation norms, CUSUM statistics, model in
-force) and a detection event or None. The pipeline never knows its source.
+force, whether no hypothesis explains the data and the consistency statistic behind it)
+and a detection event or None. The pipeline never knows its source.
 Duplicates and out-of-order samples (``seq`` not above the last processed) are counted
 and skipped; a gap in ``seq`` is predicted across.
 """
@@ -65,6 +66,12 @@ class Pipeline:
     @property
     def active(self) -> str | None:
         return None if self.dstate is None else self.bank.names[self.dstate.active]
+
+    @property
+    def unexplained(self) -> bool:
+        """True while no hypothesis explains the data (the detector declared
+        ``unexplained``; the model in force stays the bank's reference)."""
+        return self.dstate is not None and bool(self.dstate.unexplained)
 
     def _vectors(self, s: Sample) -> tuple[np.ndarray, np.ndarray]:
         u = np.array([np.nan if s.u.get(n) is None else s.u[n] for n in self.inputs], float)
@@ -141,4 +148,6 @@ class Pipeline:
                        cusum=np.round(d.g, 4).tolist())
         rec["log_post"] = np.round(d.log_post, 4).tolist()
         rec["scale"] = round(float(d.scale), 4)
+        rec["unexplained"] = bool(d.unexplained)
+        rec["consistency"] = round(float(d.v), 4)
         return rec

@@ -99,10 +99,13 @@ class Dashboard:
             rec.set_time("stand_time", duration=sample.t)
             rec.log("/events", rr.TextLog(f"DETECTION {d.from_} -> {d.to} (onset {d.t_onset:.3f} s, "
                                           f"llr {d.llr:.1f} nats)", level="WARN"))
-        if r["active"] != self._active:
-            self._active = r["active"]
+        active = (r["active"], r["unexplained"])
+        if active != self._active:
+            self._active = active
             rec.set_time("stand_time", duration=sample.t)
-            rec.log("/events", rr.TextLog(f"in force: {self._active}", level="INFO"))
+            rec.log("/events", rr.TextLog(
+                "no hypothesis explains the data (run kfbank msd on the recording)" if r["unexplained"]
+                else f"in force: {r['active']}", level="WARN" if r["unexplained"] else "INFO"))
         if sample.t < self._next_t:
             return
         self._next_t = sample.t + self.period

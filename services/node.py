@@ -149,7 +149,7 @@ class Node:
             "rejected": self.counts["rejected"], "overflow": self.counts["overflow"],
             "duplicates": pc["duplicates"], "late": pc["late"], "gaps": pc["gaps"], "gap_samples": pc["gap_samples"],
             "dropouts": pc["dropouts"], "detections": pc["detections"], "queue_depth": self.q.qsize(),
-            "lag_s": round(self.last_lag_s, 6), "active": self.pipe.active,
+            "lag_s": round(self.last_lag_s, 6), "active": self.pipe.active, "unexplained": self.pipe.unexplained,
             "hypotheses": len(self.hyps), "config_digest": self.cfg.digest(), "model_digest": self.engine.digest(),
             "recording": [str(p) for p in self.recorder.files] if self.recorder else [],
         }
@@ -202,7 +202,7 @@ class Node:
             pubs["state_t"] = now
             d = self.pipe.dstate
             pubs["state"].put(json.dumps({"stand": self.cfg.stand, "seq": s.seq, "t": s.t, "active": self.pipe.active,
-                                          "log_post": res.record["log_post"], "cusum": res.record["cusum"],
+                                          "unexplained": self.pipe.unexplained, "log_post": res.record["log_post"], "cusum": res.record["cusum"],
                                           "names": list(self.pipe.bank.names), "scale": float(d.scale)}))
 
     def _drain_overflow(self) -> None:

@@ -104,6 +104,45 @@ def test_each_scenario_gives_the_right_events_in_time(name):
         assert m["false_alarms"] == 0 and m["isolated"] == len(EXPECT[name])
 
 
+def test_a_change_outside_the_bank_is_declared_once_as_unexplained():
+    """The hidden power extraction is in no hypothesis: one event, no chatter between
+    catalogue hypotheses; the onset estimate is the change time."""
+    from services.replay import replay
+
+    rep = replay(ROOT / "recordings" / "hidden-power-extraction.mcap")
+    got = [(d["from"], d["to"]) for d in rep["detections"]]
+    assert got == [("nominal", "unexplained")], rep["detections"]
+    d = rep["detections"][0]
+    assert 0 <= d["t_detect"] - 47.31 < 3.0 and abs(d["t_onset"] - 47.31) < 0.2, d
+    assert rep["metrics"]["isolated"] == 1 and rep["metrics"]["false_alarms"] == 0
+
+
+def test_the_end_of_an_unexplained_change_is_declared():
+    import dataclasses
+
+    from kfbank import Turbofan
+    from kfbank._pipeline import Pipeline
+    from kfbank._samples import Sample
+    from kfbank.sim import Term
+    from kfbank.sim._scenarios import get_scenario, run_scenario
+
+    engine = Turbofan()
+    sc = dataclasses.replace(get_scenario("hidden-power-extraction"),
+                             terms=(Term("d(N2)/dt", "step", -150.0, 47.31), Term("d(N2)/dt", "step", 150.0, 150.0)))
+    run = run_scenario(sc, seed=2)
+    pipe = Pipeline(engine, engine.default_hypotheses())
+    outs = tuple(c.name for c in engine.outputs)
+    events = []
+    for k in range(len(run.t)):
+        r = pipe.process(Sample("x", k, float(run.t[k]), {"Wf": float(run.u[0][k, 0])},
+                                dict(zip(outs, map(float, run.y[0][k])))))
+        if r.detection is not None:
+            events.append(r.detection)
+    assert [(d.from_, d.to) for d in events] == [("nominal", "unexplained"), ("unexplained", "nominal")]
+    assert 47.31 <= events[0].t_detect < 50.31 and 150.0 <= events[1].t_detect < 151.5
+    assert not pipe.dstate.unexplained
+
+
 def _stream(det, lls):
     st = det.init(0.0)
     for k, ll in enumerate(lls, start=1):

@@ -37,6 +37,13 @@ at its end a statistic still above h is declared (with its own onset). A change 
 persists gives one event; a second real change within the settling time is declared
 ``settle_s`` late at most.
 
+A change in no hypothesis: the innovations of the model in force are tested against a
+covariance inflated ``INFLATION`` times (a CUSUM ``v`` of that log-likelihood ratio). When
+``v >= h`` for ``isolation_wait_s`` with no hypothesis alarming, or when a hypothesis
+would replace one declared less than ``CHATTER_S`` ago while ``v >= h``, the detector
+declares ``UNEXPLAINED`` once and then declares nothing until some hypothesis fits again
+(the same test with the evidence turned round reaches ``2 h``). docs/method.md.
+
 Threshold from a false-alarm rate (alarms per hour) at sample time dt::
 
     gamma = 3600 / (rate_per_hour * dt)      mean samples between false alarms
@@ -55,14 +62,18 @@ from typing import NamedTuple
 import numpy as np
 
 from .._errors import ConfigError
+from ._kernels import UNEXPLAINED as UNEXPLAINED_CODE
 from ._kernels import detector_step
 
-__all__ = ["Detection", "Detector", "DetectorState", "threshold_for_rate"]
+__all__ = ["UNEXPLAINED", "Detection", "Detector", "DetectorState", "threshold_for_rate"]
 
 LOG_POST_FLOOR = math.log(1e-12)
 SWITCH_LOGPROB = math.log(1e-6)  # per-sample prior probability of a model switch
 PRIOR_SAMPLES = 10.0
 SCALE_RANGE = (0.05, 20.0)
+INFLATION = 2.0  # the consistency test's alternative: innovation covariance INFLATION x S
+CHATTER_S = 10.0
+UNEXPLAINED = "unexplained"
 
 
 def threshold_for_rate(rate_per_hour: float, dt: float, n_hypotheses: int) -> float:
@@ -112,6 +123,13 @@ class DetectorState(NamedTuple):
     G: np.ndarray | None = None
     alarm_since: float = math.inf
     armed_at: float = -math.inf
+    unexplained: bool = False  # no hypothesis explains the data (declared as UNEXPLAINED)
+    v: float = 0.0  # consistency CUSUM of the model in force (evidence it does not fit)
+    v_on: float = -math.inf  # its last restart
+    v_since: float = math.inf  # since when v >= h
+    e: np.ndarray | None = None  # (M,) evidence that each hypothesis fits, capped at h
+    e_on: np.ndarray | None = None  # (M,) their last restarts
+    declared_at: float = -math.inf
 
 
 class Detector:
@@ -144,13 +162,15 @@ class Detector:
         if not (warmup_s >= 0 and math.isfinite(warmup_s)):
             raise ConfigError(f"warmup_s must be >= 0 s, got {warmup_s!r}")
         self.warmup_s = float(warmup_s)
+        self.chatter_s = CHATTER_S
 
     def init(self, t: float) -> DetectorState:
         lp = np.full(self.M, -math.log(self.M))
         # warm-up: the filters start from one sample and converge first; statistics are
         # held at zero (so every alternative is restarted from the model in force)
         return DetectorState(self.initial, np.zeros(self.M), np.full(self.M, t), lp,
-                             G=np.zeros((self.M, self.M)), armed_at=t + self.warmup_s)
+                             G=np.zeros((self.M, self.M)), armed_at=t + self.warmup_s, v_on=t,
+                             e=np.zeros(self.M), e_on=np.full(self.M, t))
 
     def step(self, state: DetectorState, ll: np.ndarray, t: float, seq: int, *,
              w: np.ndarray | None = None, logdet: np.ndarray | None = None) -> tuple[DetectorState, Detection | None]:
@@ -162,23 +182,39 @@ class Detector:
         if w is None:
             w, logdet = _NO_W, np.zeros(self.M)
         G0 = state.G if state.G is not None else np.zeros((self.M, self.M))
-        G, g, onset, post, j, since, dd, bd, scale = detector_step(
-            G0, state.onset_t, state.log_post, np.asarray(ll, float), w, logdet, c, b, float(t), self.h,
+        e0 = state.e if state.e is not None else np.zeros(self.M)
+        eon0 = state.e_on if state.e_on is not None else np.full(self.M, float(t))
+        t = float(t)
+        G, g, onset, post, j, since, dd, bd, scale, v, v_on, v_since, e, e_on = detector_step(
+            G0, state.onset_t, state.log_post, np.asarray(ll, float), w, logdet, c, b, t, self.h,
             self.h_iso, t >= state.armed_at, t < state.quiet_until, state.alarm_since, self.iso_wait,
             state.fit_dd, state.fit_bd, state.scale, SCALE_RANGE[0], SCALE_RANGE[1],
-            math.exp(SWITCH_LOGPROB), LOG_POST_FLOOR)
-        if j < 0:
-            return DetectorState(c, g, onset, post, state.quiet_until, dd, bd, scale, G, since,
-                                 state.armed_at), None
-        det = Detection(self.stand, int(seq), float(t), float(onset[j]), self.names[c], self.names[j],
-                        float(g[j]), float(self.h), self.rate, float(t - onset[j]))
+            math.exp(SWITCH_LOGPROB), LOG_POST_FLOOR,
+            state.v, state.v_on, state.v_since, e0, eon0, state.unexplained,
+            t - state.declared_at < self.chatter_s, INFLATION, self.h)
+        if j == -1:
+            return state._replace(g=g, onset_t=onset, log_post=post, fit_dd=dd, fit_bd=bd, scale=scale, G=G,
+                                  alarm_since=since, v=v, v_on=v_on, v_since=v_since, e=e, e_on=e_on), None
+        restart = dict(g=np.zeros(self.M), onset_t=np.full(self.M, t), log_post=post, quiet_until=t + self.settle_s,
+                       G=np.zeros((self.M, self.M)), alarm_since=math.inf, v=0.0, v_on=t, v_since=math.inf,
+                       e=e, e_on=e_on, declared_at=t)
+        if j == UNEXPLAINED_CODE:  # the model in force stays the bank's reference
+            det = Detection(self.stand, int(seq), t, float(v_on), self.names[c], UNEXPLAINED,
+                            float(v), float(self.h), self.rate, float(t - v_on))
+            return state._replace(unexplained=True, **restart), det
+        if state.unexplained:
+            det = Detection(self.stand, int(seq), t, float(e_on[j]), UNEXPLAINED, self.names[j],
+                            float(e[j]), float(self.h), self.rate, float(t - e_on[j]))
+        else:
+            det = Detection(self.stand, int(seq), t, float(onset[j]), self.names[c], self.names[j],
+                            float(g[j]), float(self.h), self.rate, float(t - onset[j]))
         dd0 = 0.0
         if w is not None and w.shape[1] > 0 and j != b:
             d = w[j] - w[b]
             dd0 = PRIOR_SAMPLES * max(float(d @ d), 1e-12)
         # prior: PRIOR_SAMPLES samples' worth of evidence at scale 1 (bd = -dd)
-        return DetectorState(j, np.zeros(self.M), np.full(self.M, t), post, t + self.settle_s,
-                             dd0, -dd0, 1.0, np.zeros((self.M, self.M))), det
+        return DetectorState(j, fit_dd=dd0, fit_bd=-dd0, scale=1.0, armed_at=state.armed_at, unexplained=False,
+                             **restart), det
 
 
 _NO_W = np.zeros((1, 0))

@@ -5,7 +5,8 @@ detection within ``max_delay`` seconds after it and before the next change: dete
 not, delay from the true change time, isolated right or not. A fault is isolated right
 when the declared hypothesis has the same kind and target and a size of the same sign (a
 bias of another size than the catalogue's counts as that sensor and sign); a cleared fault
-when the declared hypothesis is nominal. Every other detection is a false alarm.
+when the declared hypothesis is nominal; a hidden effect (in no hypothesis) when it is
+declared ``unexplained``. Every other detection is a false alarm.
 """
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import math
 from typing import Sequence
 
 from ..models._hypotheses import Hypothesis
+from ._cusum import UNEXPLAINED
 
 __all__ = ["evaluate", "matches"]
 
@@ -54,10 +56,12 @@ def evaluate(detections: Sequence[dict], truth: Sequence[dict], hypotheses: Sequ
                                             float(detail.get("size", 0.0)))
             elif ev["kind"] == "fault_clear" and det is not None:
                 entry["isolated"] = det.kind == "nominal"
+            elif ev["kind"] == "hidden_effect":  # in no hypothesis: right when declared unexplained
+                entry["isolated"] = d["to"] == UNEXPLAINED
         per_change.append(entry)
     false = [d for k, d in enumerate(detections) if k not in used]
     hours = max(t_end - t_start, 1e-9) / 3600.0
-    onsets = [c for c in per_change if c["kind"] in ("fault_onset", "fault_clear")]
+    onsets = [c for c in per_change if c["kind"] in ("fault_onset", "fault_clear", "hidden_effect")]
     return {
         "changes": per_change,
         "detected": sum(c["detected"] for c in per_change),
