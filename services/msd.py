@@ -8,7 +8,8 @@ import numpy as np
 
 from kfbank import KfbankError, Turbofan
 from kfbank._samples import RejectedPayload, decode_sample
-from kfbank.msd import analyze
+from kfbank.models import hypotheses_to_data
+from kfbank.msd import analyze, effect_hypotheses
 
 from .recording import iter_messages
 
@@ -45,10 +46,16 @@ def run_msd(path, out_dir, *, alpha: float = 1e-6, grid_s: float = 10.0) -> dict
     rep = result.to_dict()
     rep["recording"] = str(path)
     rep["model"] = {"name": model.name, "digest": model.digest()}
-    (out / "report.json").write_text(json.dumps(rep, indent=1) + "\n")
+    found = effect_hypotheses(model, result.effects)
+    # the model file: the base model plus the terms found, and the bank to run with them
+    # (the default hypotheses plus each found change): `kfbank replay --hypotheses` and
+    # `kfbank node --hypotheses` load it as a hypothesis file
     augmented = {"base": model.name, "base_digest": model.digest(),
                  "terms": [{k: e[k] for k in ("equation", "kind", "term", "coefficient", "unit", "t_change")}
-                           for e in rep["effects"]]}
+                           for e in rep["effects"]],
+                 "hypotheses": hypotheses_to_data(model.default_hypotheses() + found)["hypotheses"]}
+    rep["hypotheses_added"] = [h.name for h in found]
+    (out / "report.json").write_text(json.dumps(rep, indent=1) + "\n")
     (out / "model.json").write_text(json.dumps(augmented, indent=1) + "\n")
     lines = [f"# Gap report: {path}", ""]
     if not rep["effects"]:
@@ -56,6 +63,9 @@ def run_msd(path, out_dir, *, alpha: float = 1e-6, grid_s: float = 10.0) -> dict
     for e in rep["effects"]:
         lines.append(f"- **{e['label']}**: `{e['term']}` in `{e['equation']}`, coefficient {e['coefficient']:.4g} "
                      f"{e['unit']} (95 % {e['ci95'][0]:.4g} .. {e['ci95'][1]:.4g}), F = {e['f_ratio']:.1f}")
+    if found:
+        lines += ["", f"Added to the bank in `model.json` (load it with `--hypotheses`): "
+                      + ", ".join(f"`{h.name}`" for h in found) + "."]
     lines += ["", "| channel | gap before | gap after |", "|---|---|---|"]
     for ch, g in rep["gap"].items():
         lines.append(f"| {ch} | {g['before']:.4g} | {g['after']:.4g} |")

@@ -79,6 +79,16 @@ def test_msd_command_on_the_shipped_recording(tmp_path):
         assert (tmp_path / "plots" / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     model = json.loads((tmp_path / "model.json").read_text())
     assert model["terms"][0]["term"] == "step(t-47.31)"
+    # closing the loop: the model file is a hypothesis file for the bank; the change the
+    # detector could only call unexplained is now a hypothesis, declared as such
+    (added,) = rep["hypotheses_added"]
+    assert added.startswith("state_offset:N2:-1")
+    r = run_cli("replay", str(ROOT / "recordings" / "hidden-power-extraction.mcap"), "--hypotheses",
+                str(tmp_path / "model.json"), "--report", str(tmp_path / "replay.json"), timeout=600)
+    assert r.returncode == 0, r.stderr
+    dets = json.loads((tmp_path / "replay.json").read_text())["detections"]
+    assert [(d["from"], d["to"]) for d in dets] == [("nominal", added)], dets
+    assert 0 <= dets[0]["t_detect"] - 47.31 < 0.5
 
 
 def test_a_ramp_degradation_along_one_health_direction():

@@ -29,7 +29,7 @@ from ..models._hypotheses import Hypothesis
 from ._regress import stepwise
 from ._sensitivity import RAMP, SIGNAL, STEP, _block, forcing_series, signatures
 
-__all__ = ["Effect", "GapReport", "analyze"]
+__all__ = ["Effect", "GapReport", "analyze", "effect_hypotheses"]
 
 HEALTH = ("fan_eta", "fan_flow", "booster_eta", "booster_flow", "hpc_eta", "hpc_flow", "hpt_eta",
           "hpt_flow", "lpt_eta", "lpt_flow")
@@ -217,6 +217,33 @@ def _describe(c: _Cand, coef: float, se: float, f: float) -> Effect:
                       coef, c.unit, ci, f, None)
     return Effect(c.equation, "poly", c.term, f"missing polynomial term {c.term} in {c.equation}", coef, c.unit,
                   ci, f, None)
+
+
+def effect_hypotheses(model, effects) -> tuple[Hypothesis, ...]:
+    """The found changes that are bank hypotheses: a step in a state equation (a
+    ``state_offset``), in an output equation (a ``sensor_bias``) or along a health
+    direction (``health``), at the size found. Ramps, scale errors and polynomial terms
+    are not changes a constant hypothesis can hold; they stay terms of the model file.
+    Each returned hypothesis is checked against ``model`` (it must have parameters)."""
+    outs = {c.name for c in model.outputs}
+    found = []
+    for e in effects:
+        if e.kind == "step" and e.equation.startswith("d(") and e.equation.endswith(")/dt"):
+            kind, target = "state_offset", e.equation[2:-4]
+        elif e.kind == "step" and e.equation in outs:
+            kind, target = "sensor_bias", e.equation
+        elif e.kind == "health":
+            kind, target = "health", e.equation.split(":", 1)[1]
+        else:
+            continue
+        unit = e.unit.replace(" ", "")
+        h = Hypothesis(f"{kind}:{target}:{e.coefficient:+.4g}{unit}", kind, target, float(e.coefficient), e.unit)
+        try:
+            model.parameters(h)
+        except HypothesisError:
+            continue
+        found.append(h)
+    return tuple(found)
 
 
 def _ljung_box(x, lags=20):
