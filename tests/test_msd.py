@@ -105,3 +105,89 @@ def test_a_ramp_degradation_along_one_health_direction():
     assert abs(e.t_change - 63.7) < 1.5
     for ch in ("N2", "T3", "Ps3"):
         assert rep.gap[ch]["after"] < 0.5 * rep.gap[ch]["before"]
+
+
+def test_a_polynomial_term_in_a_spool_equation():
+    """-40 rpm/s ((N2 - 12000 rpm) / 1000 rpm)^2 in d(N2)/dt: found as N2^2 with its lower
+    orders, the coefficient in raw units (rpm/s per rpm^2)."""
+    term = Term("d(N2)/dt", "poly", -40.0, 0.0, powers={"N2": 2}, center={"N2": 12000.0}, scale={"N2": 1000.0})
+    rep = _run([term])
+    assert [(e.equation, e.kind, e.term) for e in rep.effects] == [("d(N2)/dt", "poly", "N2^2")]
+    e = rep.effects[0]
+    assert e.unit == "rpm/s/(rpm^2)"
+    assert e.ci95[0] <= -40.0 / 1000.0 ** 2 <= e.ci95[1], e
+    assert "N2" in e.expression and "N1" not in e.expression
+    assert rep.gap["N2"]["after"] < 0.85 * rep.gap["N2"]["before"]
+
+
+def _interaction():
+    term = Term("d(N1)/dt", "poly", 30.0, 0.0, powers={"N1": 1, "Wf": 1}, center={"N1": 3500.0, "Wf": 1.2},
+                scale={"N1": 500.0, "Wf": 0.5})
+    return _run([term]), 30.0 / (500.0 * 0.5)
+
+
+def test_an_interaction_term_is_named_with_its_size():
+    rep, coef = _interaction()
+    poly = [e for e in rep.effects if e.kind == "poly"]
+    assert [(e.equation, e.term) for e in poly] == [("d(N1)/dt", "N1*Wf")]
+    assert poly[0].unit == "rpm/s/(rpm*lbm/s)"
+    assert abs(poly[0].coefficient - coef) < 0.05 * coef, poly[0]  # within 5 % (see the next test)
+    assert rep.gap["N1"]["after"] < 0.4 * rep.gap["N1"]["before"]
+
+
+@pytest.mark.xfail(strict=True, reason="known: the interaction's coefficient is 2.8 % high and its "
+                   "interval too narrow to hold the truth; a small step residue enters beside it "
+                   "(output-error refinement through the simulation is not built yet)")
+def test_an_interaction_term_alone_with_the_truth_in_its_interval():
+    rep, coef = _interaction()
+    assert len(rep.effects) == 1
+    assert rep.effects[0].ci95[0] <= coef <= rep.effects[0].ci95[1]
+
+
+def test_no_effect_names_nothing_in_at_least_95_percent_of_seeds():
+    found = []
+    for seed in range(20):
+        rep = _run([], seed=100 + seed, duration=120.0)
+        found.append(len(rep.effects))
+    assert sum(f == 0 for f in found) >= 19, found
+
+
+def test_best_subset_by_branch_and_bound_matches_stepwise_and_brute_force():
+    import itertools
+    import math
+
+    from kfbank.msd._regress import best_subset
+
+    rng = np.random.default_rng(5)
+    N, p = 4000, 12
+    X = rng.normal(size=(N, p))
+    X[:, 4] += 0.7 * X[:, 2]  # correlated candidates
+    beta = np.zeros(p)
+    beta[[2, 4, 9]] = [0.4, -0.25, 0.15]
+    y = X @ beta + rng.normal(size=N)
+    XtX, Xty, yty = X.T @ X, X.T @ y, float(y @ y)
+    sel, crit, visited = best_subset(XtX, Xty, yty, N, range(p))
+
+    def bic(s):
+        rss = yty - float(Xty[list(s)] @ np.linalg.solve(XtX[np.ix_(s, s)], Xty[list(s)])) if s else yty
+        return N * math.log(rss / N) + len(s) * math.log(N)
+
+    brute = min(((bic(s), s) for k in range(p + 1) for s in itertools.combinations(range(p), k)),
+                key=lambda x: x[0])
+    assert sel == brute[1] and crit == pytest.approx(brute[0], rel=1e-12)
+    assert visited < 2 ** p  # the bound cut branches
+    assert tuple(sorted(stepwise(XtX, Xty, yty, N, alpha=1e-6).selected)) == sel == (2, 4, 9)
+
+
+def test_selection_does_not_depend_on_the_units_of_data_or_candidates():
+    rng = np.random.default_rng(9)
+    N, p = 3000, 15
+    X = rng.normal(size=(N, p))
+    y = 0.3 * X[:, 1] - 0.2 * X[:, 7] + rng.normal(size=N)
+    s = 10.0 ** rng.uniform(-4, 4, size=p)  # each candidate in another unit
+    Xs, ys = X * s, y * 1e3
+    a = stepwise(X.T @ X, X.T @ y, float(y @ y), N)
+    b = stepwise(Xs.T @ Xs, Xs.T @ ys, float(ys @ ys), N)
+    assert a.selected == b.selected == (1, 7)
+    np.testing.assert_allclose(b.coef, a.coef * 1e3 / s[list(a.selected)], rtol=1e-9)
+    np.testing.assert_allclose(b.f_ratio, a.f_ratio, rtol=1e-9)

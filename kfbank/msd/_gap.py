@@ -26,7 +26,7 @@ from .._errors import HypothesisError
 from ..bank import Bank
 from ..models._discretize import zoh
 from ..models._hypotheses import Hypothesis
-from ._regress import stepwise
+from ._regress import best_subset, stepwise
 from ._sensitivity import RAMP, SIGNAL, STEP, _block, forcing_series, signatures
 
 __all__ = ["Effect", "GapReport", "analyze", "effect_hypotheses"]
@@ -46,11 +46,15 @@ class Effect:
     ci95: tuple[float, float]
     f_ratio: float
     t_change: float | None
+    expression: str | None = None  # poly: the whole polynomial found in the equation, raw units
 
     def to_dict(self) -> dict:
-        return {"equation": self.equation, "kind": self.kind, "term": self.term, "label": self.label,
-                "coefficient": self.coefficient, "unit": self.unit, "ci95": list(self.ci95),
-                "f_ratio": self.f_ratio, "t_change": self.t_change}
+        d = {"equation": self.equation, "kind": self.kind, "term": self.term, "label": self.label,
+             "coefficient": self.coefficient, "unit": self.unit, "ci95": list(self.ci95),
+             "f_ratio": self.f_ratio, "t_change": self.t_change}
+        if self.expression is not None:
+            d["expression"] = self.expression
+        return d
 
 
 @dataclass(frozen=True)
@@ -79,6 +83,8 @@ class _Cand:
     term: str = ""
     unit: str = ""
     label: str = ""
+    poly: tuple = ()  # poly: ((variable, Legendre degree), ...)
+    norm: dict = field(default_factory=dict)  # poly: variable -> (centre, half-range, unit)
 
 
 def _run_filter(model, t, u, y, dt, known=None):
@@ -145,14 +151,15 @@ def _candidates(model, bank, t, u, y, xs, grid_s):
             cands.append(_Cand(eq, "ramp", RAMP, e, zero_m, tau, unit=f"{units_x[states[i]]}/s^2"))
     # polynomials of the normalized dynamic states and the inputs (Legendre, degree <= 3)
     vars_ = [(states[i], xs[:, i]) for i in dyn] + [(c.name, u[:, j]) for j, c in enumerate(model.inputs)]
+    units_v = {**units_x, **{c.name: c.unit for c in model.inputs}}
     norm = {}
     for name, v in vars_:
         lo, hi = np.percentile(v, [1, 99])
         c, h = 0.5 * (lo + hi), max(0.5 * (hi - lo), 1e-9)
         norm[name] = ((v - c) / h, c, h)
-    poly_terms = []
+    poly_terms = [()]  # the constant: an offset present from the start
     for a in range(len(vars_)):
-        for deg in (2, 3):
+        for deg in (1, 2, 3):
             poly_terms.append(((vars_[a][0], deg),))
         for b in range(a + 1, len(vars_)):
             poly_terms.append(((vars_[a][0], 1), (vars_[b][0], 1)))
@@ -165,9 +172,10 @@ def _candidates(model, bank, t, u, y, xs, grid_s):
             for name, deg in pt:
                 sig = sig * _legendre(norm[name][0], deg)
             signals.append(sig)
-            term = "*".join(f"P{deg}({name}; {norm[name][1]:.6g}, {norm[name][2]:.6g})" for name, deg in pt)
+            term = "*".join(f"P{deg}({name}; {norm[name][1]:.6g}, {norm[name][2]:.6g})" for name, deg in pt) or "1"
             cands.append(_Cand(eq, "poly", SIGNAL, e, zero_m, sig=len(signals) - 1, term=term,
-                               unit=f"{units_x[states[i]]}/s"))
+                               unit=f"{units_x[states[i]]}/s", poly=pt,
+                               norm={name: (norm[name][1], norm[name][2], units_v[name]) for name, _ in pt}))
     for j, o in enumerate(outs):
         e = np.zeros(m)
         e[j] = 1.0
@@ -217,6 +225,116 @@ def _describe(c: _Cand, coef: float, se: float, f: float) -> Effect:
                       coef, c.unit, ci, f, None)
     return Effect(c.equation, "poly", c.term, f"missing polynomial term {c.term} in {c.equation}", coef, c.unit,
                   ci, f, None)
+
+
+MAX_POLY_POOL = 30  # exhaustive search of one equation's polynomial family up to this size
+
+
+def _poly_families(cands, n_known) -> tuple[tuple[int, ...], ...]:
+    """Each polynomial candidate with its lower orders in the same variables (its
+    hierarchical family), as one stepwise move: a missing (N1 - c)(Wf - d) is the
+    Legendre terms P1 P1, P1(N1), P1(Wf) and 1 together, and entered one at a time it
+    loses to a single look-alike."""
+    index = {}
+    for i, c in enumerate(cands):
+        if i >= n_known and c.kind == "poly":
+            index[(c.equation, tuple(sorted(c.poly)))] = i
+    fams = []
+    for (eq, pt), i in index.items():
+        if sum(d for _, d in pt) < 2:
+            continue
+        degs = dict(pt)
+        fam = [j for (eq2, pt2), j in index.items()
+               if eq2 == eq and all(v in degs and d <= degs[v] for v, d in pt2)]
+        fams.append(tuple(sorted(fam)))
+    return tuple(fams)
+
+
+def _refresh_poly(model, library, sigs, xs, u) -> None:
+    """Polynomial signals evaluated on the states of the latest filter run (the terms found
+    so far entered): the plain filter's states are biased by the very effect sought, and a
+    polynomial of them mis-states it. Same normalization (centre, half-range) as before."""
+    values = {c.name: xs[:, i] for i, c in enumerate(model.states)}
+    values.update({c.name: u[:, j] for j, c in enumerate(model.inputs)})
+    for c in library:
+        if c.kind == "poly":
+            sig = np.ones(len(u))
+            for name, deg in c.poly:
+                centre, half, _ = c.norm[name]
+                sig = sig * _legendre((values[name] - centre) / half, deg)
+            sigs[c.sig] = sig
+
+
+def _exhaustive_poly(cands, selected, n_known, XtX, Xtw, wtw, n_obs, penalty):
+    """Where stepwise entered polynomial terms in an equation (whole families at a time),
+    the best subset of them (branch and bound, penalty the F test's critical value), the
+    other selected terms kept: drops the lower orders the missing term does not have.
+    Only among the entered terms: over the equation's whole polynomial library the
+    linearized signatures let a look-alike (P2(N1), N1 N2 for N2^2 on an operating line)
+    fit a few nats better than the true family, which stepwise by families does not pick."""
+    sel = list(selected)
+    eqs = sorted({cands[i].equation for i in sel if i >= n_known and cands[i].kind == "poly"})
+    for eq in eqs:
+        pool = [i for i in sel if i >= n_known and cands[i].kind == "poly" and cands[i].equation == eq]
+        if len(pool) > MAX_POLY_POOL:
+            continue
+        forced = [i for i in sel if i not in pool]
+        best, _, _ = best_subset(XtX, Xtw, wtw, n_obs, pool, forced=forced, penalty=penalty)
+        sel = forced + list(best)
+    return tuple(sel)
+
+
+def _raw_polynomial(c: _Cand) -> dict[tuple, float]:
+    """A Legendre candidate as a polynomial in the raw variables: {((var, power), ...): coef}."""
+    out = {(): 1.0}
+    for name, deg in c.poly:
+        centre, half, _ = c.norm[name]
+        pv = np.polynomial.Legendre.basis(deg).convert(kind=np.polynomial.Polynomial)
+        px = pv(np.polynomial.Polynomial([-centre / half, 1.0 / half])).coef  # in x = the raw value
+        nxt: dict[tuple, float] = {}
+        for mono, a in out.items():
+            for pw, b in enumerate(px):
+                key = tuple(sorted(mono + (((name, pw),) if pw else ())))
+                nxt[key] = nxt.get(key, 0.0) + a * b
+        out = nxt
+    return out
+
+
+def _mono_name(mono) -> str:
+    return "*".join(v if k == 1 else f"{v}^{k}" for v, k in mono) or "1"
+
+
+def _poly_effects(cs, coefs, cov) -> list[Effect]:
+    """The polynomial terms found in one equation, as monomials of the raw variables (the
+    model's channel names, in their own units): one effect per highest-order monomial (one
+    no other present monomial contains), its coefficient and interval transformed exactly
+    (the raw coefficients are linear in the fitted ones); ``expression`` holds the whole
+    polynomial, lower orders included."""
+    raws = [_raw_polynomial(c) for c in cs]
+    monos = sorted({m for r in raws for m in r}, key=lambda m: (-sum(k for _, k in m), m))
+    J = np.array([[r.get(m, 0.0) for r in raws] for m in monos])  # (monomials, terms)
+    val = J @ coefs
+    cov_raw = J @ cov @ J.T
+    units = {v: un for c in cs for v, (_, _, un) in c.norm.items()}
+    eq, eq_unit = cs[0].equation, cs[0].unit
+
+    def contains(a, b):  # monomial a contains b (b divides a), a != b
+        da, db = dict(a), dict(b)
+        return a != b and all(da.get(v, 0) >= k for v, k in db.items())
+
+    expr = " + ".join(f"{val[i]:.6g}*{_mono_name(m)}" if m else f"{val[i]:.6g}" for i, m in enumerate(monos))
+    out = []
+    for i, m in enumerate(monos):
+        if any(contains(o, m) for o in monos):
+            continue
+        se = math.sqrt(max(cov_raw[i, i], 0.0))
+        per = "*".join(units[v] if k == 1 else f"{units[v]}^{k}" for v, k in m)
+        unit = f"{eq_unit}/({per})" if per else eq_unit
+        name = _mono_name(m)
+        out.append(Effect(eq, "poly", name, f"missing term {name} in {eq} (with its lower orders: {expr})",
+                          float(val[i]), unit, (float(val[i] - 1.96 * se), float(val[i] + 1.96 * se)),
+                          float(val[i] ** 2 / max(se * se, 1e-300)), None, expr))
+    return out
 
 
 def effect_hypotheses(model, effects) -> tuple[Hypothesis, ...]:
@@ -291,6 +409,8 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
         if library is None:  # round 0: the plain filter; its innovations are the gap before
             library, sigs = _candidates(model, bank, t, u, y, xs, grid_s)
             w_before = w
+        else:
+            _refresh_poly(model, library, sigs, xs, u)
         fit = valid.copy()
         fit[k_fit:] = False
         val = valid.copy()
@@ -298,11 +418,13 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
         args = (t, dt, bidx, A, G, H, K, W)
         cands = [c for c, _ in known] + library
         XtX, Xtw, wtw, n_obs = signatures(*args, *_pack(cands), sigs, w, fit)
-        res = stepwise(XtX, Xtw, wtw, n_obs, alpha=alpha, max_terms=max_terms, include=tuple(range(len(known))))
-        f_crit = stats.f.isf(alpha, 1, max(n_obs - max_terms - 1, 1))
+        res = stepwise(XtX, Xtw, wtw, n_obs, alpha=alpha, max_terms=max_terms, include=tuple(range(len(known))),
+                       groups=_poly_families(cands, len(known)))
         if _round == 0:
             path = res.path
-        new = [cands[i] for i in res.selected if i >= len(known)]
+        f_crit = stats.f.isf(alpha, 1, max(n_obs - max_terms - 1, 1))
+        selected = _exhaustive_poly(cands, res.selected, len(known), XtX, Xtw, wtw, n_obs, f_crit)
+        new = [cands[i] for i in selected if i >= len(known)]
         chosen = [c for c, _ in known] + new
         base = np.array([th for _, th in known] + [0.0] * len(new))
 
@@ -346,6 +468,7 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
     while known:
         kx = _known(known, t, dt, bidx, G, sigs, n, m)
         bank, bidx, A, G, H, K, W, w, xs, valid = _run_filter(model, t, u, y, dt, kx)
+        _refresh_poly(model, library, sigs, xs, u)
         fit = valid.copy()
         fit[k_fit:] = False
         val = valid.copy()
@@ -363,8 +486,14 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
         if fs[worst] < f_crit:  # a term that only absorbed another's linearization error
             known.pop(worst)
             continue
+        polys: dict[str, list[int]] = {}
         for i, c in enumerate(cs):
-            effects.append(_describe(c, float(coefs[i]), math.sqrt(cov[i, i]), float(fs[i])))
+            if c.kind == "poly":
+                polys.setdefault(c.equation, []).append(i)
+            else:
+                effects.append(_describe(c, float(coefs[i]), math.sqrt(cov[i, i]), float(fs[i])))
+        for eq, idx in polys.items():
+            effects.extend(_poly_effects([cs[i] for i in idx], coefs[idx], cov[np.ix_(idx, idx)]))
         w_after = w - (corr @ _signature_rows(args, cs, sigs, N, m)).reshape(N, m)
         break
     if not known:

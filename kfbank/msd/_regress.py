@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import stats
 
-__all__ = ["StepwiseResult", "stepwise"]
+__all__ = ["StepwiseResult", "best_subset", "stepwise"]
 
 
 @dataclass(frozen=True)
@@ -29,6 +29,17 @@ class StepwiseResult:
     message: str
 
 
+def log_tail(f: float, q: int, dof: int) -> float:
+    """log P(F(q, dof) > f), finite where scipy's underflows to -inf: then the chi-square
+    tail of q f (dof is large there), log of x^(q/2 - 1) e^(-x/2) / (2^(q/2 - 1) Gamma(q/2))
+    at x = q f, its leading term."""
+    v = float(stats.f.logsf(f, q, dof))
+    if math.isfinite(v):
+        return v
+    x = q * f
+    return -x / 2 + (q / 2 - 1) * math.log(x / 2) - math.lgamma(q / 2)
+
+
 def _fit(XtX, Xty, idx):
     A = XtX[np.ix_(idx, idx)]
     L = np.linalg.cholesky(A)
@@ -37,12 +48,17 @@ def _fit(XtX, Xty, idx):
 
 
 def stepwise(XtX: np.ndarray, Xty: np.ndarray, yty: float, n_obs: int, *, alpha: float = 1e-6,
-             max_terms: int = 12, sigma2: float | None = None, include: tuple[int, ...] = ()) -> StepwiseResult:
+             max_terms: int = 12, sigma2: float | None = None, include: tuple[int, ...] = (),
+             groups: tuple[tuple[int, ...], ...] = ()) -> StepwiseResult:
     """Forward stepwise selection by partial F (ranked by F, not p-value), each entry
     tested at level ``alpha``, with a backward removal check after every entry.
 
     ``sigma2``: known noise variance (1 for whitened innovations); else estimated.
-    ``include``: terms kept in the model from the start (never removed)."""
+    ``include``: terms kept in the model from the start (never removed).
+    ``groups``: moves of several terms at once besides the single terms (a polynomial
+    term with its lower orders), entered together by their partial F on q degrees of
+    freedom; single terms and groups are then ranked by the log of the F tail
+    probability (``scipy.stats.f.logsf``: no underflow), which orders single terms by F."""
     p = XtX.shape[0]
     sel: list[int] = list(include)
     rss = yty
@@ -50,14 +66,17 @@ def stepwise(XtX: np.ndarray, Xty: np.ndarray, yty: float, n_obs: int, *, alpha:
         beta, _ = _fit(XtX, Xty, sel)
         rss = yty - float(beta @ Xty[sel])
     path = []
-    f_crit = stats.f.isf(alpha, 1, max(n_obs - max_terms - 1, 1))
+    dof_c = max(n_obs - max_terms - 1, 1)
+    f_crit = stats.f.isf(alpha, 1, dof_c)
     diag = np.diag(XtX).copy()
+    moves = [(j,) for j in range(p)] + [tuple(g) for g in groups]
     for _ in range(max_terms - len(sel)):
-        best, best_f, best_rss = -1, 0.0, rss
-        for j in range(p):
-            if j in sel or diag[j] <= 0:
+        best, best_score, best_f, best_rss = None, math.inf, 0.0, rss
+        for mv in moves:
+            add = [j for j in mv if j not in sel]
+            if not add or any(diag[j] <= 0 for j in add) or len(sel) + len(add) > max_terms:
                 continue
-            idx = sel + [j]
+            idx = sel + add
             try:
                 beta, _ = _fit(XtX, Xty, idx)
             except np.linalg.LinAlgError:
@@ -65,15 +84,19 @@ def stepwise(XtX: np.ndarray, Xty: np.ndarray, yty: float, n_obs: int, *, alpha:
             r = yty - float(beta @ Xty[idx])
             dof = n_obs - len(idx)
             s2 = sigma2 if sigma2 is not None else max(r / dof, 1e-300)
-            f = (rss - r) / s2
-            if f > best_f:
-                best, best_f, best_rss = j, f, r
-        if best < 0 or best_f < f_crit:
+            q = len(add)
+            f = (rss - r) / (q * s2)
+            if q > 1 and f < stats.f.isf(alpha, q, dof_c):
+                continue
+            score = -f if not groups else log_tail(f, q, dof)
+            if score < best_score:
+                best, best_score, best_f, best_rss = add, score, f, r
+        if best is None or (len(best) == 1 and best_f < f_crit):
             break
-        sel.append(best)
+        sel.extend(best)
         rss = best_rss
         k = len(sel)
-        path.append({"added": best, "rss": rss, "f_enter": best_f,
+        path.append({"added": best[0] if len(best) == 1 else list(best), "rss": rss, "f_enter": best_f,
                      "aic": n_obs * math.log(rss / n_obs) + 2 * k,
                      "bic": n_obs * math.log(rss / n_obs) + k * math.log(n_obs)})
         # backward check: drop a term whose partial F fell below the level
@@ -101,3 +124,54 @@ def stepwise(XtX: np.ndarray, Xty: np.ndarray, yty: float, n_obs: int, *, alpha:
     se = np.sqrt(s2 * inv_diag)
     return StepwiseResult(tuple(sel), beta, se, beta ** 2 / se ** 2, rss, n_obs, tuple(path), True,
                           f"{len(sel)} terms")
+
+
+def _rss(XtX, Xty, yty, idx):
+    if not idx:
+        return yty
+    try:
+        beta, _ = _fit(XtX, Xty, list(idx))
+    except np.linalg.LinAlgError:
+        return math.inf
+    return yty - float(beta @ Xty[list(idx)])
+
+
+def best_subset(XtX: np.ndarray, Xty: np.ndarray, yty: float, n_obs: int, pool, *, forced=(),
+                max_size: int | None = None, penalty: float | None = None) -> tuple[tuple[int, ...], float, int]:
+    """Exhaustive best subset of ``pool`` (candidate indices), ``forced`` always in, by the
+    criterion ``n log(RSS / n) + k * penalty`` (``penalty`` = ln n: BIC, the default; the
+    F test's critical value makes it the subset an F test at that level would keep), by
+    branch and bound: a branch (chosen set S, candidates still open R) is cut when the
+    best it could reach, ``n log(RSS(S + R) / n) + (|forced| + |S| + 1) penalty``, is no
+    better than the best found (RSS only falls as terms are added). Exact; practical up to
+    about 30 candidates. Returns (selected pool members, their criterion, nodes visited)."""
+    pool = list(pool)
+    forced = list(forced)
+    p = len(pool)
+    max_size = p if max_size is None else min(max_size, p)
+    logn = math.log(n_obs) if penalty is None else float(penalty)
+
+    def bic(rss, k):
+        return n_obs * math.log(max(rss, 1e-300) / n_obs) + k * logn
+
+    best = [bic(_rss(XtX, Xty, yty, forced), len(forced)), ()]
+    visited = 0
+
+    def visit(chosen: list[int], start: int) -> None:
+        nonlocal visited
+        visited += 1
+        if len(chosen) == max_size:
+            return
+        for i in range(start, p):
+            # bound: everything from i on added (valid under a size limit too, only looser)
+            rss_all = _rss(XtX, Xty, yty, forced + chosen + pool[i:])
+            if bic(rss_all, len(forced) + len(chosen) + 1) >= best[0]:
+                return  # no subset of chosen + pool[i:] with one more term beats the best
+            cand = chosen + [pool[i]]
+            b = bic(_rss(XtX, Xty, yty, forced + cand), len(forced) + len(cand))
+            if b < best[0]:
+                best[0], best[1] = b, tuple(cand)
+            visit(cand, i + 1)
+
+    visit([], 0)
+    return best[1], best[0], visited
