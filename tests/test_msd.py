@@ -191,3 +191,30 @@ def test_selection_does_not_depend_on_the_units_of_data_or_candidates():
     assert a.selected == b.selected == (1, 7)
     np.testing.assert_allclose(b.coef, a.coef * 1e3 / s[list(a.selected)], rtol=1e-9)
     np.testing.assert_allclose(b.f_ratio, a.f_ratio, rtol=1e-9)
+
+
+def test_coloured_noise_is_prewhitened_before_selection():
+    """Smooth regressors and AR(0.99) noise: plain least squares admits spurious terms
+    (its F tests assume white noise); after prewhitening the selection is exact."""
+    from scipy.signal import lfilter
+
+    from kfbank.msd._regress import ar_prewhiten
+
+    rng = np.random.default_rng(11)
+    N, v = 20000, 6
+    Z = lfilter([1.0], [1.0, -0.9], rng.normal(size=(N, v)), axis=0)
+    X = np.column_stack([Z] + [Z[:, i] * Z[:, j] for i in range(v) for j in range(i, v)])
+    beta = np.zeros(X.shape[1])
+    beta[[1, 8, 15]] = 1.0
+    e = lfilter([1.0], [1.0, -0.99], rng.normal(size=N))
+    y = X @ beta + e * np.std(X @ beta) / np.std(e)
+    plain = stepwise(X.T @ X, X.T @ y, float(y @ y), N)
+    assert set(plain.selected) > {1, 8, 15}  # spurious terms without prewhitening
+    Xw, yw, ar = ar_prewhiten(X, y)
+    assert ar[0] == pytest.approx(0.99, abs=0.1) or ar.sum() == pytest.approx(0.99, abs=0.05)
+    white = stepwise(Xw.T @ Xw, Xw.T @ yw, float(yw @ yw), len(yw))
+    assert sorted(white.selected) == [1, 8, 15]
+    # white noise: no AR term is fitted and the data pass unchanged
+    y0 = X @ beta + rng.normal(size=N)
+    X0, y0w, ar0 = ar_prewhiten(X, y0)
+    assert ar0.size == 0 and X0 is X

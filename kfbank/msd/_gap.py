@@ -5,9 +5,13 @@ how much of the gap it closes on data not used for fitting.
    the gap (white under the right model).
 2. Candidate terms (steps and ramps on a coarse time grid in every dynamic state
    equation and every output equation, health-direction steps and ramps, Legendre
-   polynomials of the normalized states and input, sensor scale errors) are seen through
-   the same filter (``_sensitivity``); forward stepwise regression on their cross
-   products at a small alpha selects terms (F-ratio ranking, BIC on the path).
+   polynomials (degree <= 3, with cross terms, the linear terms and the constant) of the
+   normalized states and input, sensor scale errors) are seen through the same filter
+   (``_sensitivity``); forward stepwise regression on their cross products at a small
+   alpha selects terms (F-ratio ranking, BIC on the path). A polynomial term enters with
+   its lower orders as one family (a missing (N1 - c)(Wf - d) is four Legendre terms);
+   the best subset of the entered family (branch and bound) drops the orders it lacks;
+   found polynomials are reported as raw-unit monomials (``N2^2``, ``N1*Wf``).
 3. Change times of the selected steps and ramps are refined continuously (bounded
    scalar minimization of the residual sum of squares, around the coarse knot).
 4. The gap before and after, per channel, on the validation segment (the last part of

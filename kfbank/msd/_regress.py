@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import stats
 
-__all__ = ["StepwiseResult", "best_subset", "stepwise"]
+__all__ = ["StepwiseResult", "ar_prewhiten", "best_subset", "stepwise"]
 
 
 @dataclass(frozen=True)
@@ -175,3 +175,42 @@ def best_subset(XtX: np.ndarray, Xty: np.ndarray, yty: float, n_obs: int, pool, 
 
     visit([], 0)
     return best[1], best[0], visited
+
+
+def ar_prewhiten(X: np.ndarray, y: np.ndarray, *, max_order: int = 10) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Feasible GLS for coloured noise (Cochrane-Orcutt with an AR(p) of the noise):
+    residuals of the least-squares fit on every candidate, an AR(p) fitted to them by
+    least squares with p chosen by BIC (up to ``max_order``), and X, y filtered by that
+    AR polynomial. Returns (X_white, y_white, ar) with ar the coefficients a_1..a_p
+    (e_t = sum a_i e_(t-i) + white); the first p rows are dropped. Under white noise p
+    is 0 and nothing changes. Needs more rows than candidates."""
+    X = np.asarray(X, float)
+    y = np.asarray(y, float)
+    N, p = X.shape
+    if N <= p + max_order + 1:
+        raise ValueError(f"prewhitening needs more rows ({N}) than candidates plus AR order ({p + max_order + 1})")
+    try:  # normal equations (one pass, Cholesky); least squares if X is rank deficient
+        L = np.linalg.cholesky(X.T @ X)
+        beta = np.linalg.solve(L.T, np.linalg.solve(L, X.T @ y))
+    except np.linalg.LinAlgError:
+        beta, *_ = np.linalg.lstsq(X, y, rcond=None)
+    e = y - X @ beta
+    best_bic, best = N * math.log(float(e @ e) / N), np.zeros(0)
+    for q in range(1, max_order + 1):
+        E = np.column_stack([e[q - i - 1:N - i - 1] for i in range(q)])
+        a, *_ = np.linalg.lstsq(E, e[q:], rcond=None)
+        r = e[q:] - E @ a
+        bic = (N - q) * math.log(float(r @ r) / (N - q)) + q * math.log(N - q)
+        # compare on a common footing: scale the criterion of the shorter series
+        bic_n = bic * N / (N - q)
+        if bic_n < best_bic:
+            best_bic, best = bic_n, a
+    q = best.size
+    if q == 0:
+        return X, y, best
+    Xw = X[q:].copy()
+    yw = y[q:].copy()
+    for i in range(q):
+        Xw -= best[i] * X[q - i - 1:N - i - 1]
+        yw -= best[i] * y[q - i - 1:N - i - 1]
+    return Xw, yw, best
