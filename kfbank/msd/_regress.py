@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import stats
+from scipy.linalg import solve_triangular
 
 __all__ = ["StepwiseResult", "ar_prewhiten", "best_subset", "stepwise"]
 
@@ -40,6 +41,17 @@ def log_tail(f: float, q: int, dof: int) -> float:
     return -x / 2 + (q / 2 - 1) * math.log(x / 2) - math.lgamma(q / 2)
 
 
+def _partialled(XtX, Xty, sel):
+    """(C, c): the cross products with the terms ``sel`` partialled out,
+    C = X'X - X'X_S (X_S'X_S)^-1 X_S'X, c = X'y - X'X_S beta_S."""
+    if not sel:
+        return XtX, Xty
+    L = np.linalg.cholesky(XtX[np.ix_(sel, sel)])
+    Z = solve_triangular(L, XtX[sel, :], lower=True)
+    z = solve_triangular(L, Xty[sel], lower=True)
+    return XtX - Z.T @ Z, Xty - Z.T @ z
+
+
 def _fit(XtX, Xty, idx):
     A = XtX[np.ix_(idx, idx)]
     L = np.linalg.cholesky(A)
@@ -69,12 +81,28 @@ def stepwise(XtX: np.ndarray, Xty: np.ndarray, yty: float, n_obs: int, *, alpha:
     dof_c = max(n_obs - max_terms - 1, 1)
     f_crit = stats.f.isf(alpha, 1, dof_c)
     diag = np.diag(XtX).copy()
-    moves = [(j,) for j in range(p)] + [tuple(g) for g in groups]
+    moves = [tuple(g) for g in groups]
     for _ in range(max_terms - len(sel)):
         best, best_score, best_f, best_rss = None, math.inf, 0.0, rss
-        for mv in moves:
+        # single terms, all at once: with C, c the cross products left after the selected
+        # terms are partialled out, adding j lowers the RSS by c_j^2 / C_jj
+        C, c = _partialled(XtX, Xty, sel)
+        d = np.diag(C).copy()
+        ok = d > 1e-12 * np.maximum(diag, 1e-300)
+        ok[sel] = False
+        cand = np.flatnonzero(ok)
+        if cand.size:
+            drss = c[cand] ** 2 / d[cand]
+            dof = n_obs - len(sel) - 1
+            r = rss - drss
+            s2 = sigma2 if sigma2 is not None else np.maximum(r / dof, 1e-300)
+            f = drss / s2
+            i = int(np.argmax(f))
+            best, best_f, best_rss = [int(cand[i])], float(f[i]), float(r[i])
+            best_score = -best_f if not groups else log_tail(best_f, 1, dof)
+        for mv in moves:  # groups: a small solve each
             add = [j for j in mv if j not in sel]
-            if not add or any(diag[j] <= 0 for j in add) or len(sel) + len(add) > max_terms:
+            if len(add) < 2 or any(diag[j] <= 0 for j in add) or len(sel) + len(add) > max_terms:
                 continue
             idx = sel + add
             try:
@@ -86,9 +114,9 @@ def stepwise(XtX: np.ndarray, Xty: np.ndarray, yty: float, n_obs: int, *, alpha:
             s2 = sigma2 if sigma2 is not None else max(r / dof, 1e-300)
             q = len(add)
             f = (rss - r) / (q * s2)
-            if q > 1 and f < stats.f.isf(alpha, q, dof_c):
+            if f < stats.f.isf(alpha, q, dof_c):
                 continue
-            score = -f if not groups else log_tail(f, q, dof)
+            score = log_tail(f, q, dof)
             if score < best_score:
                 best, best_score, best_f, best_rss = add, score, f, r
         if best is None or (len(best) == 1 and best_f < f_crit):
