@@ -174,7 +174,9 @@ def main():
                  "seconds": {n: {str(p): t for p, t in d.items()} for n, d in speed.items()},
                  "kfbank_split_s": {str(p): {"prewhiten": v[0], "cross_products": v[1], "stepwise": v[2]}
                                     for p, v in split.items()},
-                 "exact_recovery_pct": recovery, "seeds": seeds})
+                 "exact_recovery_pct": {n: {k: (None if math.isnan(v) else v) for k, v in d.items()}
+                                        for n, d in recovery.items()},
+                 "seeds": seeds, "peer_seeds": peer_seeds})
 
 
 if __name__ == "__main__":

@@ -66,9 +66,18 @@ def run_msd(path, out_dir, *, alpha: float = 1e-6, grid_s: float = 10.0) -> dict
     if found:
         lines += ["", f"Added to the bank in `model.json` (load it with `--hypotheses`): "
                       + ", ".join(f"`{h.name}`" for h in found) + "."]
-    lines += ["", "| channel | gap before | gap after |", "|---|---|---|"]
+    dis = rep["disagreement"]["channels"]
+    if dis:
+        lines += ["", f"Where the model disagrees with the data (innovations above the noise, "
+                      f"family-wise level {rep['disagreement']['alpha']} per channel; ratio: rms over noise):", ""]
+        for ch, d in dis.items():
+            parts = [f"{w['t_start']:.1f}-{w['t_end']:.1f} s (x{w['rms_ratio']:.2f})" for w in d.get("windows", [])]
+            parts += [f"operating point {b['lo']:g}-{b['hi']:g} (x{b['rms_ratio']:.2f})" for b in d.get("operating_points", [])]
+            lines.append(f"- {ch}: " + ", ".join(parts))
+    lines += ["", "| channel | innovation gap before | after | output error before | after |", "|---|---|---|---|---|"]
     for ch, g in rep["gap"].items():
-        lines.append(f"| {ch} | {g['before']:.4g} | {g['after']:.4g} |")
+        lines.append(f"| {ch} | {g['before']:.4g} | {g['after']:.4g} | {g['output_error_before']:.4g} "
+                     f"| {g['output_error_after']:.4g} |")
     v = rep["validation"]
     lines += ["", f"Validation segment {v['t_start']} .. {v['t_end']} s (not used for fitting); "
                   f"whiteness of the residual (Ljung-Box p): {v['whiteness_p']:.3f}."]

@@ -50,6 +50,12 @@ def test_a_step_in_a_spool_equation_off_any_knot_grid():
     assert rep.gap["N2"]["after"] < 0.7 * rep.gap["N2"]["before"]
     assert rep.gap["N2"]["after"] < 1.15 * 7.3  # down to the sensor noise
     assert rep.validation["whiteness_p"] > 0.01
+    # where: the N2 disagreement starts in the window of the change; the output error
+    # (open-loop simulation) shrinks to the noise as well
+    (win,) = rep.disagreement["channels"]["N2"]["windows"][:1]
+    assert win["t_start"] <= 47.31 < win["t_start"] + 5.0 and win["rms_ratio"] > 1.3
+    assert rep.gap["N2"]["output_error_after"] < 0.3 * rep.gap["N2"]["output_error_before"]
+    assert rep.gap["N2"]["output_error_after"] < 1.5 * 7.3
 
 
 def test_a_sensor_scale_error():
@@ -63,6 +69,7 @@ def test_a_sensor_scale_error():
 def test_no_effect_names_nothing():
     rep = _run([], seed=11, duration=150.0)
     assert rep.effects == ()
+    assert len(rep.disagreement["channels"]) <= 1  # at a family-wise 1 % per channel and kind
 
 
 def test_msd_command_on_the_shipped_recording(tmp_path):

@@ -69,10 +69,11 @@ class GapReport:
     path: tuple[dict, ...] = field(default_factory=tuple)
     candidates: int = 0
     series: dict = field(default_factory=dict, repr=False)  # arrays for plots; not in to_dict
+    disagreement: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return {"effects": [e.to_dict() for e in self.effects], "gap": self.gap, "validation": self.validation,
-                "path": list(self.path), "candidates": self.candidates}
+                "disagreement": self.disagreement, "path": list(self.path), "candidates": self.candidates}
 
 
 @dataclass
@@ -368,6 +369,80 @@ def effect_hypotheses(model, effects) -> tuple[Hypothesis, ...]:
     return tuple(found)
 
 
+WINDOW_S = 5.0  # disagreement windows in time
+BIN_PCT = 5.0  # and operating-point bins, in the model's operating-point unit
+DISAGREE_ALPHA = 0.01  # family-wise significance of the windows and bins flagged, per channel
+
+
+def _flag(w, groups, alpha):
+    """Groups (lists of sample indices) where the whitened innovations w (unit variance
+    under the model) are too large: sum w^2 against chi-square(n), Bonferroni over the
+    groups. Returns [(group index, rms ratio)]."""
+    out = []
+    for g, idx in enumerate(groups):
+        if len(idx) < 10:
+            continue
+        q = float(np.sum(w[idx] ** 2))
+        if stats.chi2.logsf(q, len(idx)) < math.log(alpha / max(len(groups), 1)):
+            out.append((g, math.sqrt(q / len(idx))))
+    return out
+
+
+def _disagreement(model, t, u, xs, w, valid) -> dict:
+    """Where the model disagrees with the data, per channel: time windows of WINDOW_S and
+    operating-point bins of BIN_PCT in which the whitened innovations of the plain
+    filter exceed the noise (chi-square test, family-wise level DISAGREE_ALPHA per channel
+    and kind), adjacent windows merged; each with the innovation rms over its expected 1."""
+    outs = [o.name for o in model.outputs]
+    k = np.flatnonzero(valid)
+    if k.size == 0:
+        return {"alpha": DISAGREE_ALPHA, "channels": {}}
+    wins = np.floor((t[k] - t[0]) / WINDOW_S).astype(int)
+    tg = [k[wins == i] for i in range(int(wins.max()) + 1)]
+    sig = np.asarray(model.operating_point(xs, u), float)[k] if hasattr(model, "operating_point") else None
+    bins = None
+    if sig is not None:
+        b = np.floor(sig / BIN_PCT).astype(int)
+        b0 = int(b.min())
+        bins = [k[b == i] for i in range(b0, int(b.max()) + 1)]
+    channels = {}
+    for j, o in enumerate(outs):
+        ent = {}
+        merged = []
+        for g, r in _flag(w[:, j], tg, DISAGREE_ALPHA):
+            t0, t1 = float(t[tg[g][0]]), float(t[tg[g][-1]])
+            if merged and g == merged[-1]["_g"] + 1:
+                merged[-1].update(t_end=t1, _g=g, rms_ratio=max(merged[-1]["rms_ratio"], r))
+            else:
+                merged.append({"t_start": t0, "t_end": t1, "rms_ratio": r, "_g": g})
+        if merged:
+            ent["windows"] = [{k2: round(v, 3) for k2, v in m.items() if k2 != "_g"} for m in merged]
+        if bins is not None:
+            fl = _flag(w[:, j], bins, DISAGREE_ALPHA)
+            if fl:
+                ent["operating_points"] = [{"lo": (b0 + g) * BIN_PCT, "hi": (b0 + g + 1) * BIN_PCT,
+                                            "rms_ratio": round(r, 3)} for g, r in fl]
+        if ent:
+            channels[o] = ent
+    return {"alpha": DISAGREE_ALPHA, "window_s": WINDOW_S, "bin_width": BIN_PCT, "channels": channels}
+
+
+def _simulate(model, t, u, y, dt, known=None):
+    """Output error: the model run open loop with the measured inputs (held as the bank
+    holds them: the mean of the two ends of each interval) from its initial state at the
+    first sample; ``known`` (dx, dy) adds found terms. Returns the outputs (N, m)."""
+    p0 = model.parameters(Hypothesis("nominal", "nominal"))[None]
+    x = np.asarray(model.initial_state(u[0], y[0]), float)[None]
+    out = np.empty_like(y)
+    for k in range(len(t)):
+        if k:
+            x = model.predict(x, (0.5 * (u[k - 1] + u[k]))[None], p0, dt)
+            if known is not None:
+                x = x + known[0][k]
+        out[k] = model.h(x, u[k][None], p0)[0] + (0.0 if known is None else known[1][k])
+    return out
+
+
 def _ljung_box(x, lags=20):
     x = x - x.mean()
     n = len(x)
@@ -413,6 +488,7 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
         if library is None:  # round 0: the plain filter; its innovations are the gap before
             library, sigs = _candidates(model, bank, t, u, y, xs, grid_s)
             w_before = w
+            disagreement = _disagreement(model, t, u, xs, w, valid)
         else:
             _refresh_poly(model, library, sigs, xs, u)
         fit = valid.copy()
@@ -517,9 +593,18 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
         worst = max(range(m), key=lambda j: gap[outs[j]]["before"] / max(gap[outs[j]]["after"], 1e-12))
         wp = _ljung_box(w_after[val, worst])
     validation = {"t_start": float(t[k_fit]) if k_fit < N else None, "t_end": float(t[-1]), "whiteness_p": wp}
+    # output error: the model simulated open loop with the measured inputs, before and
+    # after the found terms are added, on the validation segment
+    oe_before = _simulate(model, t, u, y, dt)
+    oe_after = oe_before if not known else _simulate(model, t, u, y, dt, _known(known, t, dt, bidx, G, sigs, n, m))
+    if val.any():
+        for j, o in enumerate(outs):
+            ok = val & np.isfinite(y[:, j])
+            gap[o]["output_error_before"] = float(np.sqrt(np.mean((y[ok, j] - oe_before[ok, j]) ** 2)))
+            gap[o]["output_error_after"] = float(np.sqrt(np.mean((y[ok, j] - oe_after[ok, j]) ** 2)))
     series = {"t": t, "before": w_before, "after": w_after, "channels": outs,
               "sd": 1.0 / np.array([W[bidx, j, j] for j in range(m)]).T}
-    return GapReport(tuple(effects), gap, validation, path, len(library), series)
+    return GapReport(tuple(effects), gap, validation, path, len(library), series, disagreement)
 
 
 def _signature_rows(args, cs, sigs, N, m):
