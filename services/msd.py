@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -120,10 +121,11 @@ def write_plots(result, directory: Path) -> list[Path]:
     written.append(p)
     # 2. criteria against the number of terms
     if result.path:
-        k = np.arange(1, len(result.path) + 1)
+        k = np.array([r["k"] for r in result.path])
         fig, ax = plt.subplots(figsize=(6, 3.5))
         for key in ("aic", "bic"):
             ax.plot(k, [r[key] for r in result.path], "o-", label=key.upper())
+        ax.plot(k, [r["n"] * math.log(r["pse"]) for r in result.path], "^-", label="n ln PSE")
         ax2 = ax.twinx()
         ax2.semilogy(k, [r["f_enter"] for r in result.path], "s--", color="gray", label="F to enter")
         ax.set_xlabel("number of terms")

@@ -31,6 +31,8 @@ def test_stepwise_selects_the_true_terms_and_matches_statsmodels():
     assert res.path[-1]["aic"] + const == pytest.approx(ols.aic, rel=1e-9)
     assert res.path[-1]["bic"] + const == pytest.approx(ols.bic, rel=1e-9)
     assert res.path[-1]["rss"] == pytest.approx(ols.ssr, rel=1e-9)
+    # the seed's PSE with the largest model's residual variance (statsmodels' scale)
+    assert res.path[-1]["pse"] == pytest.approx((ols.ssr + 2 * ols.scale * 3) / N, rel=1e-9)
 
 
 def _run(terms, seed=3, duration=200.0):

@@ -6,7 +6,7 @@ import json
 import pytest
 from mcap.reader import make_reader
 
-from services.recording import SCHEMAS, McapRecorder, read_recording
+from services.recording import SCHEMAS, McapRecorder, iter_messages, read_metadata, read_recording
 
 from conftest import ROOT, run_cli
 
@@ -103,7 +103,21 @@ def test_shipped_recording_regenerates_byte_for_byte(tmp_path):
     assert shipped.exists(), "run ./dev recordings"
     r = run_cli("recordings", "--out", str(tmp_path), "--only", name)
     assert r.returncode == 0, r.stderr
-    assert (tmp_path / f"{name}.mcap").read_bytes() == shipped.read_bytes()
+    fresh = tmp_path / f"{name}.mcap"
+    # every message, byte for byte and in order; the metadata too, except the package
+    # versions it records (the bench extra's SysIdentPy pins numpy <= 2.3.5, so the same
+    # code runs on more than one numpy; the bytes of the whole file are equal when the
+    # versions are)
+    assert list(iter_messages(fresh)) == list(iter_messages(shipped))
+    a, b = read_metadata(fresh), read_metadata(shipped)
+    a["kfbank"].pop("versions"), b["kfbank"].pop("versions")
+    assert a == b
+    if versions_of(shipped) == versions_of(fresh):
+        assert fresh.read_bytes() == shipped.read_bytes()
+
+
+def versions_of(path):
+    return read_metadata(path)["kfbank"]["versions"]
 
 
 def test_shipped_recordings_are_small_and_complete():

@@ -16,8 +16,8 @@ __all__ = ["StepwiseResult", "ar_prewhiten", "best_subset", "stepwise"]
 @dataclass(frozen=True)
 class StepwiseResult:
     """selected: candidate indices in order of entry; coef, se: of the final fit; f_ratio:
-    parameter F-ratio of each selected term in the final fit; path: per step
-    (added index, RSS, AIC, BIC, equation F-ratio)."""
+    parameter F-ratio of each selected term in the final fit; path: per step (added
+    index or indices, terms k, RSS, AIC, BIC, PSE, equation F-ratio)."""
 
     selected: tuple[int, ...]
     coef: np.ndarray
@@ -124,7 +124,7 @@ def stepwise(XtX: np.ndarray, Xty: np.ndarray, yty: float, n_obs: int, *, alpha:
         sel.extend(best)
         rss = best_rss
         k = len(sel)
-        path.append({"added": best[0] if len(best) == 1 else list(best), "rss": rss, "f_enter": best_f,
+        path.append({"added": best[0] if len(best) == 1 else list(best), "k": k, "rss": rss, "f_enter": best_f,
                      "aic": n_obs * math.log(rss / n_obs) + 2 * k,
                      "bic": n_obs * math.log(rss / n_obs) + k * math.log(n_obs)})
         # backward check: drop a term whose partial F fell below the level
@@ -142,6 +142,13 @@ def stepwise(XtX: np.ndarray, Xty: np.ndarray, yty: float, n_obs: int, *, alpha:
             sel.pop(worst)
             beta, _ = _fit(XtX, Xty, sel)
             rss = yty - float(beta @ Xty[sel])
+    # the seed's prediction error PSE = (RSS + 2 sigma^2 k) / n along the path, sigma^2
+    # known or the residual variance of the largest model on it
+    if path:
+        s2p = sigma2 if sigma2 is not None else path[-1]["rss"] / max(n_obs - path[-1]["k"], 1)
+        for r in path:
+            r["pse"] = (r["rss"] + 2.0 * s2p * r["k"]) / n_obs
+            r["n"] = n_obs
     if not sel:
         return StepwiseResult((), np.zeros(0), np.zeros(0), np.zeros(0), yty, n_obs, tuple(path), True,
                               "no candidate enters")
