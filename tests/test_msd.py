@@ -227,3 +227,12 @@ def test_coloured_noise_is_prewhitened_before_selection():
     y0 = X @ beta + rng.normal(size=N)
     X0, y0w, ar0 = ar_prewhiten(X, y0)
     assert ar0.size == 0 and X0 is X
+
+
+def test_a_sensor_lag_mismatch():
+    """The T5 sensor's time constant is 1.0 s where the model has 0.7 s."""
+    rep = _run([Term("T5", "lag", 0.3, 0.0)])
+    assert [(e.equation, e.kind, e.term) for e in rep.effects] == [("T5", "lag", "lag(T5)")]
+    e = rep.effects[0]
+    assert e.unit == "s" and e.ci95[0] <= 0.3 <= e.ci95[1], e
+    assert rep.gap["T5"]["after"] < 0.7 * rep.gap["T5"]["before"]

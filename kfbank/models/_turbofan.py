@@ -145,6 +145,7 @@ class Turbofan:
         self._kernel_tables = (SIGMA_REF_N1, SIGMA_MIN, SIGMA_MAX, np.ascontiguousarray(t.knots),
                                np.ascontiguousarray(self._dk), np.ascontiguousarray(self._flat),
                                np.ascontiguousarray(self._dflat))
+        self.sensor_tau = SENSOR_TAU  # s, the T25/T3/T5 sensors' first-order lag
         self.states = (Channel("N1", "rpm"), Channel("N2", "rpm"),
                        Channel("T25_sensed", "degR"), Channel("T3_sensed", "degR"),
                        Channel("T5_sensed", "degR"))

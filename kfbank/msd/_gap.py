@@ -89,6 +89,7 @@ class _Cand:
     unit: str = ""
     label: str = ""
     poly: tuple = ()  # poly: ((variable, Legendre degree), ...)
+    tau_model: float = 0.0  # lag: the model's sensor time constant (s)
     norm: dict = field(default_factory=dict)  # poly: variable -> (centre, half-range, unit)
 
 
@@ -129,6 +130,11 @@ def _run_filter(model, t, u, y, dt, known=None):
         H[i], K[i], W[i] = Hb[0], gains.K[0], gains.W[0]
     bidx = np.array([index[b] for b in band.tolist()], np.int64)
     return bank, bidx, A, G, H, K, W, w, xs, valid
+
+
+def _sensed_rate(model, xs, u, i):
+    p0 = np.broadcast_to(model.parameters(Hypothesis("nominal", "nominal")), (len(xs), len(model.param_names)))
+    return np.asarray(model.f(xs, u, np.ascontiguousarray(p0)), float)[:, i]
 
 
 def _legendre(v, deg):
@@ -188,6 +194,16 @@ def _candidates(model, bank, t, u, y, xs, grid_s):
             cands.append(_Cand(o, "step", STEP, zero_n, e, tau, unit=units_y[o]))
         signals.append(np.where(np.isfinite(y[:, j]), y[:, j], 0.0))
         cands.append(_Cand(o, "scale", SIGNAL, zero_n, e, sig=len(signals) - 1, term=f"scale({o})", unit="1"))
+        if f"{o}_sensed" in states and hasattr(model, "sensor_tau"):
+            # a lagged sensor whose time constant is tau + dtau: its state equation gains
+            # kappa (y_true - x_s), kappa = 1/(tau + dtau) - 1/tau, exactly linear in kappa;
+            # y_true - x_s = tau times the model's rate of the sensed state
+            i = states.index(f"{o}_sensed")
+            ei = np.zeros(n)
+            ei[i] = 1.0
+            signals.append(model.sensor_tau * _sensed_rate(model, xs, u, i))
+            cands.append(_Cand(o, "lag", SIGNAL, ei, zero_m, sig=len(signals) - 1, term=f"lag({o})", unit="1/s",
+                               tau_model=float(model.sensor_tau)))
     # health directions (models that have them), steps and ramps
     x0, u0 = model.schedule_point(float(np.median(model.operating_point(xs, u))))
     for sc in HEALTH:
@@ -225,6 +241,12 @@ def _describe(c: _Cand, coef: float, se: float, f: float) -> Effect:
         label = (f"{sc.replace('_', ' ')} changed by {coef:.3g} % at {c.tau:.2f} s" if c.kind == "health"
                  else f"{sc.replace('_', ' ')} degrading at {coef:.3g} %/s from {c.tau:.2f} s")
         return Effect(c.equation, kind, term, label, coef, c.unit, ci, f, round(c.tau, 3))
+    if c.kind == "lag":  # kappa (1/s) -> the change of the time constant (s), monotone
+        tau = c.tau_model
+        dtau = [1.0 / (1.0 / tau + k) - tau if 1.0 / tau + k > 0 else math.inf for k in (coef, *ci)]
+        lo, hi = sorted(dtau[1:])
+        return Effect(c.equation, "lag", c.term, f"{c.equation} sensor time constant {tau + dtau[0]:.3g} s, "
+                      f"not the model's {tau:g} s", dtau[0], "s", (lo, hi), f, None)
     if c.kind == "scale":
         return Effect(c.equation, "scale", c.term, f"{c.equation} sensor reads {100 * coef:.3g} % off scale",
                       coef, c.unit, ci, f, None)
@@ -256,12 +278,15 @@ def _poly_families(cands, n_known) -> tuple[tuple[int, ...], ...]:
 
 
 def _refresh_poly(model, library, sigs, xs, u) -> None:
-    """Polynomial signals evaluated on the states of the latest filter run (the terms found
-    so far entered): the plain filter's states are biased by the very effect sought, and a
-    polynomial of them mis-states it. Same normalization (centre, half-range) as before."""
+    """Polynomial and lag signals evaluated on the states of the latest filter run (the
+    terms found so far entered): the plain filter's states are biased by the very effect
+    sought, and a polynomial of them mis-states it. Same normalization as before."""
     values = {c.name: xs[:, i] for i, c in enumerate(model.states)}
     values.update({c.name: u[:, j] for j, c in enumerate(model.inputs)})
+    states = [c.name for c in model.states]
     for c in library:
+        if c.kind == "lag":
+            sigs[c.sig] = model.sensor_tau * _sensed_rate(model, xs, u, states.index(f"{c.equation}_sensed"))
         if c.kind == "poly":
             sig = np.ones(len(u))
             for name, deg in c.poly:

@@ -24,7 +24,7 @@ from ..models._hypotheses import Hypothesis
 __all__ = ["Actuator", "Change", "SimResult", "Term", "simulate", "measurement_resolution"]
 
 MAX_SUBSTEP = 0.005
-TERM_KINDS = ("step", "ramp", "poly", "scale")
+TERM_KINDS = ("step", "ramp", "poly", "scale", "lag")
 
 
 @dataclass(frozen=True)
@@ -61,7 +61,9 @@ class Term:
     kinds: ``step`` (coefficient from t_on on), ``ramp`` (coefficient * (t - t_on) from
     t_on on), ``poly`` (coefficient * prod(((v - center[v]) / scale[v]) ** powers[v]) over
     states and inputs by name, from t_on on), ``scale`` (output equations only: the
-    measured value is multiplied by 1 + coefficient from t_on on)."""
+    measured value is multiplied by 1 + coefficient from t_on on), ``lag`` (output
+    equations of lagged sensors only: the sensor's time constant is the model's
+    ``sensor_tau`` + coefficient seconds from t_on on)."""
 
     equation: str
     kind: str
@@ -91,6 +93,8 @@ class Term:
             return f"ramp(t-{self.t_on:g})"
         if self.kind == "scale":
             return f"{self.equation}"
+        if self.kind == "lag":
+            return f"lag({self.equation})"
         return "*".join(f"{v}^{k}" if k != 1 else v for v, k in self.powers.items())
 
 
@@ -169,13 +173,18 @@ def simulate(
             raise ScenarioError(f"term {term.equation!r}: no state {term.target!r} in {model.name}")
         if not term.is_state and term.target not in out_names:
             raise ScenarioError(f"term {term.equation!r}: no output {term.target!r} in {model.name}")
-        if term.kind == "scale" and term.is_state:
-            raise ScenarioError("a scale term applies to an output equation")
+        if term.kind in ("scale", "lag") and term.is_state:
+            raise ScenarioError(f"a {term.kind} term applies to an output equation")
+        if term.kind == "lag" and (f"{term.target}_sensed" not in names or not hasattr(model, "sensor_tau")):
+            raise ScenarioError(f"term {term.equation!r}: {model.name} has no sensor lag on {term.target}")
         for v in term.powers:
             if v not in names:
                 raise ScenarioError(f"term {term.equation!r}: unknown variable {v!r}")
     state_terms = [(names[t_.target][1], t_) for t_ in terms if t_.is_state]
-    out_terms = [(out_names.index(t_.target), t_) for t_ in terms if not t_.is_state]
+    out_terms = [(out_names.index(t_.target), t_) for t_ in terms if not t_.is_state and t_.kind != "lag"]
+    # a lag term: the sensor's time constant is sensor_tau + coefficient from t_on on
+    lag_terms = [(names[f"{t_.target}_sensed"][1], out_names.index(t_.target), t_) for t_ in terms
+                 if t_.kind == "lag"]
     act_idx = in_names.index(actuator.input) if actuator else None
 
     base = [(c, model.parameters(c.hypothesis)) for c in changes]
@@ -213,6 +222,12 @@ def simulate(
         dz[:, :n] = model.f(x, u, p)
         for i, term in state_terms:
             dz[:, i] += _term_value(term, t, x, u, names)
+        if lag_terms:
+            yt = model.true_outputs(x, u, p)
+            for i, j, term in lag_terms:
+                if t >= term.t_on:
+                    tau = model.sensor_tau
+                    dz[:, i] += (yt[:, j] - x[:, i]) * (1.0 / (tau + term.coefficient) - 1.0 / tau)
         if act_idx is not None:
             rate = (cmd[act_idx] - a[:, 0]) * (1.0 / actuator.tau)
             dz[:, n] = np.minimum(np.maximum(rate, -actuator.rate_limit), actuator.rate_limit)
