@@ -127,7 +127,7 @@ class DetectorState(NamedTuple):
     v: float = 0.0  # consistency CUSUM of the model in force (evidence it does not fit)
     v_on: float = -math.inf  # its last restart
     v_since: float = math.inf  # since when v >= h
-    e: np.ndarray | None = None  # (M,) evidence that each hypothesis fits, capped at h
+    e: np.ndarray | None = None  # (M,) evidence that each hypothesis fits, capped at 2 h
     e_on: np.ndarray | None = None  # (M,) their last restarts
     declared_at: float = -math.inf
 
