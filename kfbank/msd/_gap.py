@@ -277,7 +277,15 @@ def _poly_families(cands, n_known) -> tuple[tuple[int, ...], ...]:
     return tuple(fams)
 
 
-def _refresh_poly(model, library, sigs, xs, u) -> None:
+def _segments(valid, k_fit):
+    """(fit, validation) sample masks: the valid samples before and from ``k_fit``."""
+    fit, val = valid.copy(), valid.copy()
+    fit[k_fit:] = False
+    val[:k_fit] = False
+    return fit, val
+
+
+def _refresh_signals(model, library, sigs, xs, u) -> None:
     """Polynomial and lag signals evaluated on the states of the latest filter run (the
     terms found so far entered): the plain filter's states are biased by the very effect
     sought, and a polynomial of them mis-states it. Same normalization as before."""
@@ -515,11 +523,8 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
             w_before = w
             disagreement = _disagreement(model, t, u, xs, w, valid)
         else:
-            _refresh_poly(model, library, sigs, xs, u)
-        fit = valid.copy()
-        fit[k_fit:] = False
-        val = valid.copy()
-        val[:k_fit] = False
+            _refresh_signals(model, library, sigs, xs, u)
+        fit, val = _segments(valid, k_fit)
         args = (t, dt, bidx, A, G, H, K, W)
         cands = [c for c, _ in known] + library
         XtX, Xtw, wtw, n_obs = signatures(*args, *_pack(cands), sigs, w, fit)
@@ -573,11 +578,8 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
     while known:
         kx = _known(known, t, dt, bidx, G, sigs, n, m)
         bank, bidx, A, G, H, K, W, w, xs, valid = _run_filter(model, t, u, y, dt, kx)
-        _refresh_poly(model, library, sigs, xs, u)
-        fit = valid.copy()
-        fit[k_fit:] = False
-        val = valid.copy()
-        val[:k_fit] = False
+        _refresh_signals(model, library, sigs, xs, u)
+        fit, val = _segments(valid, k_fit)
         args = (t, dt, bidx, A, G, H, K, W)
         cs = [c for c, _ in known]
         X2, Xw2, ww2, n2 = signatures(*args, *_pack(cs), sigs, w, fit)
@@ -604,8 +606,7 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
     if not known:
         if kx is not None:  # the last run had effects entered that were all dropped since
             bank, bidx, A, G, H, K, W, w, xs, valid = _run_filter(model, t, u, y, dt)
-            val = valid.copy()
-            val[:k_fit] = False
+            _, val = _segments(valid, k_fit)
         w_after = w
     outs = [o.name for o in model.outputs]
     gap = {}
