@@ -14,10 +14,10 @@ from _common import ROOT, args, emit, median_time, row, verdict
 
 from kfbank import Hypothesis, Turbofan
 from kfbank._pipeline import Pipeline
-from kfbank._samples import decode_sample
+from kfbank._samples import decode_sample, decode_samples
 from kfbank.bank import Bank, BankConfig
 from kfbank.models._linear import LinearModel
-from services.recording import iter_messages
+from services.recording import iter_message_blocks, iter_messages
 from services.replay import replay
 
 
@@ -121,16 +121,29 @@ def main():
     t_stream = median_time(stream, reps) / len(samples)
     row("(a) 29 hypotheses, streaming per sample", f"{t_stream * 1e6:8.1f} us/sample",
         "budget at 67 Hz 14925 us", verdict(1 / 67 / t_stream, 1.0))
-    n_rep = 1 if a.quick else 3
+    n_rep = 3 if a.quick else 7
+    replay(rec)  # compiled kernels loaded once, as in a running process
     t_replay = median_time(lambda: replay(rec), n_rep)
     thr = 16001 / t_replay
     rt = thr / 67.0
+
+    def read_decode():
+        blocks = [(b.buf, b.start, b.size) for b in iter_message_blocks(rec, ["/samples"])]
+        return decode_samples(blocks, inputs=("Wf",), outputs=outputs)[0]
+
+    t_io = median_time(read_decode, n_rep) / 16001
+    sa = read_decode()
+    t_pipe = median_time(lambda: Pipeline(engine, engine.default_hypotheses()).run(sa.seq, sa.t, sa.U, sa.Y),
+                         n_rep) / 16001
+    row("(a) replay: read + decode", f"{t_io * 1e6:8.2f} us/sample", "", "")
+    row("(a) replay: pipeline incl. gain solves", f"{t_pipe * 1e6:8.2f} us/sample", "", "")
     row("(a) offline replay throughput", f"{thr:8.0f} samples/s", "", "")
     row("(a) replay speed at 67 Hz", f"{rt:8.1f}x real time", "target >= 2000x", verdict(rt, 2000))
     emit("bank", {"synthetic_us_per_sample": t_ours * 1e6, "filterpy_us_per_sample": t_fp * 1e6,
                   "speedup_vs_filterpy": ratio, "loglik_max_abs_diff": agree,
                   "engine_stream_us_per_sample": t_stream * 1e6, "engine_replay_samples_per_s": thr,
-                  "engine_replay_x_realtime_67hz": rt, "quick": a.quick})
+                  "engine_replay_x_realtime_67hz": rt, "engine_replay_io_us_per_sample": t_io * 1e6,
+                  "engine_replay_pipeline_us_per_sample": t_pipe * 1e6, "quick": a.quick})
 
 
 if __name__ == "__main__":

@@ -6,7 +6,11 @@ gap between a simulation and measured data. After Gupta, Hall & Trankle (1978).
 
 This package is pure numerics (numpy, scipy): no zenoh, mcap or rerun import.
 """
-from ._errors import (
+from . import _jitcache
+
+_jitcache.refresh()  # before any compiled function loads from numba's cache
+
+from ._errors import (  # noqa: E402
     ConfigError,
     DimensionError,
     HypothesisError,
@@ -15,7 +19,7 @@ from ._errors import (
     NumericalError,
     ScenarioError,
 )
-from .models import Channel, Hypothesis, Model, Turbofan, load_hypotheses, zoh
+from .models import Channel, Hypothesis, Model, Turbofan, load_hypotheses, zoh  # noqa: E402
 
 __version__ = "0.1.0"
 

@@ -1,11 +1,19 @@
-"""The one pipeline of live and replay: validated sample -> bank step -> detector.
+"""The one pipeline of live and replay: validated samples -> bank step -> detector.
 
-``Pipeline.process(sample)`` returns what the sinks need: the bank record of the sample
-(per-hypothesis log-likelihood increments, innovation norms, CUSUM statistics, model in
-force, whether no hypothesis explains the data and the consistency statistic behind it)
-and a detection event or None. The pipeline never knows its source.
+``Pipeline.run(seq, t, U, Y)`` processes a block of samples (arrays; NaN where a channel
+is missing) and returns each sample's status, the detection events and, if asked, what
+the ``/bank`` records are made of; ``Pipeline.process(sample)`` is a block of one and
+returns the record (per-hypothesis log-likelihood increments, innovation norms, CUSUM
+statistics, model in force, whether no hypothesis explains the data and the consistency
+statistic behind it) and a detection event or None. The streaming node calls
+``process``, replay calls ``run`` on the whole recording: the same code. The pipeline never
+knows its source.
+
 Duplicates and out-of-order samples (``seq`` not above the last processed) are counted
-and skipped; a gap in ``seq`` is predicted across.
+and skipped; a gap in ``seq`` is predicted across; a sample without an input holds the last
+one. For the constant-gain bank of a model with compiled kernels the block runs in one
+compiled loop (``_fused``), otherwise sample by sample through ``Bank.step`` and the
+detector kernel; a test holds the two equal.
 """
 from __future__ import annotations
 
@@ -14,15 +22,18 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
+from . import _fused as F
 from ._errors import ConfigError
 from ._samples import Sample
-from .bank import Bank, BankConfig
+from .bank import Bank, BankConfig, BankState, GainTable
 from .detect import Detection, Detector
+from .detect import _kernels as DK
 from .models._hypotheses import Hypothesis
 
-__all__ = ["Pipeline", "PipelineConfig", "PipelineResult"]
+__all__ = ["Block", "Pipeline", "PipelineConfig", "PipelineResult"]
 
 MAX_GAP = 10_000  # samples predicted across at most; a longer gap restarts the filters
+STATUS = {F.S_PROCESSED: "processed", F.S_DUPLICATE: "duplicate", F.S_LATE: "late", F.S_STARTED: "processed"}
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -45,9 +56,32 @@ class PipelineResult(NamedTuple):
     z: np.ndarray | None = None
 
 
+class Block(NamedTuple):
+    """What ``Pipeline.run`` returns for N samples: the samples (seq, t, U, Y);
+    status (N,) (``_fused.S_*``);
+    detections [(sample index, event)]; with ``keep``, per sample: ll (N, M) log-likelihoods,
+    nis (N, M), z (N, m) normalized innovations of the model in force, g (N, M) CUSUMs,
+    post (N, M) posterior probabilities, f (N, 2) [scale, consistency], act (N, 2) [model in
+    force, unexplained]."""
+
+    seq: np.ndarray
+    t: np.ndarray
+    U: np.ndarray
+    Y: np.ndarray
+    status: np.ndarray
+    detections: list
+    ll: np.ndarray
+    nis: np.ndarray
+    z: np.ndarray
+    g: np.ndarray
+    post: np.ndarray
+    f: np.ndarray
+    act: np.ndarray
+
+
 class Pipeline:
     def __init__(self, model, hypotheses: Sequence[Hypothesis], config: PipelineConfig | None = None,
-                 *, stand: str = "") -> None:
+                 *, stand: str = "", fused: bool | None = None) -> None:
         self.config = config or PipelineConfig()
         self.model = model
         self.bank = Bank(model, hypotheses, self.config.dt, self.config.bank)
@@ -57,75 +91,198 @@ class Pipeline:
         self.outputs = tuple(c.name for c in model.outputs)
         self.inputs = tuple(c.name for c in model.inputs)
         self.stand = stand
-        self.bstate = None
-        self.dstate = None
-        self.last_seq: int | None = None
-        self.counts = {"processed": 0, "duplicates": 0, "late": 0, "gaps": 0, "gap_samples": 0,
-                       "dropouts": 0, "restarts": 0, "detections": 0}
+        can_fuse = (self.config.bank.mode == "constant-gain" and hasattr(model, "compiled")
+                    and self.bank.m <= GainTable.MAX_OUTPUTS)
+        if fused and not can_fuse:
+            raise ConfigError("the compiled loop needs the constant-gain bank and a model with compiled kernels")
+        self.fused = can_fuse if fused is None else bool(fused)
+        self._tb = model.compiled(self.config.dt) if self.fused else None
+        self._table = GainTable(self.bank) if self.fused else None
+        self._prm = self.detector.params()
+        self._bs: BankState | None = None
+        self._det: tuple | None = None  # the detector state, packed (detect._kernels)
+        self._ctr = np.zeros(1 + len(F.COUNTS), np.int64)
+        self._ctr[F.C_LAST] = -1
+        self._ev = np.zeros(4)
+        self._need = np.zeros(1 + self.bank.M, np.int64)
+
+    # ---- state -----------------------------------------------------------------
+    @property
+    def counts(self) -> dict:
+        return {k: int(v) for k, v in zip(F.COUNTS, self._ctr[1:])}
+
+    @property
+    def last_seq(self) -> int | None:
+        return None if self._bs is None else int(self._ctr[F.C_LAST])
+
+    @property
+    def dstate(self):
+        """The detector state (a copy), or None before the first sample."""
+        return None if self._det is None else self.detector.unpack(tuple(a.copy() for a in self._det))
+
+    @property
+    def bstate(self) -> BankState | None:
+        """The bank state (a copy), or None before the first sample."""
+        if self._bs is None:
+            return None
+        bs = self._bs
+        P = self.bank._band_prior(bs.band) if self.fused else bs.P
+        return BankState(bs.x.copy(), P, bs.band.copy(), bs.u.copy())
 
     @property
     def active(self) -> str | None:
-        return None if self.dstate is None else self.bank.names[self.dstate.active]
+        return None if self._det is None else self.bank.names[int(self._det[0][DK.ACTIVE])]
 
     @property
     def unexplained(self) -> bool:
         """True while no hypothesis explains the data (the detector declared
         ``unexplained``; the model in force stays the bank's reference)."""
-        return self.dstate is not None and bool(self.dstate.unexplained)
+        return self._det is not None and bool(self._det[0][DK.UNEXPL])
 
+    # ---- processing --------------------------------------------------------------
     def _vectors(self, s: Sample) -> tuple[np.ndarray, np.ndarray]:
         u = np.array([np.nan if s.u.get(n) is None else s.u[n] for n in self.inputs], float)
         y = np.array([np.nan if s.y.get(n) is None else s.y[n] for n in self.outputs], float)
         return u, y
 
     def process(self, s: Sample) -> PipelineResult:
-        if self.last_seq is not None and s.seq <= self.last_seq:
-            key = "duplicates" if s.seq == self.last_seq else "late"
-            self.counts[key] += 1
-            return PipelineResult(None, None, "duplicate" if key == "duplicates" else "late")
         u, y = self._vectors(s)
+        b = self.run(np.array([s.seq], np.int64), np.array([s.t], float), u[None], y[None], keep=True)
+        st = int(b.status[0])
+        if st in (F.S_DUPLICATE, F.S_LATE):
+            return PipelineResult(None, None, STATUS[st])
+        det = b.detections[0][1] if b.detections else None
+        z = None if st == F.S_STARTED else b.z[0].copy()
+        return PipelineResult(self.record(b, 0), det, "processed", z)
+
+    def run(self, seq, t, U, Y, *, keep: bool = False) -> Block:
+        """Process samples ``seq`` (N,) int, ``t`` (N,) s, ``U`` (N, nu), ``Y`` (N, m)
+        (NaN: missing) in order. Raises :class:`ConfigError` if the very first sample lacks
+        an input (there is nothing to hold)."""
+        seq = np.ascontiguousarray(seq, np.int64)
+        t = np.ascontiguousarray(t, float)
+        U = np.ascontiguousarray(U, float)
+        Y = np.ascontiguousarray(Y, float)
+        N, M, m = seq.shape[0], self.bank.M, self.bank.m
+        if U.shape != (N, self.bank.nu) or Y.shape != (N, m) or t.shape != (N,):
+            raise ConfigError(f"a block of {N} samples needs t ({N},), U ({N}, {self.bank.nu}), Y ({N}, {m}); "
+                              f"got {t.shape}, {U.shape}, {Y.shape}")
+        R = N if keep else 1
+        blk = Block(seq, t, U, Y, np.full(N, F.S_SKIPPED, np.int8), [], np.zeros((R, M)), np.zeros((R, M)),
+                    np.full((R, m), np.nan), np.zeros((R, M)), np.zeros((R, M)), np.zeros((R, 2)),
+                    np.zeros((R, 2), np.int64))
+        k = 0
+        while k < N:
+            if self._bs is None or (seq[k] > self._ctr[F.C_LAST] and seq[k] - self._ctr[F.C_LAST] > MAX_GAP):
+                self._start(blk, k, keep)
+                k += 1
+            elif self.fused:
+                k = self._run_fused(blk, k, keep)
+            else:
+                self._step_general(blk, k, keep)
+                k += 1
+        return blk
+
+    def _start(self, blk: Block, k: int, keep: bool) -> None:
+        """The first sample, or the first after a gap too long to predict across: the
+        filters (re)start from it; the detector keeps its state."""
+        u, y = blk.U[k], blk.Y[k]
         if not np.all(np.isfinite(u)):
-            # no input, no prediction: hold the last input (counted as a dropout)
-            if self.bstate is None:
+            if self._bs is None:
                 raise ConfigError("the first sample must carry every input")
-            u = np.where(np.isfinite(u), u, self.bstate.u)
+            u = np.where(np.isfinite(u), u, self._bs.u)
+        if not np.isfinite(y).all():
+            self._count("dropouts")
+        if self._bs is not None:
+            self._count("restarts")
+        bs = self.bank.init(u, y)
+        self._bs = BankState(np.ascontiguousarray(bs.x, float), bs.P, np.ascontiguousarray(bs.band, np.int64),
+                             np.array(bs.u, float))
+        if self._det is None:
+            self._det = self.detector.pack(self.detector.init(float(blk.t[k])))
+        self._ctr[F.C_LAST] = blk.seq[k]
+        self._count("processed")
+        blk.status[k] = F.S_STARTED
+        if keep:
+            self._keep(blk, k, None)
+
+    def _count(self, key: str, n: int = 1) -> None:
+        self._ctr[1 + F.COUNTS.index(key)] += n
+
+    def _keep(self, blk: Block, k: int, out) -> None:
+        """The record material of sample k after its step (``out``: the bank's StepOutput,
+        None for a start)."""
+        di, df, g, _onset, post, *_ = self._det
+        c = int(di[DK.ACTIVE])
+        if out is not None:
+            blk.ll[k], blk.nis[k], blk.z[k] = out.ll, out.nis, out.z[c]
+        blk.g[k], blk.post[k] = g, post
+        blk.f[k] = df[DK.SCALE], df[DK.V]
+        blk.act[k] = c, di[DK.UNEXPL]
+
+    def _event(self, blk: Block, k: int, code: int) -> None:
+        blk.detections.append((k, self.detector.event(int(blk.seq[k]), float(blk.t[k]), code, self._ev)))
+
+    def _run_fused(self, blk: Block, k: int, keep: bool) -> int:
+        bs, tab = self._bs, self._table
+        cfg = self.config.bank
+        k, code = F.run_block(
+            self._tb, self.bank._scheduled, blk.seq, blk.t, blk.U, blk.Y, k,
+            bs.x, bs.band, bs.u, self.bank.params, self.bank.dt, self.bank._mean_hold, cfg.band_width, cfg.hysteresis,
+            tab.slot_of, tab.b_lo, tab.K, tab.W, tab.logdet, tab.sd, tab.pidx, tab.pms,
+            *self._det, self._prm, self._ctr, self.config.resync, MAX_GAP,
+            keep, blk.ll, blk.nis, blk.z, blk.g, blk.post, blk.f, blk.act, blk.status, self._ev, self._need)
+        if code == F.MISS:  # solve the missing gains, redo the sample
+            tab.ensure(self._need[1:], int(self._need[0]))
+        elif code == F.EVENT:
+            self._event(blk, k - 1, int(self._ev[3]))
+        return k
+
+    def _step_general(self, blk: Block, k: int, keep: bool) -> None:
+        """One sample through ``Bank.step`` and the detector kernel (EKF mode, and models
+        without compiled kernels)."""
+        s = int(blk.seq[k])
+        last = int(self._ctr[F.C_LAST])
+        if s <= last:
+            self._count("duplicates" if s == last else "late")
+            blk.status[k] = F.S_DUPLICATE if s == last else F.S_LATE
+            return
+        bs = self._bs
+        u = np.where(np.isfinite(blk.U[k]), blk.U[k], bs.u)  # no input: hold the last one
+        y = blk.Y[k]
         mask = np.isfinite(y)
         if not mask.all():
-            self.counts["dropouts"] += 1
-        if self.bstate is None or (s.seq - self.last_seq) > MAX_GAP:
-            if self.bstate is not None:
-                self.counts["restarts"] += 1
-            self.bstate = self.bank.init(u, np.where(mask, y, np.nan))
-            if self.dstate is None:
-                self.dstate = self.detector.init(s.t)
-            self.last_seq = s.seq
-            self.counts["processed"] += 1
-            return PipelineResult(self._record(s, None), None, "processed")
-        gap = s.seq - self.last_seq - 1
+            self._count("dropouts")
+        gap = s - last - 1
         if gap > 0:
-            self.counts["gaps"] += 1
-            self.counts["gap_samples"] += gap
+            self._count("gaps")
+            self._count("gap_samples", gap)
             for _ in range(gap):
-                self.bstate = self.bank.predict(self.bstate, self.bstate.u)
-        self.bstate, out = self.bank.step(self.bstate, u, y, mask)
-        self.dstate, det = self.detector.step(self.dstate, out.ll, s.t, s.seq, w=out.w, logdet=out.logdet)
+                bs = self.bank.predict(bs, bs.u)
+        bs, out = self.bank.step(bs, u, y, mask)
+        code = DK.detector_advance(*self._det, out.ll, np.ascontiguousarray(out.w), out.logdet, float(blk.t[k]),
+                                   self._prm, self._ev)
         if self.config.resync:
-            self.bstate = self._resync(self.bstate)
-        self.last_seq = s.seq
-        self.counts["processed"] += 1
-        if det is not None:
-            self.counts["detections"] += 1
-        return PipelineResult(self._record(s, out), det, "processed", out.z[self.dstate.active])
+            bs = self._resync(bs)
+        self._bs = bs
+        self._ctr[F.C_LAST] = s
+        self._count("processed")
+        blk.status[k] = F.S_PROCESSED
+        if keep:
+            self._keep(blk, k, out)
+        if code != DK.NONE:
+            self._count("detections")
+            self._event(blk, k, code)
 
-    def _resync(self, st):
+    def _resync(self, st: BankState) -> BankState:
         """Restart every alternative whose CUSUM restarted from the estimate of the model in
         force. A CUSUM restart says: no change before now; the alternative filter then
         hypothesizes a change from now on, so it starts where the in-force filter is,
         instead of from the biased estimate its wrong model carried so far (which would
         make it lose evidence to a static look-alike for a spool time constant after a
         real change)."""
-        c = self.dstate.active
-        sel = self.dstate.g == 0.0
+        c = int(self._det[0][DK.ACTIVE])
+        sel = self._det[2] == 0.0
         sel[c] = False
         if not sel.any():
             return st
@@ -137,17 +294,18 @@ class Pipeline:
             return st._replace(x=x, P=P)
         return st._replace(x=x)
 
-    def _record(self, s: Sample, out) -> dict:
-        d = self.dstate
-        rec = {"seq": s.seq, "t": s.t, "active": self.bank.names[d.active]}
-        if out is None:
+    # ---- records -------------------------------------------------------------------
+    def record(self, blk: Block, k: int) -> dict:
+        """The /bank record of sample k of a block run with ``keep``."""
+        c = int(blk.act[k, 0])
+        rec = {"seq": int(blk.seq[k]), "t": float(blk.t[k]), "active": self.bank.names[c]}
+        if blk.status[k] == F.S_STARTED:
             rec.update(dll=None, nis=None, cusum=[0.0] * self.bank.M)
         else:
-            rec.update(dll=np.round(out.ll - out.ll[d.active], 6).tolist(),
-                       nis=np.round(out.nis, 4).tolist(),
-                       cusum=np.round(d.g, 4).tolist())
-        rec["log_post"] = np.round(d.log_post, 4).tolist()
-        rec["scale"] = round(float(d.scale), 4)
-        rec["unexplained"] = bool(d.unexplained)
-        rec["consistency"] = round(float(d.v), 4)
+            rec.update(dll=np.round(blk.ll[k] - blk.ll[k, c], 6).tolist(), nis=np.round(blk.nis[k], 4).tolist(),
+                       cusum=np.round(blk.g[k], 4).tolist())
+        rec["log_post"] = np.round(np.log(blk.post[k]), 4).tolist()
+        rec["scale"] = round(float(blk.f[k, 0]), 4)
+        rec["unexplained"] = bool(blk.act[k, 1])
+        rec["consistency"] = round(float(blk.f[k, 1]), 4)
         return rec

@@ -10,12 +10,15 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass
-from typing import Iterator
+from typing import Iterable, Iterator
+
+import numpy as np
 
 from ._errors import KfbankError
 from .sim._truth import SimResult
 
-__all__ = ["MAX_PAYLOAD", "RejectedPayload", "Sample", "decode_sample", "encode_samples"]
+__all__ = ["MAX_PAYLOAD", "RejectedPayload", "Sample", "SampleArrays", "decode_sample", "decode_samples",
+           "encode_samples"]
 
 MAX_PAYLOAD = 64 * 1024  # bytes; a sample is about 200
 
@@ -81,6 +84,74 @@ def decode_sample(raw: bytes | str, *, stand: str | None, inputs: tuple[str, ...
     u = _channels(obj["u"], "u", inputs)
     y = _channels(obj["y"], "y", outputs)
     return Sample(obj["stand"], seq, float(t), u, y)
+
+
+@dataclass
+class SampleArrays:
+    """Decoded samples as arrays (NaN: a missing or null channel), in payload order, the
+    rejected ones left out; ``stand`` is the first sample's."""
+
+    seq: np.ndarray
+    t: np.ndarray
+    U: np.ndarray
+    Y: np.ndarray
+    stand: str | None
+
+    def __len__(self) -> int:
+        return int(self.seq.shape[0])
+
+    def sample(self, k: int, inputs: tuple[str, ...], outputs: tuple[str, ...]) -> Sample:
+        """Sample k as a :class:`Sample` (null channels appear as None)."""
+        f = lambda v: None if math.isnan(v) else float(v)  # noqa: E731
+        return Sample(self.stand or "", int(self.seq[k]), float(self.t[k]),
+                      {n: f(self.U[k, j]) for j, n in enumerate(inputs)},
+                      {n: f(self.Y[k, j]) for j, n in enumerate(outputs)})
+
+
+def decode_samples(blocks: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], *, inputs: tuple[str, ...],
+                   outputs: tuple[str, ...]) -> tuple[SampleArrays, list[str]]:
+    """Decode many payloads at once: ``blocks`` of (buf uint8, start, size), payload k of a
+    block being ``buf[start[k]:start[k] + size[k]]``. Returns the valid samples as arrays
+    and the reasons of the rejected ones. The same answers as :func:`decode_sample` on each
+    (``stand=None``): the plain payloads are decoded by the compiled decoder
+    (``_fastjson``), every other one by ``decode_sample``."""
+    from . import _fastjson as fj
+
+    un, uo = fj.encode_names(inputs)
+    yn, yo = fj.encode_names(outputs)
+    fast = max(len(inputs), len(outputs)) <= fj.MAX_CHANNELS
+    parts, rejects, stand = [], [], None
+    for buf, start, size in blocks:
+        n = start.shape[0]
+        seq, t = np.zeros(n, np.int64), np.zeros(n)
+        U, Y = np.full((n, len(inputs)), np.nan), np.full((n, len(outputs)), np.nan)
+        spans, ok = np.zeros((n, 2), np.int64), np.zeros(n, np.bool_)
+        if fast:
+            fj.decode_block(buf, np.ascontiguousarray(start, np.int64), np.ascontiguousarray(size, np.int64),
+                            MAX_PAYLOAD, un, uo, yn, yo, *fj.KEYS, fj.P10, seq, t, U, Y, spans, ok)
+        for k in np.flatnonzero(~ok):  # declined: the general decoder accepts or rejects it
+            raw = buf[start[k]:start[k] + size[k]].tobytes()
+            try:
+                s = decode_sample(raw, stand=None, inputs=inputs, outputs=outputs)
+            except RejectedPayload as exc:
+                rejects.append(str(exc))
+                continue
+            seq[k], t[k] = s.seq, s.t
+            U[k] = [np.nan if s.u.get(c) is None else s.u[c] for c in inputs]
+            Y[k] = [np.nan if s.y.get(c) is None else s.y[c] for c in outputs]
+            ok[k] = True
+            spans[k] = -1
+        if stand is None and ok.any():
+            k = int(np.flatnonzero(ok)[0])
+            stand = (buf[spans[k, 0]:spans[k, 1]].tobytes().decode() if spans[k, 0] >= 0 else
+                     decode_sample(buf[start[k]:start[k] + size[k]].tobytes(), stand=None, inputs=inputs,
+                                   outputs=outputs).stand)
+        parts.append((seq[ok], t[ok], U[ok], Y[ok]))
+    if not parts:
+        return SampleArrays(np.zeros(0, np.int64), np.zeros(0), np.zeros((0, len(inputs))),
+                            np.zeros((0, len(outputs))), None), rejects
+    cat = [np.concatenate(p) for p in zip(*parts)]
+    return SampleArrays(*cat, stand), rejects
 
 
 def _decimals(res: float) -> int:

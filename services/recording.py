@@ -15,18 +15,22 @@ from __future__ import annotations
 
 import json
 import platform
+import struct
 from dataclasses import dataclass, field
 from importlib import metadata as _md
 from pathlib import Path
 from typing import IO, Iterable, Iterator
 
+import numpy as np
+import zstandard
 from mcap.reader import NonSeekingReader, make_reader
 from mcap.writer import CompressionType, Writer
+from numba import njit
 
 from kfbank import KfbankError
 
-__all__ = ["McapRecorder", "Recording", "RecordingError", "iter_messages", "read_metadata", "read_recording",
-           "recover", "versions"]
+__all__ = ["MessageBlock", "McapRecorder", "Recording", "RecordingError", "iter_message_blocks", "iter_messages",
+           "read_metadata", "read_recording", "recover", "versions"]
 
 _NUM_OR_NULL = {"type": ["number", "null"]}
 SCHEMAS: dict[str, dict] = {
@@ -192,6 +196,164 @@ def iter_messages(path: str | Path, topics: list[str] | None = None, *, salvage:
             if salvage and type(exc).__name__ in ("EndOfFile", "InvalidMagic", "RecordLengthLimitExceeded"):
                 return
             raise RecordingError(f"{p} is not a readable MCAP file ({type(exc).__name__}: {exc})") from None
+
+
+@dataclass
+class MessageBlock:
+    """The messages of one topic from one chunk: payload k is ``buf[start[k]:start[k] + size[k]]``."""
+
+    topic: str
+    buf: np.ndarray  # uint8
+    start: np.ndarray  # int64
+    size: np.ndarray  # int64
+    log_time: np.ndarray  # int64 ns
+
+    def payload(self, k: int) -> bytes:
+        return self.buf[self.start[k]:self.start[k] + self.size[k]].tobytes()
+
+
+_MAGIC = b"\x89MCAP0\r\n"
+_FOOTER, _CHANNEL, _MESSAGE, _CHUNK = 0x02, 0x04, 0x05, 0x06
+
+
+@njit(cache=True)
+def _scan_records(buf, pos, end, out_op, out_pos, out_len):
+    """The records in buf[pos:end]: opcode, content offset and length of each (record =
+    opcode u8, length u64 LE, content), up to and including a footer. Returns
+    (count, status): status 0 complete, -1 a record runs past the end, -2 out of room."""
+    k = 0
+    while pos < end:
+        if pos + 9 > end:
+            return k, -1
+        op = buf[pos]
+        length = np.int64(0)
+        for b in range(8):
+            length |= np.int64(buf[pos + 1 + b]) << (8 * b)
+        start = pos + 9
+        if length < 0 or length > end - start:
+            return k, -1
+        if k == out_op.shape[0]:
+            return k, -2
+        out_op[k] = op
+        out_pos[k] = start
+        out_len[k] = length
+        k += 1
+        pos = start + length
+        if op == 2:  # footer: the magic follows
+            break
+    return k, 0
+
+
+@njit(cache=True)
+def _messages(buf, op, pos, length, count, chan_ok, out_start, out_size, out_lt, out_chan):
+    """Message records of wanted channels (chan_ok[channel id]): payload offset, size,
+    log time, channel. Returns the count."""
+    k = 0
+    for r in range(count):
+        if op[r] != 5 or length[r] < 22:
+            continue
+        p = pos[r]
+        cid = np.int64(buf[p]) | (np.int64(buf[p + 1]) << 8)
+        if not chan_ok[cid]:
+            continue
+        lt = np.int64(0)
+        for b in range(8):
+            lt |= np.int64(buf[p + 6 + b]) << (8 * b)
+        out_start[k] = p + 22
+        out_size[k] = length[r] - 22
+        out_lt[k] = lt
+        out_chan[k] = cid
+        k += 1
+    return k
+
+
+def _records(buf: np.ndarray, pos: int, end: int, what: str):
+    cap = max(64, (end - pos) // 64)
+    while True:
+        op, at, ln = np.empty(cap, np.uint8), np.empty(cap, np.int64), np.empty(cap, np.int64)
+        count, status = _scan_records(buf, pos, end, op, at, ln)
+        if status != -2:
+            break
+        cap *= 4
+    if status == -1:
+        raise RecordingError(f"{what}: a record runs past the end (truncated or corrupt)")
+    return op[:count], at[:count], ln[:count]
+
+
+def _string(b: bytes, off: int) -> tuple[str, int]:
+    (n,) = struct.unpack_from("<I", b, off)
+    return b[off + 4:off + 4 + n].decode(), off + 4 + n
+
+
+def _decompress(compression: str, data: bytes, size: int) -> bytes:
+    if compression == "zstd":
+        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+    if compression == "":
+        return data
+    if compression == "lz4":
+        try:
+            import lz4.frame
+        except ImportError:
+            raise RecordingError("an lz4-compressed recording needs the lz4 package (pip install lz4)") from None
+        return lz4.frame.decompress(data)
+    raise RecordingError(f"unsupported chunk compression {compression!r}")
+
+
+def iter_message_blocks(path: str | Path, topics: list[str]) -> Iterator[MessageBlock]:
+    """The messages of ``topics`` in file order, a block per chunk (and one for the
+    messages outside chunks): the bulk reader of replay. The file's records and each
+    decompressed chunk's are located by a compiled scan instead of one Python object per
+    message (the mcap reader's cost); the same messages as :func:`iter_messages`."""
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except OSError as exc:
+        raise RecordingError(f"cannot read {p}: {exc.strerror}") from None
+    if raw[:8] != _MAGIC:
+        raise RecordingError(f"{p} is not a readable MCAP file (no MCAP magic)")
+    want = set(topics)
+    chan_topic: dict[int, str] = {}
+    chan_ok = np.zeros(1 << 16, np.bool_)
+    buf = np.frombuffer(raw, np.uint8)
+    op, at, ln = _records(buf, 8, buf.size, str(p))
+    if not (op == _FOOTER).any():
+        raise RecordingError(f"{p} is not a readable MCAP file (no footer: try kfbank recover)")
+    for r in range(op.size):  # a Python loop over the file's records: chunks, not messages
+        o = int(op[r])
+        if o == _CHANNEL:
+            _channel(raw[at[r]:at[r] + ln[r]], chan_topic, chan_ok, want)
+        elif o == _MESSAGE:
+            yield from _blocks(buf, op[r:r + 1], at[r:r + 1], ln[r:r + 1], chan_ok, chan_topic)
+        elif o == _CHUNK:
+            c = raw[at[r]:at[r] + ln[r]]
+            size = struct.unpack_from("<Q", c, 16)[0]
+            comp, off = _string(c, 28)
+            (nrec,) = struct.unpack_from("<Q", c, off)
+            data = _decompress(comp, c[off + 8:off + 8 + nrec], size)
+            cb = np.frombuffer(data, np.uint8)
+            cop, cat, cln = _records(cb, 0, cb.size, f"{p} chunk at byte {at[r] - 9}")
+            for q in np.flatnonzero(cop == _CHANNEL):  # channels are registered inside chunks too
+                _channel(data[cat[q]:cat[q] + cln[q]], chan_topic, chan_ok, want)
+            yield from _blocks(cb, cop, cat, cln, chan_ok, chan_topic)
+
+
+def _channel(content: bytes, chan_topic: dict, chan_ok: np.ndarray, want: set) -> None:
+    cid, _schema = struct.unpack_from("<HH", content, 0)
+    topic, _ = _string(content, 4)
+    chan_topic[cid] = topic
+    chan_ok[cid] = topic in want
+
+
+def _blocks(buf, op, at, ln, chan_ok, chan_topic) -> Iterator[MessageBlock]:
+    n = op.size
+    start, size, lt, ch = (np.empty(n, np.int64) for _ in range(4))
+    k = _messages(buf, op, at, ln, n, chan_ok, start, size, lt, ch)
+    if k == 0:
+        return
+    start, size, lt, ch = start[:k], size[:k], lt[:k], ch[:k]
+    for cid in np.unique(ch):
+        sel = ch == cid
+        yield MessageBlock(chan_topic[int(cid)], buf, start[sel], size[sel], lt[sel])
 
 
 def read_recording(path: str | Path, topics: list[str] | None = None) -> Recording:

@@ -9,14 +9,17 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
+
 from kfbank import Turbofan
-from kfbank._pipeline import Pipeline, PipelineConfig
-from kfbank._samples import RejectedPayload, decode_sample
+from kfbank._fused import S_PROCESSED, S_STARTED
+from kfbank._pipeline import Pipeline, PipelineConfig, PipelineResult
+from kfbank._samples import decode_samples
 from kfbank.detect import evaluate
 from kfbank.models import hypotheses_from_data, load_hypotheses
 
 from ._progress import Progress
-from .recording import RecordingError, iter_messages, read_metadata
+from .recording import RecordingError, iter_message_blocks, read_metadata
 
 __all__ = ["replay"]
 
@@ -49,31 +52,26 @@ def replay(path: str | Path, *, hypotheses: str | Path | None = None, false_alar
     if false_alarms_per_hour is None:
         false_alarms_per_hour = node.get("false_alarms_per_hour") or 0.1
     dt = dt if dt is not None else node.get("dt")
-    raw = []
-    truth = []
-    for topic, _lt, _pt, data in iter_messages(path, ["/samples", "/truth"]):
-        if topic == "/samples":
-            raw.append(data)
-        else:
-            truth.append(json.loads(data))
-    if not raw:
-        raise RecordingError(f"{path} has no /samples")
     inputs = tuple(c.name for c in engine.inputs)
     outputs = tuple(c.name for c in engine.outputs)
-    samples, rejects = [], []
-    for data in raw:
-        try:
-            samples.append(decode_sample(data, stand=None, inputs=inputs, outputs=outputs))
-        except RejectedPayload as exc:
-            rejects.append(str(exc))
-    if not samples:
-        raise RecordingError(f"{path}: none of {len(raw)} samples is valid (first: {rejects[0]})")
+    blocks, truth = [], []
+    for b in iter_message_blocks(path, ["/samples", "/truth"]):
+        if b.topic == "/samples":
+            blocks.append((b.buf, b.start, b.size))
+        else:
+            truth.extend(json.loads(b.payload(k)) for k in range(b.start.size))
+    n_raw = sum(int(b[1].size) for b in blocks)
+    if not n_raw:
+        raise RecordingError(f"{path} has no /samples")
+    sa, rejects = decode_samples(blocks, inputs=inputs, outputs=outputs)
+    if not len(sa):
+        raise RecordingError(f"{path}: none of {n_raw} samples is valid (first: {rejects[0]})")
     if dt is None:  # the recording's own sample time: median spacing
-        ts = sorted({s.t for s in samples[:2000]})
-        dts = sorted(b - a for a, b in zip(ts, ts[1:]))
-        dt = round(dts[len(dts) // 2], 9) if dts else 0.015
+        ts = np.unique(sa.t[:2000])
+        dts = np.sort(np.diff(ts))
+        dt = round(float(dts[len(dts) // 2]), 9) if dts.size else 0.015
     cfg = PipelineConfig(dt=dt, false_alarms_per_hour=false_alarms_per_hour)
-    pipe = Pipeline(engine, hyps, cfg, stand=samples[0].stand)
+    pipe = Pipeline(engine, hyps, cfg, stand=sa.stand)
     dash = None
     if rrd is not None:
         from .dashboard import Dashboard
@@ -86,23 +84,33 @@ def replay(path: str | Path, *, hypotheses: str | Path | None = None, false_alar
             if inner is not None:
                 inner(s, res)
     bar = Progress(f"replay {Path(path).name}", enabled=progress)
+    n = len(sa)
     detections = []
-    n = len(samples)
-    for i, s in enumerate(samples):
-        res = pipe.process(s)
-        if res.detection is not None:
-            detections.append(res.detection.to_dict())
-        if bank_sink is not None and res.record is not None:
-            bank_sink(s, res)
-        if i % 500 == 0 or i == n - 1:
-            bar(i + 1, n)
+    step = 4096  # blocks of samples through the pipeline's compiled loop; progress between them
+    for k0 in range(0, n, step):
+        sl = slice(k0, min(n, k0 + step))
+        blk = pipe.run(sa.seq[sl], sa.t[sl], sa.U[sl], sa.Y[sl], keep=bank_sink is not None)
+        detections.extend(d.to_dict() for _k, d in blk.detections)
+        if bank_sink is not None:
+            _sink(pipe, blk, sa, k0, bank_sink, inputs, outputs)
+        bar(sl.stop, n)
     if dash is not None:
         dash.close()
     metrics = {"samples": n, "rejected": len(rejects), "dt": dt, **pipe.counts,
                "threshold": pipe.detector.h, "false_alarm_rate_per_hour_set": false_alarms_per_hour}
     if truth:
-        metrics.update(evaluate(detections, truth, hyps, samples[0].t, samples[-1].t))
+        metrics.update(evaluate(detections, truth, hyps, float(sa.t[0]), float(sa.t[-1])))
     return {"detections": detections, "metrics": metrics, "hypotheses": list(pipe.bank.names)}
+
+
+def _sink(pipe: Pipeline, blk, sa, k0: int, bank_sink, inputs, outputs) -> None:
+    """Hand each processed sample of a block, with its record, to ``bank_sink(sample, result)``."""
+    events = dict(blk.detections)
+    for k in np.flatnonzero((blk.status == S_PROCESSED) | (blk.status == S_STARTED)):
+        k = int(k)
+        z = None if blk.status[k] == S_STARTED else blk.z[k].copy()
+        res = PipelineResult(pipe.record(blk, k), events.get(k), "processed", z)
+        bank_sink(sa.sample(k0 + k, inputs, outputs), res)
 
 
 def report_text(path, rep: dict) -> str:

@@ -142,3 +142,49 @@ def test_commands_fail_with_one_line_on_bad_input(tmp_path, args, msg):
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and msg in lines[0], r.stderr
+
+
+def _by_topic(blocks):
+    out = {}
+    for b in blocks:
+        out.setdefault(b.topic, []).extend((int(b.log_time[k]), b.payload(k)) for k in range(b.start.size))
+    return out
+
+
+def test_bulk_reader_reads_what_the_mcap_reader_reads(tmp_path):
+    """Replay's bulk reader against the mcap library's: the same messages per topic, in
+    file order, from kfbank's chunked zstd files and from an unchunked uncompressed file
+    of another writer; a truncated file is refused with a clear error."""
+    from mcap.writer import CompressionType, Writer
+
+    from services.recording import RecordingError, iter_message_blocks
+
+    ours = tmp_path / "ours.mcap"
+    with McapRecorder(ours) as rec:
+        for k in range(5000):  # several chunks, topics interleaved
+            rec.write("/samples", {"stand": "c", "seq": k, "t": k * 0.015, "u": {"Wf": 1.0}, "y": {"N1": k}},
+                      t=k * 0.015, log_time_ns=k)
+            if k % 700 == 0:
+                rec.write("/truth", {"t": k * 0.015, "kind": "x", "name": f"e{k}", "detail": {}}, t=k * 0.015,
+                          log_time_ns=k)
+    other = tmp_path / "other.mcap"
+    with open(other, "wb") as fh:
+        w = Writer(fh, use_chunking=False, compression=CompressionType.NONE)
+        w.start()
+        sid = w.register_schema("s", "jsonschema", b"{}")
+        cs = w.register_channel("/samples", "json", sid)
+        cb = w.register_channel("/bank", "json", sid)
+        for k in range(300):
+            w.add_message(cs, k, json.dumps({"seq": k}).encode(), k)
+            w.add_message(cb, k, b"{}", k)
+        w.finish()
+    for path, n in ((ours, 5000), (other, 300)):
+        want = {}
+        for topic, lt, _pt, data in iter_messages(path, ["/samples", "/truth"]):
+            want.setdefault(topic, []).append((lt, data))
+        got = _by_topic(iter_message_blocks(path, ["/samples", "/truth"]))
+        assert got == want and len(got["/samples"]) == n
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(ours.read_bytes()[:-2000])
+    with pytest.raises(RecordingError, match="cut.mcap"):
+        list(iter_message_blocks(cut, ["/samples"]))

@@ -29,7 +29,7 @@ from ..models._discretize import check_dt, zoh
 from ..models._hypotheses import Hypothesis
 from ._kernels import cg_update, hold, inputs, next_band
 
-__all__ = ["Bank", "BankConfig", "BankState", "StepOutput"]
+__all__ = ["Bank", "BankConfig", "BankState", "GainTable", "StepOutput"]
 
 MODES = ("constant-gain", "ekf")
 INPUT_HOLDS = ("mean", "previous")
@@ -294,3 +294,65 @@ class Bank:
         Pn = symmetrize(IKH @ P @ np.swapaxes(IKH, 1, 2) + K @ Rr @ np.swapaxes(K, 1, 2))
         z_full[:, idx] = nu / np.sqrt(np.diagonal(S, axis1=1, axis2=2))
         return BankState(x, Pn, pred.band, pred.u), StepOutput(ll, np.einsum("mi,mi->m", w, w), z_full, w, logdet)
+
+
+class GainTable:
+    """The gains of every (band, dropout pattern) met so far, in dense arrays for the
+    pipeline's compiled loop: ``slot_of[band - b_lo, pattern]`` is the slot of K, W,
+    logdet, sd (-1: not computed yet). A pattern is the bit set of the channels present
+    (bit j: output j); ``pidx[pattern, :pms[pattern]]`` are their indices. Entries come
+    from :meth:`Bank._gains_for` (the one DARE/gain computation), once each."""
+
+    MAX_OUTPUTS = 12  # 2^m patterns are indexed directly
+
+    def __init__(self, bank: Bank) -> None:
+        if bank.m > self.MAX_OUTPUTS:
+            raise ConfigError(f"a gain table indexes 2^m dropout patterns; m = {bank.m} > {self.MAX_OUTPUTS}")
+        self.bank = bank
+        M, n, m = bank.M, bank.n, bank.m
+        P = 1 << m
+        self.pidx = np.zeros((P, m), np.int64)
+        self.pms = np.zeros(P, np.int64)
+        for pat in range(P):
+            idx = [j for j in range(m) if pat >> j & 1]
+            self.pidx[pat, :len(idx)] = idx
+            self.pms[pat] = len(idx)
+        self.b_lo = 0
+        self.slot_of = np.full((0, P), -1, np.int64)
+        self.used = 0
+        self.K = np.zeros((4, M, n, m))
+        self.W = np.zeros((4, M, m, m))
+        self.logdet = np.zeros((4, M))
+        self.sd = np.ones((4, M, m))
+
+    def ensure(self, bands: np.ndarray, pattern: int) -> None:
+        """Compute the entries of ``pattern`` for every band in ``bands`` not in the table."""
+        for b in np.unique(np.asarray(bands, np.int64)):
+            r = int(b) - self.b_lo
+            if 0 <= r < self.slot_of.shape[0] and self.slot_of[r, pattern] >= 0:
+                continue
+            self._add(int(b), int(pattern))
+
+    def _add(self, band: int, pattern: int) -> None:
+        bank = self.bank
+        mask = np.array([bool(pattern >> j & 1) for j in range(bank.m)])
+        g = bank._gains_for(np.full(bank.M, band, np.int64), mask)
+        rows = self.slot_of.shape[0]
+        if rows == 0 or not (self.b_lo <= band < self.b_lo + rows):  # widen the band range
+            lo = band if rows == 0 else min(self.b_lo, band)
+            hi = band + 1 if rows == 0 else max(self.b_lo + rows, band + 1)
+            table = np.full((hi - lo, self.slot_of.shape[1]), -1, np.int64)
+            if rows:
+                table[self.b_lo - lo:self.b_lo - lo + rows] = self.slot_of
+            self.slot_of, self.b_lo = table, lo
+        if self.used == self.K.shape[0]:  # grow the slots
+            grow = lambda a: np.concatenate([a, np.zeros_like(a)])  # noqa: E731
+            self.K, self.W, self.logdet = grow(self.K), grow(self.W), grow(self.logdet)
+            self.sd = np.concatenate([self.sd, np.ones_like(self.sd)])
+        s, ms = self.used, g.idx.size
+        self.K[s, :, :, :ms] = g.K
+        self.W[s, :, :ms, :ms] = g.W
+        self.logdet[s] = g.logdet
+        self.sd[s, :, :ms] = g.sd
+        self.slot_of[band - self.b_lo, pattern] = s
+        self.used += 1

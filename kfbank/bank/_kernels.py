@@ -9,24 +9,29 @@ from numba import njit
 from .._linalg import logpdf_white_row
 
 
-@njit(cache=True)
-def hold(u_prev, u, M, mean):
-    """The input over the interval for every filter: the mean of its two ends, or the
-    previous one."""
-    out = np.empty((M, u.shape[0]))
-    for m in range(M):
+@njit(inline="always", error_model="numpy")
+def hold_into(u_prev, u, mean, out):
+    """The input over the interval for every filter (rows of out): the mean of its two
+    ends, or the previous one."""
+    for m in range(out.shape[0]):
         for i in range(u.shape[0]):
             out[m, i] = 0.5 * (u_prev[i] + u[i]) if mean else u_prev[i]
+
+
+@njit(cache=True, error_model="numpy")
+def hold(u_prev, u, M, mean):
+    out = np.empty((M, u.shape[0]))
+    hold_into(u_prev, u, mean, out)
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def inputs(u_prev, u, M, mean):
     """(the input over the interval, the input at the sample) for every filter."""
     return hold(u_prev, u, M, mean), hold(u, u, M, False)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def next_band(band, sigma, width, hyst):
     """Gain-schedule band of every filter: kept while sigma stays within its band widened
     by the hysteresis, else the band sigma is in. Returns (bands, changed)."""
@@ -43,7 +48,7 @@ def next_band(band, sigma, width, hyst):
     return out, changed
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def cg_update(x_pred, yhat, y, idx, K, W, logdet, sd, m_all):
     M = x_pred.shape[0]
     ms = idx.shape[0]
@@ -56,31 +61,51 @@ def cg_update(x_pred, yhat, y, idx, K, W, logdet, sd, m_all):
     return x_out, ll, nis, w_out, z_full
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _cg_update(x_pred, yhat, y, idx, K, W, logdet, sd, x_out, ll, nis, w_out, z_full):
-    """For every filter m: nu = y[idx] - yhat[m, idx]; w = W[m] nu; ll = log N(nu; 0, S);
-    x = x_pred + K[m] nu; z = nu / sqrt(diag S) on the channels used (NaN elsewhere)."""
-    M, n = x_pred.shape
     ms = idx.shape[0]
-    nu = np.empty(ms)
-    for m in range(M):
+    M = x_pred.shape[0]
+    Kt, Wt, sdt = K.reshape((1,) + K.shape), W.reshape((1,) + W.shape), sd.reshape((1,) + sd.shape)
+    cg_rows(x_pred, yhat, y, idx.reshape((1, ms)), 0, ms, np.zeros(M, np.int64), Kt, Wt, logdet.reshape((1, M)), sdt,
+            x_out, ll, nis, w_out, z_full, np.empty(M), np.empty(ms))
+
+
+@njit(cache=True, error_model="numpy")
+def cg_rows(x_pred, yhat, y, pidx, pat, ms, slots, K, W, logdet, sd, x_out, ll, nis, w_out, z_full, ld, nu):
+    """The constant-gain update of every filter m with the gains of its table slot
+    slots[m] (see ``cg_row``); ld (M,) receives each filter's log det S. (A function of its
+    own, not inlined into the pipeline loop: LLVM optimizes it 1.6x better so.)"""
+    for m in range(x_pred.shape[0]):
+        sl = slots[m]
+        ld[m] = logdet[sl, m]
+        cg_row(m, sl, x_pred, yhat, y, pidx, pat, ms, K, W, ld[m], sd, x_out, ll, nis, w_out, z_full, nu)
+
+
+@njit(inline="always", error_model="numpy")
+def cg_row(m, sl, x_pred, yhat, y, pidx, pat, ms, K, W, ldm, sd, x_out, ll, nis, w_out, z_full, nu):
+    """Filter m with the gains of table slot sl: K[sl, m] (n, >= ms), whitening
+    W[sl, m] (>= ms, >= ms), log det S ldm and sqrt(diag S) sd[sl, m], over the ms channels
+    idx = pidx[pat, :ms]: nu = y[idx] - yhat[m, idx]; w = W nu; ll = log N(nu; 0, S);
+    x = x_pred + K nu; z = nu / sqrt(diag S) on the channels used (NaN elsewhere).
+    (Indices, not slices: a sliced index array costs 3x here.)"""
+    n = x_pred.shape[1]
+    for a in range(ms):
+        nu[a] = y[pidx[pat, a]] - yhat[m, pidx[pat, a]]
+    s2 = 0.0
+    for a in range(ms):
+        acc = 0.0
+        for b in range(a + 1):  # W is lower triangular
+            acc += W[sl, m, a, b] * nu[b]
+        w_out[m, a] = acc
+        s2 += acc * acc
+    nis[m] = s2
+    ll[m] = logpdf_white_row(s2, ldm, ms)
+    for i in range(n):
+        acc = x_pred[m, i]
         for a in range(ms):
-            nu[a] = y[idx[a]] - yhat[m, idx[a]]
-        s2 = 0.0
-        for a in range(ms):
-            acc = 0.0
-            for b in range(a + 1):  # W is lower triangular
-                acc += W[m, a, b] * nu[b]
-            w_out[m, a] = acc
-            s2 += acc * acc
-        nis[m] = s2
-        ll[m] = logpdf_white_row(s2, logdet[m], ms)
-        for i in range(n):
-            acc = x_pred[m, i]
-            for a in range(ms):
-                acc += K[m, i, a] * nu[a]
-            x_out[m, i] = acc
-        for j in range(z_full.shape[1]):
-            z_full[m, j] = np.nan
-        for a in range(ms):
-            z_full[m, idx[a]] = nu[a] / sd[m, a]
+            acc += K[sl, m, i, a] * nu[a]
+        x_out[m, i] = acc
+    for j in range(z_full.shape[1]):
+        z_full[m, j] = np.nan
+    for a in range(ms):
+        z_full[m, pidx[pat, a]] = nu[a] / sd[sl, m, a]

@@ -62,8 +62,8 @@ from typing import NamedTuple
 import numpy as np
 
 from .._errors import ConfigError
+from . import _kernels as _k
 from ._kernels import UNEXPLAINED as UNEXPLAINED_CODE
-from ._kernels import detector_step
 
 __all__ = ["UNEXPLAINED", "Detection", "Detector", "DetectorState", "threshold_for_rate"]
 
@@ -172,49 +172,63 @@ class Detector:
                              G=np.zeros((self.M, self.M)), armed_at=t + self.warmup_s, v_on=t,
                              e=np.zeros(self.M), e_on=np.full(self.M, t))
 
+    def params(self) -> np.ndarray:
+        """The kernel's parameter vector (``_kernels.P_*``)."""
+        prm = np.empty(_k.N_PRM)
+        prm[_k.P_H], prm[_k.P_H_ISO], prm[_k.P_ISO_WAIT] = self.h, self.h_iso, self.iso_wait
+        prm[_k.P_SCALE_LO], prm[_k.P_SCALE_HI] = SCALE_RANGE
+        prm[_k.P_SWITCH_P], prm[_k.P_FLOOR] = math.exp(SWITCH_LOGPROB), math.exp(LOG_POST_FLOOR)
+        prm[_k.P_LAM], prm[_k.P_SETTLE], prm[_k.P_CHATTER] = INFLATION, self.settle_s, self.chatter_s
+        prm[_k.P_PRIOR], prm[_k.P_BASE] = PRIOR_SAMPLES, self.initial
+        return prm
+
+    def pack(self, state: DetectorState) -> tuple:
+        """The state as the kernel's arrays (copies): (di, df, g, onset, post, G, e, e_on),
+        post = exp(log_post)."""
+        di = np.array([state.active, int(state.unexplained)], np.int64)
+        df = np.empty(_k.N_DF)
+        df[_k.Q_UNTIL], df[_k.FIT_DD], df[_k.FIT_BD], df[_k.SCALE] = (state.quiet_until, state.fit_dd,
+                                                                      state.fit_bd, state.scale)
+        df[_k.ALARM_SINCE], df[_k.ARMED_AT], df[_k.V] = state.alarm_since, state.armed_at, state.v
+        df[_k.V_ON], df[_k.V_SINCE], df[_k.DECLARED_AT] = state.v_on, state.v_since, state.declared_at
+        M = self.M
+        G = state.G if state.G is not None else np.zeros((M, M))
+        e = state.e if state.e is not None else np.zeros(M)
+        e_on = state.e_on if state.e_on is not None else np.full(M, state.v_on)
+        return (di, df, np.array(state.g, float), np.array(state.onset_t, float), np.exp(np.asarray(state.log_post, float)),
+                np.array(G, float), np.array(e, float), np.array(e_on, float))
+
+    def unpack(self, packed: tuple) -> DetectorState:
+        di, df, g, onset, post, G, e, e_on = packed
+        return DetectorState(int(di[_k.ACTIVE]), g, onset, np.log(post), quiet_until=float(df[_k.Q_UNTIL]),
+                             fit_dd=float(df[_k.FIT_DD]), fit_bd=float(df[_k.FIT_BD]), scale=float(df[_k.SCALE]),
+                             G=G, alarm_since=float(df[_k.ALARM_SINCE]), armed_at=float(df[_k.ARMED_AT]),
+                             unexplained=bool(di[_k.UNEXPL]), v=float(df[_k.V]), v_on=float(df[_k.V_ON]),
+                             v_since=float(df[_k.V_SINCE]), e=e, e_on=e_on, declared_at=float(df[_k.DECLARED_AT]))
+
+    def event(self, seq: int, t: float, code: int, ev: np.ndarray) -> Detection:
+        """The Detection of a declaration the kernel returned (``code``, ``ev``)."""
+        src = int(ev[0])
+        from_ = UNEXPLAINED if src == UNEXPLAINED_CODE else self.names[src]
+        to = UNEXPLAINED if code == UNEXPLAINED_CODE else self.names[code]
+        onset = float(ev[1])
+        return Detection(self.stand, int(seq), float(t), onset, from_, to, float(ev[2]), float(self.h), self.rate,
+                         float(t) - onset)
+
     def step(self, state: DetectorState, ll: np.ndarray, t: float, seq: int, *,
              w: np.ndarray | None = None, logdet: np.ndarray | None = None) -> tuple[DetectorState, Detection | None]:
         """One sample: ``ll`` (M,) from the bank; ``w`` (M, ms) and ``logdet`` (M,) (the
         bank's whitened innovations) size the model in force; without them the
         hypothesis in force is taken at its own size."""
-        c = state.active
-        b = self.initial
         if w is None:
-            w, logdet = _NO_W, np.zeros(self.M)
-        G0 = state.G if state.G is not None else np.zeros((self.M, self.M))
-        e0 = state.e if state.e is not None else np.zeros(self.M)
-        eon0 = state.e_on if state.e_on is not None else np.full(self.M, float(t))
-        t = float(t)
-        G, g, onset, post, j, since, dd, bd, scale, v, v_on, v_since, e, e_on = detector_step(
-            G0, state.onset_t, state.log_post, np.asarray(ll, float), w, logdet, c, b, t, self.h,
-            self.h_iso, t >= state.armed_at, t < state.quiet_until, state.alarm_since, self.iso_wait,
-            state.fit_dd, state.fit_bd, state.scale, SCALE_RANGE[0], SCALE_RANGE[1],
-            math.exp(SWITCH_LOGPROB), LOG_POST_FLOOR,
-            state.v, state.v_on, state.v_since, e0, eon0, state.unexplained,
-            t - state.declared_at < self.chatter_s, INFLATION, self.h)
-        if j == -1:
-            return state._replace(g=g, onset_t=onset, log_post=post, fit_dd=dd, fit_bd=bd, scale=scale, G=G,
-                                  alarm_since=since, v=v, v_on=v_on, v_since=v_since, e=e, e_on=e_on), None
-        restart = dict(g=np.zeros(self.M), onset_t=np.full(self.M, t), log_post=post, quiet_until=t + self.settle_s,
-                       G=np.zeros((self.M, self.M)), alarm_since=math.inf, v=0.0, v_on=t, v_since=math.inf,
-                       e=e, e_on=e_on, declared_at=t)
-        if j == UNEXPLAINED_CODE:  # the model in force stays the bank's reference
-            det = Detection(self.stand, int(seq), t, float(v_on), self.names[c], UNEXPLAINED,
-                            float(v), float(self.h), self.rate, float(t - v_on))
-            return state._replace(unexplained=True, **restart), det
-        if state.unexplained:
-            det = Detection(self.stand, int(seq), t, float(e_on[j]), UNEXPLAINED, self.names[j],
-                            float(e[j]), float(self.h), self.rate, float(t - e_on[j]))
-        else:
-            det = Detection(self.stand, int(seq), t, float(onset[j]), self.names[c], self.names[j],
-                            float(g[j]), float(self.h), self.rate, float(t - onset[j]))
-        dd0 = 0.0
-        if w is not None and w.shape[1] > 0 and j != b:
-            d = w[j] - w[b]
-            dd0 = PRIOR_SAMPLES * max(float(d @ d), 1e-12)
-        # prior: PRIOR_SAMPLES samples' worth of evidence at scale 1 (bd = -dd)
-        return DetectorState(j, fit_dd=dd0, fit_bd=-dd0, scale=1.0, armed_at=state.armed_at, unexplained=False,
-                             **restart), det
+            w, logdet = np.zeros((self.M, 0)), np.zeros(self.M)
+        packed = self.pack(state)
+        ev = np.zeros(3)
+        code = _k.detector_advance(*packed, np.asarray(ll, float), np.ascontiguousarray(w, dtype=float),
+                                   np.asarray(logdet, float), float(t), self.params(), ev)
+        new = self.unpack(packed)
+        if code == _k.NONE:
+            return new, None
+        return new, self.event(seq, t, code, ev)
 
 
-_NO_W = np.zeros((1, 0))

@@ -1,6 +1,13 @@
 """Compiled per-sample kernel of the detector (numba): sizing of the model in force,
-pairwise CUSUM statistics, onsets, log posteriors and the declaration rule. The one
-implementation; ``Detector.step`` calls it. See ``_cusum`` for the method."""
+pairwise CUSUM statistics, onsets, log posteriors, the declaration rule and the restart
+after a declaration. The one implementation: ``Detector.step`` calls it for one sample,
+the fused pipeline loop for every sample. See ``_cusum`` for the method.
+
+State, packed so the kernel updates it in place: ``di`` (int64) [active, unexplained];
+``df`` (float64) the scalars below (``Q_UNTIL`` ...); arrays g (M,), onset (M,),
+post (M,) posterior probabilities (floored, normalized; the log posterior is their log),
+G (M, M), e (M,), e_on (M,). Parameters ``prm`` (float64) ``P_H`` ...
+"""
 from __future__ import annotations
 
 import math
@@ -10,27 +17,40 @@ from numba import njit
 
 from .._linalg import logpdf_white_row
 
-UNEXPLAINED = -2  # detector_step's code for "no hypothesis explains the data"
+UNEXPLAINED = -2  # detector_advance's code for "no hypothesis explains the data"
+NONE = -1  # nothing declared
+
+# di
+ACTIVE, UNEXPL = 0, 1
+# df
+Q_UNTIL, FIT_DD, FIT_BD, SCALE, ALARM_SINCE, ARMED_AT, V, V_ON, V_SINCE, DECLARED_AT = range(10)
+N_DF = 10
+# prm
+(P_H, P_H_ISO, P_ISO_WAIT, P_SCALE_LO, P_SCALE_HI, P_SWITCH_P, P_FLOOR, P_LAM, P_SETTLE, P_CHATTER,
+ P_PRIOR, P_BASE) = range(12)
+N_PRM = 12
 
 
-@njit(cache=True)
-def _logsumexp(a):
-    mx = a.max()
-    s = 0.0
-    for v in a:
-        s += math.exp(v - mx)
-    return mx + math.log(s)
+@njit(cache=True, error_model="numpy")
+def detector_advance(di, df, g, onset, post, G, e, e_on, ll, w, logdet, t, prm, ev):
+    """One sample (see ``advance``); w (M, ms)."""
+    return advance(di, df, g, onset, post, G, e, e_on, ll, w, w.shape[1], logdet, t, prm, ev)
 
 
-@njit(cache=True)
-def detector_step(G, onset, log_post, ll, w, logdet, c, b, t, h, h_iso, armed, quiet, since, iso_wait,
-                  dd, bd, scale, scale_lo, scale_hi, switch_p, floor,
-                  vc, v_on, v_since, e, e_on, unexplained, recent, lam, h_v):
-    """Returns (G, g, onset, post, j, since, dd, bd, scale, vc, v_on, v_since, e, e_on);
-    j = -1: nothing declared; j = UNEXPLAINED: the model in force does not explain the
-    data and no hypothesis does."""
+@njit(inline="always", error_model="numpy")
+def advance(di, df, g, onset, post, G, e, e_on, ll, w, ms, logdet, t, prm, ev):
+    """One sample: ll (M,) log-likelihoods, w[:, :ms] whitened innovations, logdet (M,). Returns the declared index j, ``NONE`` or ``UNEXPLAINED``; on a
+    declaration ``ev`` = [from (index or UNEXPLAINED), onset time, llr] and the state is
+    restarted (the declared model in force, re-armed, settling)."""
     M = ll.shape[0]
-    ms = w.shape[1]
+    c = di[ACTIVE]
+    b = int(prm[P_BASE])
+    h = prm[P_H]
+    armed = t >= df[ARMED_AT]
+    quiet = t < df[Q_UNTIL]
+    recent = t - df[DECLARED_AT] < prm[P_CHATTER]
+    was_unexplained = di[UNEXPL] != 0
+    dd, bd, scale = df[FIT_DD], df[FIT_BD], df[SCALE]
     ref = ll[c]
     zz_c = 0.0
     for a in range(ms):
@@ -46,7 +66,7 @@ def detector_step(G, onset, log_post, ll, w, logdet, c, b, t, h, h_iso, armed, q
         bd += s_bd
         scale = 1.0
         if dd > 0:
-            scale = min(max(-bd / dd, scale_lo), scale_hi)
+            scale = min(max(-bd / dd, prm[P_SCALE_LO]), prm[P_SCALE_HI])
         zz = 0.0
         for a in range(ms):
             v = w[b, a] + scale * (w[c, a] - w[b, a])
@@ -55,11 +75,11 @@ def detector_step(G, onset, log_post, ll, w, logdet, c, b, t, h, h_iso, armed, q
         zz_c = zz
     # consistency: log-likelihood ratio of "innovation covariance lam S" against S, for
     # the (sized) model in force (v, a CUSUM: evidence it does not explain the data) and
-    # for every hypothesis (e, capped at h_v: evidence it does)
+    # for every hypothesis (e, capped at 2 h: evidence it does)
+    lam = prm[P_LAM]
     k1 = 0.5 * (1.0 - 1.0 / lam)
     k0 = 0.5 * ms * math.log(lam)
-    en = e.copy()
-    eon = e_on.copy()
+    vc, v_on, v_since = df[V], df[V_ON], df[V_SINCE]
     if not armed or ms == 0:
         vc = 0.0
         v_on = t
@@ -74,81 +94,118 @@ def detector_step(G, onset, log_post, ll, w, logdet, c, b, t, h, h_iso, armed, q
                 nis_k = 0.0
                 for a in range(ms):
                     nis_k += w[k, a] * w[k, a]
-            x = en[k] - (k1 * nis_k - k0)
+            x = e[k] - (k1 * nis_k - k0)
             if x <= 0.0:
                 x = 0.0
-                eon[k] = t
-            en[k] = min(x, 2.0 * h_v)
-    if vc >= h_v:
+                e_on[k] = t
+            e[k] = min(x, 2.0 * h)
+    if vc >= h:
         v_since = min(v_since, t)
     else:
         v_since = math.inf
+    # pairwise CUSUMs on the log-likelihoods, the in-force one sized
     lle = ll.copy()
     lle[c] = ref
-    Gn = np.empty((M, M))
-    g = np.empty(M)
     for j in range(M):
+        lj = lle[j]
         for i in range(M):
-            v = G[j, i] + lle[j] - lle[i]
-            Gn[j, i] = v if v > 0.0 and i != j else 0.0
+            v = G[j, i] + lj - lle[i]
+            G[j, i] = v if v > 0.0 else 0.0
+        G[j, j] = 0.0
     for j in range(M):
-        g[j] = 0.0 if j == c else Gn[j, c]
-    on = onset.copy()
+        g[j] = 0.0 if j == c else G[j, c]
     for j in range(M):
         if g[j] == 0.0 or not armed:  # a restarted g_j restarts j's pairwise evidence too
             for i in range(M):
-                Gn[j, i] = 0.0
+                G[j, i] = 0.0
             g[j] = 0.0
-            on[j] = t
-    # log posterior with a Markov switching prior, floored, normalized
-    mx = log_post.max()
+            onset[j] = t
+    # posterior with a Markov switching prior (probability p of a switch to each other
+    # model per sample), floored, normalized; in probabilities: one exp per model
+    switch_p = prm[P_SWITCH_P]
     tot = 0.0
-    for v in log_post:
-        tot += math.exp(v - mx)
-    post = np.empty(M)
+    for v in post:
+        tot += v
+    llmax = ll.max()
+    s = 0.0
     for j in range(M):
-        post[j] = mx + math.log(math.exp(log_post[j] - mx) * (1.0 - (M - 1) * switch_p) + switch_p * tot) + ll[j]
-    post -= _logsumexp(post)
+        post[j] = (post[j] * (1.0 - (M - 1) * switch_p) + switch_p * tot) * math.exp(ll[j] - llmax)
+        s += post[j]
+    floor = prm[P_FLOOR]
+    s2 = 0.0
     for j in range(M):
-        if post[j] < floor:
-            post[j] = floor
-    post -= _logsumexp(post)
-    if unexplained:  # until some hypothesis explains the data again
-        best = -1
+        post[j] = max(post[j] / s, floor)
+        s2 += post[j]
+    for j in range(M):
+        post[j] /= s2
+    since = df[ALARM_SINCE]
+    best = NONE
+    if was_unexplained:  # until some hypothesis explains the data again
+        since = math.inf
         if armed and not quiet:
             for k in range(M):
-                if en[k] >= 2.0 * h_v and (best < 0 or post[k] > post[best]):
+                if e[k] >= 2.0 * h and (best < 0 or post[k] > post[best]):
                     best = k
-        return Gn, g, on, post, best, math.inf, dd, bd, scale, vc, v_on, v_since, en, eon
-    any_alarm = False
-    for j in range(M):
-        if g[j] >= h:
-            any_alarm = True
-    if not any_alarm:
-        j = -1
-        if armed and not quiet and t - v_since >= iso_wait:  # inconsistent, and no hypothesis alarms
-            j = UNEXPLAINED
-        return Gn, g, on, post, j, math.inf, dd, bd, scale, vc, v_on, v_since, en, eon
-    since = min(since, t)
-    if quiet:
-        return Gn, g, on, post, -1, since, dd, bd, scale, vc, v_on, v_since, en, eon
-    best, best_g = -1, -1.0
-    fall, fall_m = -1, -math.inf
-    for j in range(M):
-        if g[j] < h:
-            continue
-        margin = math.inf
-        for i in range(M):
-            if i != j and i != c and Gn[j, i] < margin:
-                margin = Gn[j, i]
-        if margin >= h_iso and g[j] > best_g:
-            best, best_g = j, g[j]
-        if margin > fall_m:
-            fall, fall_m = j, margin
-    if best < 0 and t - since >= iso_wait:  # not isolated in time: the best separated one
-        best = fall
-    if best >= 0 and recent and vc >= h_v:
-        # the model declared moments ago does not explain the data and another would
-        # replace it: none of them does (a change outside the bank), say so once
-        best = UNEXPLAINED
-    return Gn, g, on, post, best, since, dd, bd, scale, vc, v_on, v_since, en, eon
+    else:
+        any_alarm = False
+        for j in range(M):
+            if g[j] >= h:
+                any_alarm = True
+        if not any_alarm:
+            since = math.inf
+            if armed and not quiet and t - v_since >= prm[P_ISO_WAIT]:  # inconsistent, and no hypothesis alarms
+                best = UNEXPLAINED
+        else:
+            since = min(since, t)
+            if not quiet:
+                best_g = -1.0
+                fall, fall_m = -1, -math.inf
+                for j in range(M):
+                    if g[j] < h:
+                        continue
+                    margin = math.inf
+                    for i in range(M):
+                        if i != j and i != c and G[j, i] < margin:
+                            margin = G[j, i]
+                    if margin >= prm[P_H_ISO] and g[j] > best_g:
+                        best, best_g = j, g[j]
+                    if margin > fall_m:
+                        fall, fall_m = j, margin
+                if best < 0 and t - since >= prm[P_ISO_WAIT]:  # not isolated in time: the best separated one
+                    best = fall
+                if best >= 0 and recent and vc >= h:
+                    # the model declared moments ago does not explain the data and another
+                    # would replace it: none of them does (a change outside the bank), say so once
+                    best = UNEXPLAINED
+    if best == NONE:
+        df[FIT_DD], df[FIT_BD], df[SCALE] = dd, bd, scale
+        df[ALARM_SINCE], df[V], df[V_ON], df[V_SINCE] = since, vc, v_on, v_since
+        return NONE
+    # a declaration: the event, then every statistic restarts
+    if best == UNEXPLAINED:  # the model in force stays the bank's reference (and its size)
+        ev[0], ev[1], ev[2] = c, v_on, vc
+        di[UNEXPL] = 1
+    else:
+        if was_unexplained:
+            ev[0], ev[1], ev[2] = UNEXPLAINED, e_on[best], e[best]
+        else:
+            ev[0], ev[1], ev[2] = c, onset[best], g[best]
+        dd0 = 0.0
+        if ms > 0 and best != b:
+            s = 0.0
+            for a in range(ms):
+                d = w[best, a] - w[b, a]
+                s += d * d
+            dd0 = prm[P_PRIOR] * max(s, 1e-12)
+        # prior: PRIOR_SAMPLES samples' worth of evidence at scale 1 (bd = -dd)
+        di[ACTIVE] = best
+        di[UNEXPL] = 0
+        df[FIT_DD], df[FIT_BD], df[SCALE] = dd0, -dd0, 1.0
+    g[:] = 0.0
+    onset[:] = t
+    G[:, :] = 0.0
+    df[Q_UNTIL] = t + prm[P_SETTLE]
+    df[ALARM_SINCE] = math.inf
+    df[V], df[V_ON], df[V_SINCE] = 0.0, t, math.inf
+    df[DECLARED_AT] = t
+    return best

@@ -21,14 +21,13 @@ from ._protocol import Channel, check_shape
 __all__ = ["LinearModel"]
 
 
-@njit(cache=True)
-def _affine_rows(x, u, p, A, B, G, nu, n, off):
+@njit(inline="always")
+def _affine_into(x, u, p, A, B, G, nu, n, off, out):
     """out[m] = A x[m] + B (u[m] - p[m, :nu]) + G p[m, off:off + G.shape[1]]: the one
     implementation of the linear model's state and output maps (G maps the additive
     parameter block starting at ``off``)."""
     M = x.shape[0]
     r = A.shape[0]
-    out = np.empty((M, r))
     for m in range(M):
         for i in range(r):
             acc = 0.0
@@ -39,7 +38,24 @@ def _affine_rows(x, u, p, A, B, G, nu, n, off):
             for j in range(G.shape[1]):
                 acc += G[i, j] * p[m, off + j]
             out[m, i] = acc
+
+
+@njit(cache=True)
+def _affine_rows(x, u, p, A, B, G, nu, n, off):
+    out = np.empty((x.shape[0], A.shape[0]))
+    _affine_into(x, u, p, A, B, G, nu, n, off, out)
     return out
+
+
+# ---- the model's kernels for the fused pipeline loop (see models._compiled) ----------
+@njit(inline="always")
+def predict_tb(x, u, p, dt, tb, out):
+    _affine_into(x, u, p, tb.Ad, tb.Bd, tb.Gd, tb.nu, tb.n, tb.nu, out)
+
+
+@njit(inline="always")
+def h_tb(x, u, p, tb, out):
+    _affine_into(x, u, p, tb.C, tb.D, tb.Gy, tb.nu, tb.n, tb.nu + tb.n, out)
 
 
 class LinearModel:
@@ -74,6 +90,15 @@ class LinearModel:
         if self.discrete:
             raise ModelError(f"{self.name} is a discrete model: use predict()")
         return _affine_rows(x, u, p, self.A, self.B, self._eye_n, self._nu, self._n, self._nu)
+
+    def compiled(self, dt: float):
+        """The tables of the compiled kernels (``models._compiled``) at sample time dt."""
+        from ._compiled import LinearTables
+
+        self.predict(np.zeros((1, self._n)), np.zeros((1, self._nu)), np.zeros((1, len(self.param_names))), dt)
+        Ad, Bd, Gd = self._pred[dt]
+        c = np.ascontiguousarray
+        return LinearTables(c(Ad), c(Bd), c(Gd), c(self.C), c(self.D), c(self._eye_m), self._nu, self._n)
 
     def h(self, x, u, p):
         return _affine_rows(x, u, p, self.C, self.D, self._eye_m, self._nu, self._n, self._nu + self._n)

@@ -1,12 +1,21 @@
 """Compiled kernels of the reference turbofan (numba): the one implementation of its
 schedule interpolation, dynamics, output map and RK4 prediction, row by row over the bank
-axis. ``Turbofan`` calls these; nothing else implements the formulas.
+axis. ``Turbofan`` calls these, and so does the fused pipeline loop (``kernels``); nothing
+else implements the formulas.
 
 Row layout of the interpolated schedule (41 values): A (2x2, row-major), B (2), C (8x2,
 row-major), D (8), x_trim (2), u_trim (1), y_trim (8).
 Change parameters p (19): [wf_bias, dN1dot, dN2dot, dy_true(8), dy_meas(8)].
+
+The per-row helpers are inlined (``inline="always"``) and index the tables in place: a
+call of a non-inlined helper with array arguments costs reference counting, and a slice
+costs a view; with IEEE division (``error_model="numpy"``, no zero-division branch) the
+RK4 prediction of a 29-row bank runs about 3x faster than with either, same bits.
+Tables ``tb`` = (tau, ref, smin, smax, knots, dk, flat, dflat).
 """
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from numba import njit
@@ -14,30 +23,13 @@ from numba import njit
 ROW = 41
 _A, _B, _C, _D, _XT, _UT, _YT = 0, 4, 6, 22, 30, 32, 33
 TEMPS = (3, 5, 6)  # T25, T3, T5 among the 8 outputs
+MAX_STEP = 0.02  # s, longest RK4 step of the prediction
+
+_fast = dict(cache=True, error_model="numpy")
+_inl = dict(inline="always", error_model="numpy")
 
 
-@njit(cache=True)
-def sched_row(sigma, knots, dk, flat, dflat, out):
-    K = knots.shape[0]
-    i = np.searchsorted(knots, sigma, side="right") - 1
-    if i < 0:
-        i = 0
-    if i > K - 2:
-        i = K - 2
-    w = (sigma - knots[i]) * dk[i]
-    for f in range(out.shape[0]):
-        out[f] = flat[i, f] + w * dflat[i, f]
-
-
-@njit(cache=True)
-def sched_rows(sigma, knots, dk, flat, dflat):
-    out = np.empty((sigma.shape[0], flat.shape[1]))
-    for m in range(sigma.shape[0]):
-        sched_row(sigma[m], knots, dk, flat, dflat, out[m])
-    return out
-
-
-@njit(cache=True)
+@njit(**_inl)
 def _sigma(n1, ref, smin, smax):
     s = (100.0 / ref) * n1
     if s < smin:
@@ -47,101 +39,176 @@ def _sigma(n1, ref, smin, smax):
     return s
 
 
-@njit(cache=True)
-def ytrue_row(x, wf, p, r, y):
-    """Engine outputs before the sensors (temperatures before their lag)."""
-    d0 = x[0] - r[_XT]
-    d1 = x[1] - r[_XT + 1]
-    dw = wf - p[0] - r[_UT]
-    for j in range(8):
-        y[j] = r[_YT + j] + r[_C + 2 * j] * d0 + r[_C + 2 * j + 1] * d1 + r[_D + j] * dw + p[3 + j]
+@njit(**_inl)
+def _knot(sigma, knots):
+    """Index i of the bracketing knots [i, i + 1] (the ends extrapolate)."""
+    i = 0
+    while i < knots.shape[0] - 2 and knots[i + 1] <= sigma:
+        i += 1
+    return i
 
 
-@njit(cache=True)
-def f_row(x, wf, p, tau, r, y, out):
-    ytrue_row(x, wf, p, r, y)
-    d0 = x[0] - r[_XT]
-    d1 = x[1] - r[_XT + 1]
-    dw = wf - p[0] - r[_UT]
-    out[0] = r[_A] * d0 + r[_A + 1] * d1 + r[_B] * dw + p[1]
-    out[1] = r[_A + 2] * d0 + r[_A + 3] * d1 + r[_B + 1] * dw + p[2]
-    out[2] = (y[3] - x[2]) / tau
-    out[3] = (y[5] - x[3]) / tau
-    out[4] = (y[6] - x[4]) / tau
+@njit(**_inl)
+def _v(flat, dflat, i, w, f):
+    return flat[i, f] + w * dflat[i, f]
 
 
-@njit(cache=True)
+@njit(**_inl)
+def _ytrue_j(x, wf, p, m, flat, dflat, i, w, j):
+    """True output j (temperatures before their lag) of row m at knot interval i, weight w."""
+    d0 = x[0] - _v(flat, dflat, i, w, _XT)
+    d1 = x[1] - _v(flat, dflat, i, w, _XT + 1)
+    dw = wf - p[m, 0] - _v(flat, dflat, i, w, _UT)
+    return (_v(flat, dflat, i, w, _YT + j) + _v(flat, dflat, i, w, _C + 2 * j) * d0
+            + _v(flat, dflat, i, w, _C + 2 * j + 1) * d1 + _v(flat, dflat, i, w, _D + j) * dw + p[m, 3 + j])
+
+
+@njit(**_inl)
+def _f(x, wf, p, m, tau, ref, smin, smax, knots, dk, flat, dflat, out):
+    """xdot of row m at state x (5,) and burned-fuel reading wf."""
+    s = _sigma(x[0], ref, smin, smax)
+    i = _knot(s, knots)
+    w = (s - knots[i]) * dk[i]
+    d0 = x[0] - _v(flat, dflat, i, w, _XT)
+    d1 = x[1] - _v(flat, dflat, i, w, _XT + 1)
+    dw = wf - p[m, 0] - _v(flat, dflat, i, w, _UT)
+    out[0] = _v(flat, dflat, i, w, _A) * d0 + _v(flat, dflat, i, w, _A + 1) * d1 + _v(flat, dflat, i, w, _B) * dw + p[m, 1]
+    out[1] = (_v(flat, dflat, i, w, _A + 2) * d0 + _v(flat, dflat, i, w, _A + 3) * d1
+              + _v(flat, dflat, i, w, _B + 1) * dw + p[m, 2])
+    out[2] = (_ytrue_j(x, wf, p, m, flat, dflat, i, w, 3) - x[2]) / tau
+    out[3] = (_ytrue_j(x, wf, p, m, flat, dflat, i, w, 5) - x[3]) / tau
+    out[4] = (_ytrue_j(x, wf, p, m, flat, dflat, i, w, 6) - x[4]) / tau
+
+
+@njit(**_fast)
+def sched_rows(sigma, knots, dk, flat, dflat):
+    """The interpolated schedule row (41 values) at each sigma (already clamped)."""
+    out = np.empty((sigma.shape[0], flat.shape[1]))
+    for m in range(sigma.shape[0]):
+        i = _knot(sigma[m], knots)
+        w = (sigma[m] - knots[i]) * dk[i]
+        for f in range(flat.shape[1]):
+            out[m, f] = _v(flat, dflat, i, w, f)
+    return out
+
+
+@njit(**_fast)
+def ytrue_rows(x, u, p, ref, smin, smax, knots, dk, flat, dflat):
+    """Engine outputs before the sensors (temperatures before their lag), (M, 8)."""
+    M = x.shape[0]
+    out = np.empty((M, 8))
+    for m in range(M):
+        s = _sigma(x[m, 0], ref, smin, smax)
+        i = _knot(s, knots)
+        w = (s - knots[i]) * dk[i]
+        for j in range(8):
+            out[m, j] = _ytrue_j(x[m], u[m, 0], p, m, flat, dflat, i, w, j)
+    return out
+
+
+@njit(**_fast)
 def f_rows(x, u, p, tau, ref, smin, smax, knots, dk, flat, dflat):
     M = x.shape[0]
     out = np.empty((M, 5))
-    r = np.empty(flat.shape[1])
-    y = np.empty(8)
+    k = np.empty(5)
+    xs = np.empty(5)
     for m in range(M):
-        sched_row(_sigma(x[m, 0], ref, smin, smax), knots, dk, flat, dflat, r)
-        f_row(x[m], u[m, 0], p[m], tau, r, y, out[m])
+        for i in range(5):
+            xs[i] = x[m, i]
+        _f(xs, u[m, 0], p, m, tau, ref, smin, smax, knots, dk, flat, dflat, k)
+        for i in range(5):
+            out[m, i] = k[i]
     return out
 
 
-@njit(cache=True)
-def ytrue_rows(x, u, p, ref, smin, smax, knots, dk, flat, dflat):
-    M = x.shape[0]
-    out = np.empty((M, 8))
-    r = np.empty(flat.shape[1])
-    for m in range(M):
-        sched_row(_sigma(x[m, 0], ref, smin, smax), knots, dk, flat, dflat, r)
-        ytrue_row(x[m], u[m, 0], p[m], r, out[m])
-    return out
-
-
-@njit(cache=True)
-def h_rows(x, u, p, ref, smin, smax, knots, dk, flat, dflat):
+@njit(**_inl)
+def _h_into(x, u, p, ref, smin, smax, knots, dk, flat, dflat, out):
     """Measured outputs: true outputs, the temperatures from their sensor states, plus
     the sensor biases."""
-    out = ytrue_rows(x, u, p, ref, smin, smax, knots, dk, flat, dflat)
     for m in range(x.shape[0]):
-        out[m, 3] = x[m, 2]
-        out[m, 5] = x[m, 3]
-        out[m, 6] = x[m, 4]
+        s = _sigma(x[m, 0], ref, smin, smax)
+        i = _knot(s, knots)
+        w = (s - knots[i]) * dk[i]
         for j in range(8):
+            if j == 3:
+                out[m, j] = x[m, 2]
+            elif j == 5:
+                out[m, j] = x[m, 3]
+            elif j == 6:
+                out[m, j] = x[m, 4]
+            else:
+                out[m, j] = _ytrue_j(x[m], u[m, 0], p, m, flat, dflat, i, w, j)
             out[m, j] += p[m, 11 + j]
+
+
+@njit(**_fast)
+def h_rows(x, u, p, ref, smin, smax, knots, dk, flat, dflat):
+    out = np.empty((x.shape[0], 8))
+    _h_into(x, u, p, ref, smin, smax, knots, dk, flat, dflat, out)
     return out
 
 
-@njit(cache=True)
-def rk4_rows(x, u, p, dt, nsteps, tau, ref, smin, smax, knots, dk, flat, dflat):
-    """State after dt with the input held: classical RK4 in ``nsteps`` equal steps."""
+@njit(**_inl)
+def _nsteps(dt):
+    return max(1, int(math.ceil(dt / MAX_STEP - 1e-9)))
+
+
+@njit(**_inl)
+def _rk4_into(x, u, p, dt, nsteps, tau, ref, smin, smax, knots, dk, flat, dflat, out, scratch):
+    """State after dt with the input held: classical RK4 in ``nsteps`` equal steps
+    (scratch: (6, 5) work space)."""
     M = x.shape[0]
-    out = np.empty((M, 5))
-    r = np.empty(flat.shape[1])
-    y = np.empty(8)
-    k1 = np.empty(5)
-    k2 = np.empty(5)
-    k3 = np.empty(5)
-    k4 = np.empty(5)
-    z = np.empty(5)
-    xs = np.empty(5)
+    k1, k2, k3, k4, z, xs = scratch[0], scratch[1], scratch[2], scratch[3], scratch[4], scratch[5]
     h = dt / nsteps
     for m in range(M):
         for i in range(5):
             xs[i] = x[m, i]
         wf = u[m, 0]
         for _ in range(nsteps):
-            sched_row(_sigma(xs[0], ref, smin, smax), knots, dk, flat, dflat, r)
-            f_row(xs, wf, p[m], tau, r, y, k1)
+            _f(xs, wf, p, m, tau, ref, smin, smax, knots, dk, flat, dflat, k1)
             for i in range(5):
                 z[i] = xs[i] + 0.5 * h * k1[i]
-            sched_row(_sigma(z[0], ref, smin, smax), knots, dk, flat, dflat, r)
-            f_row(z, wf, p[m], tau, r, y, k2)
+            _f(z, wf, p, m, tau, ref, smin, smax, knots, dk, flat, dflat, k2)
             for i in range(5):
                 z[i] = xs[i] + 0.5 * h * k2[i]
-            sched_row(_sigma(z[0], ref, smin, smax), knots, dk, flat, dflat, r)
-            f_row(z, wf, p[m], tau, r, y, k3)
+            _f(z, wf, p, m, tau, ref, smin, smax, knots, dk, flat, dflat, k3)
             for i in range(5):
                 z[i] = xs[i] + h * k3[i]
-            sched_row(_sigma(z[0], ref, smin, smax), knots, dk, flat, dflat, r)
-            f_row(z, wf, p[m], tau, r, y, k4)
+            _f(z, wf, p, m, tau, ref, smin, smax, knots, dk, flat, dflat, k4)
             for i in range(5):
                 xs[i] = xs[i] + (h / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
         for i in range(5):
             out[m, i] = xs[i]
+
+
+@njit(**_fast)
+def rk4_rows(x, u, p, dt, nsteps, tau, ref, smin, smax, knots, dk, flat, dflat):
+    out = np.empty((x.shape[0], 5))
+    _rk4_into(x, u, p, dt, nsteps, tau, ref, smin, smax, knots, dk, flat, dflat, out, np.empty((6, 5)))
     return out
+
+
+# ---- the model's kernels for the fused pipeline loop (inlined there; tb = tables) ------
+@njit(**_inl)
+def predict_tb(x, u, p, dt, tb, out, scratch):
+    tau, ref, smin, smax, knots, dk, flat, dflat = tb
+    _rk4_into(x, u, p, dt, _nsteps(dt), tau, ref, smin, smax, knots, dk, flat, dflat, out, scratch)
+
+
+@njit(**_fast)
+def predict_into(x, u, p, dt, tb, out):
+    predict_tb(x, u, p, dt, tb, out, np.empty((6, 5)))
+
+
+@njit(**_inl)
+def h_tb(x, u, p, tb, out):
+    _tau, ref, smin, smax, knots, dk, flat, dflat = tb
+    _h_into(x, u, p, ref, smin, smax, knots, dk, flat, dflat, out)
+
+
+@njit(**_inl)
+def op_tb(x, u, tb, out):
+    """Operating point (corrected fan speed, %, clamped) of every row."""
+    _tau, ref, smin, smax, _knots, _dk, _flat, _dflat = tb
+    for m in range(x.shape[0]):
+        out[m] = _sigma(x[m, 0], ref, smin, smax)

@@ -28,6 +28,7 @@ import numpy as np
 from .._errors import ConfigError, HypothesisError
 from ._hypotheses import Hypothesis
 from . import _tf_kernels as _k
+from ._compiled import TurbofanTables
 from ._protocol import Channel, check_shape
 
 __all__ = [
@@ -145,6 +146,7 @@ class Turbofan:
         self._kernel_tables = (SIGMA_REF_N1, SIGMA_MIN, SIGMA_MAX, np.ascontiguousarray(t.knots),
                                np.ascontiguousarray(self._dk), np.ascontiguousarray(self._flat),
                                np.ascontiguousarray(self._dflat))
+        self._tables_c = TurbofanTables(float(SENSOR_TAU), *self._kernel_tables)
         self.sensor_tau = SENSOR_TAU  # s, the T25/T3/T5 sensors' first-order lag
         self.states = (Channel("N1", "rpm"), Channel("N2", "rpm"),
                        Channel("T25_sensed", "degR"), Channel("T3_sensed", "degR"),
@@ -293,10 +295,16 @@ class Turbofan:
 
     # ---- filtering helpers --------------------------------------------------------
     def predict(self, x: np.ndarray, u: np.ndarray, p: np.ndarray, dt: float) -> np.ndarray:
-        """State after ``dt`` with the input held: classical RK4, steps of at most 20 ms."""
+        """State after ``dt`` with the input held: classical RK4, steps of at most 20 ms
+        (``_tf_kernels.MAX_STEP``)."""
         x, u, p = self._check(x, u, p)
-        nsteps = max(1, int(np.ceil(dt / 0.02 - 1e-9)))
-        return _k.rk4_rows(x, u, p, float(dt), nsteps, SENSOR_TAU, *self._kernel_tables)
+        out = np.empty_like(x)
+        _k.predict_into(x, u, p, float(dt), self._tables_c, out)
+        return out
+
+    def compiled(self, dt: float):
+        """The tables of the compiled kernels (``models._compiled``); dt is not needed."""
+        return self._tables_c
 
     def schedule_point(self, sigma: float) -> tuple[np.ndarray, np.ndarray]:
         """A state (n,) and input (nu,) on the trim line at operating point ``sigma``: the

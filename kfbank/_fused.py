@@ -1,0 +1,158 @@
+"""The pipeline's compiled loop: bank step, detector, resync over a block of samples in
+one call (numba), for the constant-gain bank of a model with compiled kernels
+(``models._compiled``). ``Pipeline`` drives it; the streaming node calls it with blocks
+of one sample, replay with the whole recording. It computes what ``Pipeline`` computes
+sample by sample through ``Bank.step`` and ``Detector.step`` (the same kernels:
+``cg_update``'s ``_cg_update``, ``next_band``, ``detector_advance``), a test holds them equal.
+
+The loop returns to Python when it needs what only Python does:
+
+- ``MISS``: the gains of a (band, dropout pattern) are not in the table yet (the DARE is
+  solved in Python, once per entry); the sample is redone;
+- ``EVENT``: the sample was processed and the detector declared (Python builds the event);
+- ``RESTART``: a gap in ``seq`` longer than the pipeline predicts across.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from .bank._kernels import cg_rows, hold_into, next_band
+from .detect._kernels import ACTIVE, NONE, SCALE, UNEXPL, V, advance
+from .models._compiled import h_into, op_into, predict_into, scratch_for
+
+__all__ = ["DONE", "EVENT", "MISS", "RESTART", "run_block", "C_LAST", "COUNTS"]
+
+DONE, MISS, EVENT, RESTART = 0, 1, 2, 3
+# per-sample status
+S_PROCESSED, S_DUPLICATE, S_LATE, S_SKIPPED, S_STARTED = 0, 1, 2, 3, 4  # started: the filters (re)started
+# counters: [last seq, then the pipeline's counts in this order]
+C_LAST = 0
+COUNTS = ("processed", "duplicates", "late", "gaps", "gap_samples", "dropouts", "restarts", "detections")
+_PROC, _DUP, _LATE, _GAPS, _GAPN, _DROP, _RESTART, _DET = range(1, 9)
+
+
+@njit(cache=True, error_model="numpy")
+def run_block(tb, scheduled, seqs, ts, U, Y, k0,
+              x, band, u_prev, params, dt, mean_hold, width, hyst,
+              slot_of, b_lo, K, W, logdet, sd, pidx, pms,
+              di, df, g, onset, post, G, e, e_on, prm,
+              ctr, resync, max_gap,
+              keep, r_ll, r_nis, r_z, r_g, r_post, r_f, r_act, status, ev, need):
+    """Samples k0 .. len(seqs) - 1. Returns (k, code): DONE (k = len), MISS at sample k
+    (need = [pattern, band of every filter]), EVENT after sample k - 1 (ev filled),
+    RESTART at sample k. State arrays are updated in place; ev (4,) = the detector's
+    event [from, onset, llr] and the declared code."""
+    N = seqs.shape[0]
+    M, n = x.shape
+    m = Y.shape[1]
+    nu = U.shape[1]
+    NB = slot_of.shape[0]
+    uk = np.empty(nu)
+    up = np.empty(nu)
+    Ub = np.empty((M, nu))
+    Uh = np.empty((M, nu))
+    xs = np.empty((M, n))
+    xp = np.empty((M, n))
+    yhat = np.empty((M, m))
+    sig = np.empty(M)
+    xn = np.empty((M, n))
+    ll = np.empty(M)
+    nis = np.empty(M)
+    wf = np.empty((M, m))
+    z = np.empty((M, m))
+    ld = np.empty(M)
+    slots = np.empty(M, np.int64)
+    nu_s = np.empty(m)
+    scratch = scratch_for(tb)
+    for k in range(k0, N):
+        s = seqs[k]
+        last = ctr[C_LAST]
+        if s <= last:
+            if s == last:
+                ctr[_DUP] += 1
+                status[k] = S_DUPLICATE
+            else:
+                ctr[_LATE] += 1
+                status[k] = S_LATE
+            continue
+        if s - last > max_gap:
+            return k, RESTART
+        for i in range(nu):  # no input, no prediction: hold the last input
+            uk[i] = U[k, i] if np.isfinite(U[k, i]) else u_prev[i]
+        pat = 0
+        present = 0
+        for j in range(m):
+            if np.isfinite(Y[k, j]):
+                pat |= 1 << j
+                present += 1
+        # predict across a gap in seq (on copies: a cache miss redoes the sample)
+        xs[:, :] = x
+        gap = s - last - 1
+        for _ in range(gap):
+            hold_into(u_prev, u_prev, mean_hold, Uh)
+            predict_into(tb, xs, Uh, params, dt, xp, scratch)
+            xs[:, :] = xp
+        hold_into(u_prev, uk, mean_hold, Uh)
+        predict_into(tb, xs, Uh, params, dt, xp, scratch)
+        ms = pms[pat]
+        if present == 0:  # nothing measured: the prediction stands
+            xn[:, :] = xp
+            ll[:] = 0.0
+            nis[:] = 0.0
+            ld[:] = 0.0
+            z[:, :] = np.nan
+            nb = band
+        else:
+            hold_into(uk, uk, False, Ub)
+            h_into(tb, xp, Ub, params, yhat)
+            if scheduled:
+                op_into(tb, xp, Ub, sig)
+                nb, _changed = next_band(band, sig, width, hyst)
+            else:
+                nb = band
+            miss = False
+            for q in range(M):
+                r = nb[q] - b_lo
+                if r < 0 or r >= NB or slot_of[r, pat] < 0:
+                    miss = True
+                else:
+                    slots[q] = slot_of[r, pat]
+            if miss:
+                need[0] = pat
+                need[1:] = nb
+                return k, MISS
+            cg_rows(xp, yhat, Y[k], pidx, pat, ms, slots, K, W, logdet, sd, xn, ll, nis, wf, z, ld, nu_s)
+        # commit the bank
+        x[:, :] = xn
+        band[:] = nb
+        u_prev[:] = uk
+        if gap > 0:
+            ctr[_GAPS] += 1
+            ctr[_GAPN] += gap
+        if present < m:
+            ctr[_DROP] += 1
+        code = advance(di, df, g, onset, post, G, e, e_on, ll, wf, ms, ld, ts[k], prm, ev)
+        c = di[ACTIVE]
+        if resync:  # restart every alternative whose CUSUM restarted from the model in force
+            for q in range(M):
+                if q != c and g[q] == 0.0:
+                    x[q, :] = x[c, :]
+        ctr[C_LAST] = s
+        ctr[_PROC] += 1
+        status[k] = S_PROCESSED
+        if keep:
+            r_ll[k, :] = ll
+            r_nis[k, :] = nis
+            r_g[k, :] = g
+            r_post[k, :] = post
+            r_z[k, :] = z[c]
+            r_f[k, 0] = df[SCALE]
+            r_f[k, 1] = df[V]
+            r_act[k, 0] = c
+            r_act[k, 1] = di[UNEXPL]
+        if code != NONE:
+            ev[3] = code
+            ctr[_DET] += 1
+            return k + 1, EVENT
+    return N, DONE

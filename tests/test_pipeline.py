@@ -1,0 +1,201 @@
+"""The pipeline's compiled loop against the step-by-step path (Bank.step + the detector
+kernel), and the bulk decoder of replay against decode_sample."""
+import json
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from kfbank import Turbofan
+from kfbank._fused import S_DUPLICATE, S_LATE, S_PROCESSED, S_STARTED
+from kfbank._pipeline import MAX_GAP, Pipeline
+from kfbank._samples import RejectedPayload, decode_sample, decode_samples
+import dataclasses
+
+from kfbank.sim import get_scenario, run_scenario
+
+from test_bank import HYPS, data, linear_model
+
+ENGINE = Turbofan()
+OUT = tuple(c.name for c in ENGINE.outputs)
+
+
+def _stream():
+    """A T3 bias scenario with every irregularity the pipeline handles: dropouts of some
+    and of all channels, a missing input, duplicates, a late sample, gaps in seq, and a
+    gap too long to predict across (the filters restart)."""
+    run = run_scenario(dataclasses.replace(get_scenario("sensor-bias"), duration=110.0), seed=4)
+    n = len(run.t)
+    seq = np.arange(n, dtype=np.int64)
+    t = run.t.astype(float).copy()
+    U, Y = run.u[0].copy(), run.y[0].copy()
+    rng = np.random.default_rng(7)
+    Y[rng.random(Y.shape) < 0.03] = np.nan  # channel dropouts
+    Y[rng.choice(n, 40, replace=False)] = np.nan  # nothing measured
+    U[rng.choice(n, 30, replace=False)] = np.nan  # no input: held
+    keep = np.ones(n, bool)
+    keep[rng.choice(np.arange(100, n), 200, replace=False)] = False  # gaps in seq
+    idx = np.flatnonzero(keep)
+    dup = rng.choice(idx[10:], 20, replace=False)
+    order = np.sort(np.concatenate([idx, dup]))  # duplicates follow their original
+    order = list(order)
+    order.insert(3000, order[2990])  # a late sample
+    seq, t, U, Y = seq[order], t[order], U[order], Y[order]
+    j = len(seq) * 3 // 4  # a gap longer than MAX_GAP: the filters restart
+    seq[j:] += MAX_GAP + 5
+    return seq, t, U, Y
+
+
+def _run(fused, model, hyps, seq, t, U, Y, **kw):
+    pipe = Pipeline(model, hyps, fused=fused, **kw)
+    blocks = [pipe.run(seq[a:a + 1500], t[a:a + 1500], U[a:a + 1500], Y[a:a + 1500], keep=True)
+              for a in range(0, len(seq), 1500)]
+    cat = {f: np.concatenate([getattr(b, f) for b in blocks]) for f in ("status", "ll", "nis", "z", "g", "post", "f", "act")}
+    dets = [(a * 1500 + k, d) for a, b in enumerate(blocks) for k, d in b.detections]
+    return pipe, cat, dets
+
+
+def test_compiled_loop_equals_the_step_by_step_path():
+    seq, t, U, Y = _stream()
+    pf, a, da = _run(True, ENGINE, ENGINE.default_hypotheses(), seq, t, U, Y)
+    pg, b, db = _run(False, ENGINE, ENGINE.default_hypotheses(), seq, t, U, Y)
+    assert pf.fused and not pg.fused
+    for f in a:
+        np.testing.assert_array_equal(a[f], b[f], err_msg=f)
+    assert [(k, d.to_dict()) for k, d in da] == [(k, d.to_dict()) for k, d in db]
+    assert pf.counts == pg.counts
+    c = pf.counts
+    assert c["duplicates"] == 20 and c["late"] == 1 and c["restarts"] == 1 and c["gaps"] > 150
+    assert c["dropouts"] > 100 and c["detections"] >= 1
+    st_ = a["status"]
+    assert (st_ == S_DUPLICATE).sum() == 20 and (st_ == S_LATE).sum() == 1 and (st_ == S_STARTED).sum() == 2
+    assert (st_ == S_PROCESSED).sum() == c["processed"] - 2
+    assert any(d.to.startswith("sensor_bias:T3:+") for _, d in da)
+    np.testing.assert_array_equal(pf.bstate.x, pg.bstate.x)
+    assert pf.dstate.active == pg.dstate.active
+
+
+def test_compiled_loop_equals_the_step_by_step_path_on_a_linear_model():
+    model = linear_model()
+    U, Y = data(model, 800, offset=np.array([0.9, 0.0, 0.0]))
+    Y[::37, 1] = np.nan
+    seq, t = np.arange(800), np.arange(800) * 1.0
+    from kfbank._pipeline import PipelineConfig
+    from kfbank.bank import BankConfig
+    cfg = PipelineConfig(dt=1.0, false_alarms_per_hour=1.0, bank=BankConfig(input_hold="previous"))
+    pf, a, da = _run(True, model, HYPS, seq, t, U, Y, config=cfg)
+    pg, b, db = _run(False, model, HYPS, seq, t, U, Y, config=cfg)
+    for f in a:
+        np.testing.assert_array_equal(a[f], b[f], err_msg=f)
+    assert [d.to_dict() for _, d in da] == [d.to_dict() for _, d in db]
+    assert [d.to for _, d in da] == ["b0"]
+
+
+def test_process_is_a_block_of_one():
+    """The streaming node's per-sample call gives the records and events of one block."""
+    seq, t, U, Y = _stream()
+    seq, t, U, Y = seq[:2500], t[:2500], U[:2500], Y[:2500]
+    whole = Pipeline(ENGINE, ENGINE.default_hypotheses())
+    blk = whole.run(seq, t, U, Y, keep=True)
+    one = Pipeline(ENGINE, ENGINE.default_hypotheses())
+    from kfbank._samples import Sample
+    f = lambda v: None if math.isnan(v) else float(v)  # noqa: E731
+    for k in range(len(seq)):
+        s = Sample("x", int(seq[k]), float(t[k]), {"Wf": f(U[k, 0])}, {n: f(Y[k, j]) for j, n in enumerate(OUT)})
+        r = one.process(s)
+        if blk.status[k] in (S_DUPLICATE, S_LATE):
+            assert r.record is None and r.status in ("duplicate", "late")
+        else:
+            assert r.record == whole.record(blk, k)
+    assert one.counts == whole.counts
+
+
+# ---- the bulk decoder -----------------------------------------------------------------
+NUM = st.one_of(st.floats(allow_nan=False, allow_infinity=False, width=64),
+                st.integers(-10**20, 10**20), st.floats(-1e4, 1e4).map(lambda v: round(v, 3)),
+                st.just(0), st.just(-0.0))
+
+
+def _fmt_num(v, style):
+    if isinstance(v, int):
+        return str(v)
+    return {0: repr(v), 1: f"{v:.6e}", 2: f"{v:.17g}", 3: f"{v:E}"}[style] if math.isfinite(v) else repr(v)
+
+
+@st.composite
+def payloads(draw):
+    """Sample payloads as text: plain ones in many spellings and the near misses the
+    fast path must decline (escapes, unknown or repeated keys, bad types, extra data)."""
+    ws = st.sampled_from(["", " ", "\n", "\t ", "\r\n"])
+    rare = lambda: draw(st.integers(0, 9)) == 0  # noqa: E731
+    items = {"stand": json.dumps(draw(st.sampled_from(["cell-1", "cell-1", "c\u00e9", "x\"y", ""]))),
+             "seq": str(draw(st.sampled_from([0, 7, 123456, 2**60]) if not rare() else
+                             st.sampled_from([-1, "1.0", "1e3", "007", "true", "null", '"3"']))),
+             "t": _fmt_num(draw(NUM), draw(st.integers(0, 3))) if not rare() else
+             draw(st.sampled_from(["null", "NaN", "Infinity", "1e999", "-", "01.5", "2."]))}
+    for key, names in (("u", ("Wf",)), ("y", OUT)):
+        chans = draw(st.lists(st.sampled_from(names + ("bogus",) if rare() else names),
+                              max_size=len(names) + 1, unique=not rare()))
+        body = []
+        for c in chans:
+            v = (_fmt_num(draw(NUM), draw(st.integers(0, 3))) if draw(st.integers(0, 19)) else
+                 draw(st.sampled_from(["null", "null", "true", "\"1\"", "[1]", "1.5e-400"])))
+            body.append(f'{draw(ws)}"{c}"{draw(ws)}:{draw(ws)}{v}')
+        items[key] = "{" + ",".join(body) + draw(ws) + "}"
+    keys = draw(st.permutations(list(items)))
+    keys = keys[:len(keys) - (1 if rare() else 0)]
+    if rare():
+        keys = keys + [draw(st.sampled_from(["seq", "extra"]))]
+        items.setdefault("extra", "[1, {\"a\": 2}]")
+    text = "{" + ",".join(f'{draw(ws)}"{k}"{draw(ws)}:{draw(ws)}{items[k]}' for k in keys) + draw(ws) + "}"
+    return text + (draw(st.sampled_from(["x", "{}", "]"])) if rare() else draw(ws))
+
+
+def _one(raw: bytes):
+    try:
+        s = decode_sample(raw, stand=None, inputs=("Wf",), outputs=OUT)
+    except RejectedPayload as exc:
+        return ("rejected", str(exc))
+    return ("ok", s.seq, s.t, [s.u.get("Wf")], [s.y.get(n) for n in OUT], s.stand)
+
+
+@settings(max_examples=400, deadline=None, derandomize=True)
+@given(st.lists(payloads(), min_size=1, max_size=12))
+def test_bulk_decoder_gives_the_answers_of_decode_sample(texts):
+    raws = [t.encode() for t in texts]
+    buf = np.frombuffer(b"".join(raws) or b"\0", np.uint8)
+    size = np.array([len(r) for r in raws], np.int64)
+    start = np.concatenate([[0], np.cumsum(size)[:-1]]).astype(np.int64)
+    sa, rejects = decode_samples([(buf, start, size)], inputs=("Wf",), outputs=OUT)
+    want = [_one(r) for r in raws]
+    assert rejects == [w[1] for w in want if w[0] == "rejected"]
+    ok = [w for w in want if w[0] == "ok"]
+    assert len(sa) == len(ok)
+    for k, w in enumerate(ok):
+        assert sa.seq[k] == w[1] and sa.t[k] == w[2] and math.copysign(1, sa.t[k]) == math.copysign(1, w[2])
+        for got, exp in ((sa.U[k], w[3]), (sa.Y[k], w[4])):
+            for g, e in zip(got, exp):
+                assert (math.isnan(g) and e is None) or (g == e and math.copysign(1, g) == math.copysign(1, float(e)))
+    assert sa.stand == (ok[0][5] if ok else None)
+
+
+def test_bulk_decoder_decodes_plain_payloads_itself():
+    """The recordings' payloads take the compiled path (none falls back), so replay's
+    speed does not depend on luck."""
+    from kfbank import _fastjson as fj
+    raws = [json.dumps({"stand": "c1", "seq": k, "t": round(0.015 * k, 9), "u": {"Wf": 1.2345},
+                        "y": {n: round(1000.0 + k * 0.37, 2) for n in OUT}}, separators=(",", ":")).encode()
+            for k in range(50)]
+    buf = np.frombuffer(b"".join(raws), np.uint8)
+    size = np.array([len(r) for r in raws], np.int64)
+    start = np.concatenate([[0], np.cumsum(size)[:-1]]).astype(np.int64)
+    n = len(raws)
+    out = (np.zeros(n, np.int64), np.zeros(n), np.zeros((n, 1)), np.zeros((n, 8)), np.zeros((n, 2), np.int64),
+           np.zeros(n, bool))
+    un, uo = fj.encode_names(("Wf",))
+    yn, yo = fj.encode_names(OUT)
+    fj.decode_block(buf, start, size, 65536, un, uo, yn, yo, *fj.KEYS, fj.P10, *out)
+    assert out[5].all()
+    assert [float(v) for v in out[3][:, 2]] == [json.loads(r)["y"]["P25"] for r in raws]
