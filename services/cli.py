@@ -69,7 +69,7 @@ def _cmd_replay(args) -> int:
     from .replay import replay, report_text
 
     rep = replay(args.file, hypotheses=args.hypotheses, false_alarms_per_hour=args.false_alarms_per_hour,
-                 rrd=args.rrd)
+                 rrd=args.rrd, model=args.model)
     if args.report:
         try:
             Path(args.report).write_text(json.dumps(rep, indent=1) + "\n")
@@ -85,7 +85,7 @@ def _node_config(args):
     return load_config(
         args.config, stand=args.stand, listen=tuple(args.listen) if args.listen else None,
         connect=tuple(args.connect) if args.connect else None, record_dir=args.record, rerun=args.rerun,
-        hypotheses=args.hypotheses, false_alarms_per_hour=args.false_alarms_per_hour,
+        hypotheses=args.hypotheses, false_alarms_per_hour=args.false_alarms_per_hour, model=args.model,
         multicast=True if args.multicast else None)
 
 
@@ -139,7 +139,7 @@ def _cmd_recover(args) -> int:
 def _cmd_msd(args) -> int:
     from .msd import run_msd
 
-    rep = run_msd(args.file, args.out, alpha=args.alpha)
+    rep = run_msd(args.file, args.out, alpha=args.alpha, model_path=args.model)
     if not rep["effects"]:
         print(f"{args.file}: no effect found; report in {args.out}/report.md")
     for e in rep["effects"]:
@@ -156,6 +156,9 @@ def _cmd_demo(args) -> int:
 
     out_dir = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="kfbank-demo-"))
     return run_demo(out_dir, scenario=args.scenario)
+
+
+MODEL_HELP = "model file (kfbank msd's model.json: the reference engine plus the terms found; default: the reference engine)"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -188,6 +191,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--report", help="write the report JSON here")
     s.add_argument("--rrd", help="write the Rerun dashboard of the replay to this .rrd file")
     s.add_argument("--hypotheses", help="hypothesis file (.toml or .json; default: the 29 of the reference engine)")
+    s.add_argument("--model", help=MODEL_HELP)
     s.add_argument("--false-alarms-per-hour", type=float, default=None,
                    help="false-alarm rate the threshold is set for (default: the recording node's, else 0.1/h)")
     s.set_defaults(func=_cmd_replay)
@@ -200,6 +204,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--record", help="directory for the MCAP recording (rotated)")
     s.add_argument("--rerun", help="off | save:PATH | serve[:PORT] | connect:URL")
     s.add_argument("--hypotheses", help="hypothesis file (.toml or .json)")
+    s.add_argument("--model", help=MODEL_HELP)
     s.add_argument("--false-alarms-per-hour", type=float, help="false-alarm rate (default 0.1/h)")
     s.add_argument("--print-config", action="store_true", help="print the effective config and exit")
     s.set_defaults(func=_cmd_node)
@@ -225,6 +230,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("file", help=".mcap recording with /samples (its /truth is never read)")
     s.add_argument("--out", required=True, help="output directory (report.json, report.md, model.json)")
     s.add_argument("--alpha", type=float, default=1e-6, help="entry level of the F test (default 1e-6)")
+    s.add_argument("--model", help="start from this model file (a model.json of an earlier run; default: the "
+                                   "reference engine)")
     s.set_defaults(func=_cmd_msd)
 
     s = sub.add_parser("demo", help="the embedded default: test stand + node on loopback, a scripted fault")

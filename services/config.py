@@ -8,6 +8,7 @@ multicast = false
 dt = 0.015
 false_alarms_per_hour = 0.1
 hypotheses = ""            # file (.toml/.json); empty: the 29 of the reference engine
+model = ""                 # model file (kfbank msd's model.json); empty: the reference engine
 record_dir = "recordings/live"   # empty: no recording
 rotate_mb = 256.0
 rotate_s = 3600.0
@@ -41,6 +42,7 @@ class NodeConfig:
     dt: float = 0.015
     false_alarms_per_hour: float = 0.1
     hypotheses: str = ""
+    model: str = ""
     record_dir: str = ""
     rotate_mb: float = 256.0
     rotate_s: float = 3600.0

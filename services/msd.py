@@ -9,7 +9,7 @@ import numpy as np
 
 from kfbank import KfbankError, Turbofan
 from kfbank._samples import RejectedPayload, decode_sample
-from kfbank.models import hypotheses_to_data
+from kfbank.models import hypotheses_to_data, load_model
 from kfbank.msd import analyze, effect_hypotheses
 
 from .recording import iter_messages
@@ -35,8 +35,10 @@ def load_arrays(path, model):
     return t, u, y, float(np.round(np.median(dts), 9))
 
 
-def run_msd(path, out_dir, *, alpha: float = 1e-6, grid_s: float = 10.0) -> dict:
-    model = Turbofan()
+def run_msd(path, out_dir, *, alpha: float = 1e-6, grid_s: float = 10.0, model_path=None) -> dict:
+    """The gap workflow on a recording, from the reference engine or from a model file
+    (an earlier run's model.json: its terms are kept and written again with the new ones)."""
+    model = load_model(model_path) if model_path else Turbofan()
     out = Path(out_dir)
     try:  # before the work: a bad output path fails at once
         out.mkdir(parents=True, exist_ok=True)
@@ -51,9 +53,11 @@ def run_msd(path, out_dir, *, alpha: float = 1e-6, grid_s: float = 10.0) -> dict
     # the model file: the base model plus the terms found, and the bank to run with them
     # (the default hypotheses plus each found change): `kfbank replay --hypotheses` and
     # `kfbank node --hypotheses` load it as a hypothesis file
-    augmented = {"base": model.name, "base_digest": model.digest(),
-                 "terms": [{k: e[k] for k in ("equation", "kind", "term", "coefficient", "unit", "t_change")}
-                           for e in rep["effects"]],
+    base = getattr(model, "base", model)
+    kept = list(getattr(model, "terms", []))
+    augmented = {"base": base.name, "base_digest": base.digest(),
+                 "terms": kept + [{k: e[k] for k in ("equation", "kind", "term", "coefficient", "unit", "t_change",
+                                                     "monomials") if k in e} for e in rep["effects"]],
                  "hypotheses": hypotheses_to_data(model.default_hypotheses() + found)["hypotheses"]}
     rep["hypotheses_added"] = [h.name for h in found]
     (out / "report.json").write_text(json.dumps(rep, indent=1) + "\n")

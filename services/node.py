@@ -20,6 +20,7 @@ from pathlib import Path
 import zenoh
 
 from kfbank import Turbofan
+from kfbank.models import load_model
 from kfbank._pipeline import Pipeline, PipelineConfig
 from kfbank._samples import RejectedPayload, decode_sample
 from kfbank.models import hypotheses_to_data, load_hypotheses
@@ -111,7 +112,7 @@ class Node:
     def __init__(self, cfg: NodeConfig, *, out=print) -> None:
         self.cfg = cfg
         self.out = out
-        self.engine = Turbofan()
+        self.engine = load_model(cfg.model) if cfg.model else Turbofan()
         self.hyps = load_hypotheses(cfg.hypotheses) if cfg.hypotheses else self.engine.default_hypotheses()
         self.pipe = Pipeline(self.engine, self.hyps,
                              PipelineConfig(dt=cfg.dt, false_alarms_per_hour=cfg.false_alarms_per_hour),

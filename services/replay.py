@@ -16,7 +16,7 @@ from kfbank._fused import S_PROCESSED, S_STARTED
 from kfbank._pipeline import Pipeline, PipelineConfig, PipelineResult
 from kfbank._samples import decode_samples
 from kfbank.detect import evaluate
-from kfbank.models import hypotheses_from_data, load_hypotheses
+from kfbank.models import hypotheses_from_data, load_hypotheses, load_model
 
 from ._progress import Progress
 from .recording import RecordingError, iter_message_blocks, read_metadata
@@ -37,13 +37,15 @@ def _node_settings(path) -> dict:
 
 
 def replay(path: str | Path, *, hypotheses: str | Path | None = None, false_alarms_per_hour: float | None = None,
-           dt: float | None = None, progress: bool | None = None, bank_sink=None, rrd: str | Path | None = None) -> dict:
+           dt: float | None = None, progress: bool | None = None, bank_sink=None, rrd: str | Path | None = None,
+           model: str | Path | None = None) -> dict:
     """Replay a recording; returns the report ``{"detections": [...], "metrics": {...}}``.
 
     A recording written by ``kfbank node`` is replayed with that node's sample time,
     false-alarm rate and hypotheses unless others are given, so replay reproduces the
-    node's detections."""
-    engine = Turbofan()
+    node's detections. ``model``: a model file (``kfbank msd``'s model.json) instead of the
+    reference engine."""
+    engine = load_model(model) if model else Turbofan()
     node = _node_settings(path)
     if hypotheses:
         hyps = load_hypotheses(hypotheses)
@@ -100,7 +102,8 @@ def replay(path: str | Path, *, hypotheses: str | Path | None = None, false_alar
                "threshold": pipe.detector.h, "false_alarm_rate_per_hour_set": false_alarms_per_hour}
     if truth:
         metrics.update(evaluate(detections, truth, hyps, float(sa.t[0]), float(sa.t[-1])))
-    return {"detections": detections, "metrics": metrics, "hypotheses": list(pipe.bank.names)}
+    return {"detections": detections, "metrics": metrics, "hypotheses": list(pipe.bank.names),
+            "model": {"name": engine.name, "digest": engine.digest()}}
 
 
 def _sink(pipe: Pipeline, blk, sa, k0: int, bank_sink, inputs, outputs) -> None:

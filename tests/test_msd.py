@@ -236,3 +236,106 @@ def test_a_sensor_lag_mismatch():
     e = rep.effects[0]
     assert e.unit == "s" and e.ci95[0] <= 0.3 <= e.ci95[1], e
     assert rep.gap["T5"]["after"] < 0.7 * rep.gap["T5"]["before"]
+
+
+def test_the_model_file_loads_as_a_model_with_its_terms():
+    """model.json is data: the base plus structural terms (polynomial, lag, scale); the
+    augmented model's Jacobians are its own derivatives; bad files are refused by name."""
+    import json
+
+    from kfbank import ConfigError
+    from kfbank.models import load_model, model_from_data
+
+    base = Turbofan()
+    data = {"base": base.name, "base_digest": base.digest(), "terms": [
+        {"equation": "d(N2)/dt", "kind": "poly", "term": "N2^2", "coefficient": -4e-5,
+         "monomials": [{"powers": {"N2": 2}, "coefficient": -4e-5}, {"powers": {"N2": 1}, "coefficient": 0.96},
+                       {"powers": {}, "coefficient": -5760.0}]},
+        {"equation": "d(N2)/dt", "kind": "poly", "term": "N2^2", "coefficient": -4e-5,  # msd writes it per term
+         "monomials": [{"powers": {"N2": 2}, "coefficient": -4e-5}, {"powers": {"N2": 1}, "coefficient": 0.96},
+                       {"powers": {}, "coefficient": -5760.0}]},
+        {"equation": "d(N1)/dt", "kind": "poly", "term": "N1*Wf", "coefficient": 0.12,
+         "monomials": [{"powers": {"N1": 1, "Wf": 1}, "coefficient": 0.12}]},
+        {"equation": "T5", "kind": "lag", "term": "lag(T5)", "coefficient": 0.3},
+        {"equation": "Ps3", "kind": "scale", "term": "Ps3", "coefficient": 0.01},
+        {"equation": "d(N2)/dt", "kind": "step", "term": "step(t-47.31)", "coefficient": -150.0, "t_change": 47.31}]}
+    m = model_from_data(data)
+    assert m.name == base.name + "+4terms" and m.digest() != base.digest()
+    rng = np.random.default_rng(0)
+    x = np.tile(base.equilibrium(1.6), (3, 1)) + rng.normal(0, [30, 60, 5, 5, 5], (3, 5))
+    u = np.full((3, 1), 1.6) + rng.normal(0, 0.05, (3, 1))
+    p = np.zeros((3, 19))
+    f0, f1 = base.f(x, u, p), m.f(x, u, p)
+    np.testing.assert_allclose(f1[:, 1] - f0[:, 1], -4e-5 * x[:, 1] ** 2 + 0.96 * x[:, 1] - 5760.0, rtol=1e-12)
+    np.testing.assert_allclose(f1[:, 0] - f0[:, 0], 0.12 * x[:, 0] * u[:, 0], rtol=1e-12)
+    np.testing.assert_allclose(f1[:, 4], f0[:, 4] * 0.7 / 1.0, rtol=1e-12)  # T5 sensor: tau 0.7 + 0.3 s
+    np.testing.assert_allclose(m.h(x, u, p)[:, 4], 1.01 * base.h(x, u, p)[:, 4], rtol=1e-12)
+    Fx, Fu, Hx, Hu = m.jacobians(x, u, p)
+    lag = np.array([1, 1, 1, 1, 0.7])  # the lag scales the T5 sensor's row
+
+    def g(xx, uu):  # the augmented model without its polynomials
+        return base.f(xx, uu, p) * lag
+
+    bFx, bFu = base.jacobians(x, u, p)[:2]
+    for i in range(5):  # the polynomials' derivatives by central differences
+        d = np.zeros(5)
+        d[i] = 1e-3
+        num = (m.f(x + d, u, p) - m.f(x - d, u, p) - g(x + d, u) + g(x - d, u)) / 2e-3
+        np.testing.assert_allclose(Fx[:, :, i] - bFx[:, :, i] * lag, num, rtol=1e-6, atol=1e-6)
+    num_u = (m.f(x, u + 1e-5, p) - m.f(x, u - 1e-5, p) - g(x, u + 1e-5) + g(x, u - 1e-5)) / 2e-5
+    np.testing.assert_allclose(Fu[:, :, 0] - bFu[:, :, 0] * lag, num_u, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(Fx[:, 0, 0] - bFx[:, 0, 0], 0.12 * u[:, 0])  # d(0.12 N1 Wf)/dN1
+    np.testing.assert_allclose(Hx[:, 4], 1.01 * base.jacobians(x, u, p)[2][:, 4])
+    bad = [({"base": "other"}, "unknown base model"), ({"base": base.name, "base_digest": "x"}, "digest"),
+           ({**data, "terms": [{"equation": "d(N2)/dt", "kind": "poly", "coefficient": 1.0,
+                                "monomials": [{"powers": {"Q": 1}, "coefficient": 1.0}]}]}, "unknown variable 'Q'"),
+           ({**data, "terms": [{"equation": "N1", "kind": "lag", "coefficient": 0.1}]}, "lagged sensor"),
+           ({**data, "terms": [{"equation": "T5", "kind": "exp", "coefficient": 0.1}]}, "kind must be"),
+           ({**data, "terms": [{"equation": "T5", "kind": "scale", "coefficient": "__import__('os')"}]}, "finite number")]
+    for d, msg in bad:
+        with pytest.raises(ConfigError, match=msg):
+            model_from_data(d, "m.json")
+    with pytest.raises(ConfigError, match="not JSON"):
+        p_ = ROOT / "pyproject.toml"
+        load_model(p_)
+    assert json.loads(json.dumps(m.describe()))["terms"][0]["term"] == "N2^2"
+
+
+def test_the_augmented_model_closes_the_loop_as_a_model(tmp_path):
+    """msd on a recording with a hidden polynomial term writes model.json; replayed with
+    it as the model (--model), the nominal filter explains the data: where the base model
+    ends unexplained the augmented one declares nothing, and the normalized innovations
+    of the model in force fall to the noise (NIS 31.7 -> 8.0 for 8 channels)."""
+    import json
+
+    from kfbank._samples import encode_samples
+    from services.msd import run_msd
+    from services.recording import McapRecorder
+    from services.replay import replay
+
+    term = Term("d(N2)/dt", "poly", -40.0, 0.0, powers={"N2": 2}, center={"N2": 12000.0}, scale={"N2": 1000.0})
+    sc = dataclasses.replace(get_scenario("hidden-power-extraction"), terms=(term,), changes=(), duration=150.0)
+    run = run_scenario(sc, seed=5)
+    rec = tmp_path / "poly.mcap"
+    with McapRecorder(rec) as w:
+        for seq, t, payload in encode_samples(run, "c1"):
+            w.write_raw("/samples", payload, log_time_ns=int(t * 1e9), publish_time_ns=int(t * 1e9))
+    rep = run_msd(rec, tmp_path / "gap")
+    assert [(e["equation"], e["term"]) for e in rep["effects"]] == [("d(N2)/dt", "N2^2")]
+    model_file = tmp_path / "gap" / "model.json"
+    assert json.loads(model_file.read_text())["terms"][0]["monomials"]
+
+    nis = {}
+    for name, mf in (("base", None), ("augmented", model_file)):
+        acc = []
+        out = replay(rec, model=mf, progress=False, bank_sink=lambda s, r: acc.append(r.record["nis"][0])
+                     if r.record["nis"] is not None else None)
+        nis[name] = (out, float(np.mean(acc[len(acc) // 3:])))
+    base_rep, base_nis = nis["base"]
+    aug_rep, aug_nis = nis["augmented"]
+    assert aug_rep["model"]["name"].endswith("+1terms")
+    assert aug_rep["detections"] == [], aug_rep["detections"]
+    assert base_nis > 2.0 * 8 and aug_nis < 1.3 * 8, (base_nis, aug_nis)  # 8 channels: NIS ~ 8 when it fits
+    # the base model: where the missing term grows, a look-alike health change, then (the
+    # data fitting it no better) unexplained
+    assert base_rep["detections"] and base_rep["detections"][-1]["to"] == "unexplained", base_rep["detections"]

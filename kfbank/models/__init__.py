@@ -1,4 +1,5 @@
 """Engine models: the protocol, the reference turbofan, hypotheses, discretization."""
+from ._augmented import AugmentedModel, load_model, model_from_data
 from ._discretize import check_dt, zoh
 from ._hypotheses import (
     HYPOTHESIS_KINDS,
@@ -12,6 +13,7 @@ from ._protocol import Channel, Model, check_shape, rk4_predict
 from ._turbofan import NOISE_PROFILES, SENSOR_TAU, Turbofan, load_engine_data, load_health_data
 
 __all__ = sorted([
+    "AugmentedModel",
     "Channel",
     "HYPOTHESIS_KINDS",
     "Hypothesis",
@@ -27,6 +29,8 @@ __all__ = sorted([
     "load_engine_data",
     "load_health_data",
     "load_hypotheses",
+    "load_model",
+    "model_from_data",
     "rk4_predict",
     "zoh",
 ])

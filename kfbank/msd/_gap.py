@@ -51,6 +51,7 @@ class Effect:
     f_ratio: float
     t_change: float | None
     expression: str | None = None  # poly: the whole polynomial found in the equation, raw units
+    monomials: tuple = ()  # poly: that polynomial as ((((var, power), ...), coefficient), ...)
 
     def to_dict(self) -> dict:
         d = {"equation": self.equation, "kind": self.kind, "term": self.term, "label": self.label,
@@ -58,6 +59,8 @@ class Effect:
              "f_ratio": self.f_ratio, "t_change": self.t_change}
         if self.expression is not None:
             d["expression"] = self.expression
+        if self.monomials:
+            d["monomials"] = [{"powers": dict(m), "coefficient": c} for m, c in self.monomials]
         return d
 
 
@@ -361,6 +364,7 @@ def _poly_effects(cs, coefs, cov) -> list[Effect]:
         return a != b and all(da.get(v, 0) >= k for v, k in db.items())
 
     expr = " + ".join(f"{val[i]:.6g}*{_mono_name(m)}" if m else f"{val[i]:.6g}" for i, m in enumerate(monos))
+    whole = tuple((m, float(val[i])) for i, m in enumerate(monos))
     out = []
     for i, m in enumerate(monos):
         if any(contains(o, m) for o in monos):
@@ -371,7 +375,7 @@ def _poly_effects(cs, coefs, cov) -> list[Effect]:
         name = _mono_name(m)
         out.append(Effect(eq, "poly", name, f"missing term {name} in {eq} (with its lower orders: {expr})",
                           float(val[i]), unit, (float(val[i] - 1.96 * se), float(val[i] + 1.96 * se)),
-                          float(val[i] ** 2 / max(se * se, 1e-300)), None, expr))
+                          float(val[i] ** 2 / max(se * se, 1e-300)), None, expr, whole))
     return out
 
 

@@ -1,0 +1,244 @@
+"""A model plus the structural terms the gap workflow found: a model file, data only.
+
+``kfbank msd`` writes ``model.json``::
+
+    {"base": "ttectra-sls-pwl", "base_digest": "...",
+     "terms": [{"equation": "d(N1)/dt", "kind": "poly", "term": "N1*Wf", "coefficient": 0.12,
+                "unit": "...", "monomials": [{"powers": {"N1": 1, "Wf": 1}, "coefficient": 0.12},
+                                             {"powers": {"N1": 1}, "coefficient": -0.144}, ...]},
+               {"equation": "T5", "kind": "lag", "term": "lag(T5)", "coefficient": 0.3, "unit": "s"},
+               {"equation": "Ps3", "kind": "scale", "term": "Ps3", "coefficient": 0.01, "unit": "1"},
+               {"equation": "d(N2)/dt", "kind": "step", "t_change": 47.31, ...}],
+     "hypotheses": [...]}
+
+:func:`load_model` reads it as a model: the base model with the terms that are part of
+the engine's structure added,
+
+- ``poly`` in a state equation ``d(X)/dt`` or an output equation: the polynomial
+  ``sum c * prod(v ** k)`` over the model's states and inputs by name (raw units), added;
+- ``lag`` of a lagged sensor: its time constant is the base's plus ``coefficient`` s;
+- ``scale`` of an output: the measured value times ``1 + coefficient``;
+
+Steps and ramps in time (a change at t = 47.31 s of that recording) and health changes
+are changes, not structure: they are the file's ``hypotheses`` (``--hypotheses``), and the
+model ignores them. The file is data: the terms are parsed, never evaluated as code.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .._errors import ConfigError
+from ._protocol import rk4_predict
+from ._turbofan import Turbofan
+
+__all__ = ["AugmentedModel", "load_model", "model_from_data"]
+
+STRUCTURAL = ("poly", "lag", "scale")
+MAX_STEP = 0.02  # s, RK4 steps of the prediction (as the base turbofan)
+BASES = {"ttectra-sls-pwl": Turbofan}
+
+
+class AugmentedModel:
+    """``base`` with structural ``terms`` (dicts as in the model file). The model protocol
+    of the base, evaluated with the terms; hypotheses are the base's (their parameters
+    enter the base's equations as before)."""
+
+    def __init__(self, base, terms, *, source: str = "model file") -> None:
+        self.base = base
+        self.source = source
+        self.states, self.inputs, self.outputs = base.states, base.inputs, base.outputs
+        self.param_names = base.param_names
+        self.scheduled = getattr(base, "scheduled", True)
+        self.sensor_tau = getattr(base, "sensor_tau", None)
+        st = [c.name for c in base.states]
+        ins = [c.name for c in base.inputs]
+        outs = [c.name for c in base.outputs]
+        self._poly_x: list[tuple[int, np.ndarray, list]] = []  # (state row, coefficients, [(var kind, index, power)])
+        self._poly_y: list[tuple[int, np.ndarray, list]] = []
+        self._lag: dict[int, float] = {}  # sensed state row -> factor tau / (tau + dtau)
+        self._scale = np.ones(len(outs))
+        self.terms: list[dict] = []
+        seen_poly = set()
+        for i, t in enumerate(terms):
+            where = f"{source}: term {i + 1}"
+            if not isinstance(t, dict) or t.get("kind") not in STRUCTURAL + ("step", "ramp", "health"):
+                raise ConfigError(f"{where}: kind must be one of {', '.join(STRUCTURAL + ('step', 'ramp', 'health'))}")
+            if t["kind"] not in STRUCTURAL:
+                continue  # a change: the file's hypotheses hold it
+            eq = t.get("equation")
+            coef = t.get("coefficient")
+            if not isinstance(coef, (int, float)) or isinstance(coef, bool) or not np.isfinite(coef):
+                raise ConfigError(f"{where}: 'coefficient' must be a finite number, got {coef!r}")
+            if t["kind"] == "poly":
+                # one polynomial per equation: msd writes it with each of its highest-order terms
+                key = (eq, json.dumps(t.get("monomials"), sort_keys=True))
+                if key in seen_poly:
+                    continue
+                seen_poly.add(key)
+                self._add_poly(t, eq, st, ins, outs, where)
+            elif t["kind"] == "lag":
+                if eq not in outs or f"{eq}_sensed" not in st or self.sensor_tau is None:
+                    raise ConfigError(f"{where}: a lag needs a lagged sensor of the base, {eq!r} is not one")
+                tau = float(self.sensor_tau)
+                if not tau + coef > 0:
+                    raise ConfigError(f"{where}: time constant {tau} + {coef} s is not positive")
+                self._lag[st.index(f"{eq}_sensed")] = tau / (tau + float(coef))
+            else:
+                if eq not in outs:
+                    raise ConfigError(f"{where}: a scale error needs an output, {eq!r} is not one of {outs}")
+                self._scale[outs.index(eq)] *= 1.0 + float(coef)
+            self.terms.append(t)
+        self.name = f"{base.name}+{len(self.terms)}terms"
+
+    def _add_poly(self, t, eq, st, ins, outs, where):
+        if eq is None or not ((eq.startswith("d(") and eq.endswith(")/dt") and eq[2:-4] in st) or eq in outs):
+            raise ConfigError(f"{where}: equation must be d(<state>)/dt or an output, got {eq!r}")
+        monos = t.get("monomials")
+        if not isinstance(monos, list) or not monos:
+            raise ConfigError(f"{where}: a polynomial needs 'monomials' [{{'powers': {{...}}, 'coefficient': c}}]")
+        for mono in monos:
+            if (not isinstance(mono, dict) or not isinstance(mono.get("powers"), dict)
+                    or not isinstance(mono.get("coefficient"), (int, float)) or isinstance(mono["coefficient"], bool)):
+                raise ConfigError(f"{where}: each monomial is {{'powers': {{var: k}}, 'coefficient': c}}, got {mono!r}")
+            fac = []
+            for v, k in mono["powers"].items():
+                if not isinstance(k, int) or isinstance(k, bool) or not 0 < k <= 6:
+                    raise ConfigError(f"{where}: power of {v!r} must be an integer 1..6, got {k!r}")
+                if v in st:
+                    fac.append(("x", st.index(v), k))
+                elif v in ins:
+                    fac.append(("u", ins.index(v), k))
+                else:
+                    raise ConfigError(f"{where}: unknown variable {v!r} (states {st}, inputs {ins})")
+            row = (st.index(eq[2:-4]), float(mono["coefficient"]), fac) if eq.startswith("d(") else \
+                (outs.index(eq), float(mono["coefficient"]), fac)
+            (self._poly_x if eq.startswith("d(") else self._poly_y).append(row)
+
+    # ---- the terms and their derivatives ------------------------------------------------
+    @staticmethod
+    def _mono(fac, x, u):
+        v = np.ones(x.shape[0])
+        for kind, i, k in fac:
+            v = v * (x[:, i] if kind == "x" else u[:, i]) ** k
+        return v
+
+    @staticmethod
+    def _mono_grad(fac, x, u):
+        """(d/dx (M, n), d/du (M, nu)) of one monomial."""
+        gx, gu = np.zeros_like(x), np.zeros_like(u)
+        for j, (kind, i, k) in enumerate(fac):
+            d = k * (x[:, i] if kind == "x" else u[:, i]) ** (k - 1)
+            for j2, (kind2, i2, k2) in enumerate(fac):
+                if j2 != j:
+                    d = d * (x[:, i2] if kind2 == "x" else u[:, i2]) ** k2
+            (gx if kind == "x" else gu)[:, i] += d
+        return gx, gu
+
+    # ---- the model protocol -------------------------------------------------------------
+    def f(self, x, u, p):
+        x, u = np.asarray(x, float), np.asarray(u, float)
+        out = np.array(self.base.f(x, u, p), float)
+        for row, fac_row in self._lag.items():
+            out[:, row] *= fac_row
+        for row, c, fac in self._poly_x:
+            out[:, row] += c * self._mono(fac, x, u)
+        return out
+
+    def h(self, x, u, p):
+        x, u = np.asarray(x, float), np.asarray(u, float)
+        out = np.array(self.base.h(x, u, p), float)
+        for row, c, fac in self._poly_y:
+            out[:, row] += c * self._mono(fac, x, u)
+        return out * self._scale
+
+    def jacobians(self, x, u, p):
+        x, u = np.asarray(x, float), np.asarray(u, float)
+        Fx, Fu, Hx, Hu = (np.array(a, float) for a in self.base.jacobians(x, u, p))
+        for row, fac_row in self._lag.items():
+            Fx[:, row] *= fac_row
+            Fu[:, row] *= fac_row
+        for row, c, fac in self._poly_x:
+            gx, gu = self._mono_grad(fac, x, u)
+            Fx[:, row] += c * gx
+            Fu[:, row] += c * gu
+        for row, c, fac in self._poly_y:
+            gx, gu = self._mono_grad(fac, x, u)
+            Hx[:, row] += c * gx
+            Hu[:, row] += c * gu
+        return Fx, Fu, Hx * self._scale[:, None], Hu * self._scale[:, None]
+
+    def predict(self, x, u, p, dt):
+        return rk4_predict(self.f, np.asarray(x, float), np.asarray(u, float), p, dt, MAX_STEP)
+
+    def process_noise(self, dt):
+        return self.base.process_noise(dt)
+
+    def measurement_noise(self):
+        return self.base.measurement_noise()
+
+    def input_noise(self):
+        return self.base.input_noise()
+
+    def parameters(self, hyp):
+        return self.base.parameters(hyp)
+
+    def operating_point(self, x, u=None):
+        return self.base.operating_point(x, u)
+
+    def schedule_point(self, sigma):
+        return self.base.schedule_point(sigma)
+
+    def initial_state(self, u, y):
+        return self.base.initial_state(u, y)
+
+    def equilibrium(self, *a, **kw):
+        return self.base.equilibrium(*a, **kw)
+
+    def true_outputs(self, x, u, p):
+        return self.base.true_outputs(x, u, p)
+
+    def default_hypotheses(self):
+        return self.base.default_hypotheses()
+
+    def digest(self) -> str:
+        h = hashlib.sha256(self.base.digest().encode())
+        h.update(json.dumps(self.terms, sort_keys=True).encode())
+        return h.hexdigest()[:16]
+
+    def describe(self) -> dict:
+        d = dict(self.base.describe())
+        d.update(name=self.name, digest=self.digest(), base=self.base.name, terms=self.terms)
+        return d
+
+
+def model_from_data(data: dict, source: str = "model file", *, noise: str | None = None) -> AugmentedModel:
+    if not isinstance(data, dict) or "base" not in data:
+        raise ConfigError(f"{source}: a model file is an object with 'base' (and 'terms')")
+    cls = BASES.get(data["base"])
+    if cls is None:
+        raise ConfigError(f"{source}: unknown base model {data['base']!r} (known: {', '.join(BASES)})")
+    base = cls() if noise is None else cls(noise=noise)
+    want = data.get("base_digest")
+    if want is not None and want != base.digest():
+        raise ConfigError(f"{source}: made for base model digest {want}, this kfbank's {data['base']} is "
+                          f"{base.digest()} (another version of the engine data or noise profile)")
+    terms = data.get("terms", [])
+    if not isinstance(terms, list):
+        raise ConfigError(f"{source}: 'terms' must be a list")
+    return AugmentedModel(base, terms, source=source)
+
+
+def load_model(path: str | Path, **kw) -> AugmentedModel:
+    """Read a model file (``kfbank msd``'s ``model.json``)."""
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text())
+    except OSError as exc:
+        raise ConfigError(f"cannot read model file {p}: {exc.strerror}") from None
+    except ValueError as exc:
+        raise ConfigError(f"model file {p} is not JSON: {exc}") from None
+    return model_from_data(data, str(p), **kw)
