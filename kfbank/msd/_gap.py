@@ -79,7 +79,7 @@ class GapReport:
                 "disagreement": self.disagreement, "path": list(self.path), "candidates": self.candidates}
 
 
-@dataclass
+@dataclass(eq=False)  # candidates are compared by identity
 class _Cand:
     equation: str
     kind: str  # step | ramp | poly | scale | health
