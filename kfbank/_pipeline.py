@@ -106,6 +106,23 @@ class Pipeline:
         self._ev = np.zeros(4)
         self._need = np.zeros(1 + self.bank.M, np.int64)
 
+    def warm_up(self) -> None:
+        """Compile (or load from numba's cache) every kernel the pipeline runs, on a
+        throwaway pipeline of the same model, hypotheses and settings fed a few samples at
+        an operating point of the model: a daemon calls this before it takes samples, so
+        the first sample of a run does not wait for the compiler (tens of seconds on a
+        fresh install, then cached on disk)."""
+        tmp = Pipeline(self.model, self.bank.hypotheses, self.config, stand=self.stand, fused=self.fused)
+        x0, u0 = self.model.schedule_point(50.0 if self.bank._scheduled else 0.0)
+        p0 = self.bank.params[:1]
+        y0 = np.asarray(self.model.h(np.asarray(x0, float)[None], np.asarray(u0, float)[None], p0), float)[0]
+        n = 6
+        Y = np.tile(y0, (n, 1))
+        Y[3, 0] = np.nan  # a dropout
+        seq = np.array([0, 1, 2, 2, 4, 5], np.int64)  # a duplicate and a gap
+        U = np.tile(np.asarray(u0, float), (n, 1))
+        tmp.run(seq, seq * self.config.dt, U, Y, keep=True)
+
     # ---- state -----------------------------------------------------------------
     @property
     def counts(self) -> dict:

@@ -41,7 +41,24 @@ def run_demo(out_dir: Path, *, scenario: str = "sensor-bias", window: float = 25
     got: list[dict] = []
     arrived = threading.Event()
     sess = None
+    lines: list[str] = []
+    up = threading.Event()
+
+    def read_node() -> None:  # the node's output, collected; `up` once it takes samples
+        for line in node.stdout:
+            lines.append(line)
+            if line.startswith("kfbank node"):
+                up.set()
+        up.set()  # it exited
+
+    reader = threading.Thread(target=read_node, daemon=True)
+    reader.start()
     try:
+        print("  waiting for the node (the first run compiles its kernels, then they are cached)")
+        if not up.wait(timeout=600) or node.poll() is not None:
+            print("".join(lines), file=sys.stderr)
+            print("  the node did not start", file=sys.stderr)
+            return 1
         sess = open_session(connect=[ep])
 
         def on_det(sample: zenoh.Sample) -> None:
@@ -68,10 +85,12 @@ def run_demo(out_dir: Path, *, scenario: str = "sensor-bias", window: float = 25
             sess.close()
         node.send_signal(signal.SIGTERM)
         try:
-            node_out, _ = node.communicate(timeout=30)
+            node.wait(timeout=30)
         except subprocess.TimeoutExpired:
             node.kill()
-            node_out, _ = node.communicate()
+            node.wait()
+        reader.join(timeout=10)
+        node_out = "".join(lines)
     truth = [(c.t_on, c.hypothesis.name) for c in sc.changes]
     if not got:
         print("  no detection arrived")
