@@ -145,8 +145,8 @@ def test_an_interaction_term_is_named_with_its_size():
 
 
 @pytest.mark.xfail(strict=True, reason="known: the interaction's coefficient is 2.8 % high and its "
-                   "interval too narrow to hold the truth; a small step residue enters beside it "
-                   "(output-error refinement through the simulation is not built yet)")
+                   "interval too narrow to hold the truth; small step residues enter beside it (an exact "
+                   "prediction-error refinement through the filter only moves it to 2.4 %: docs/benchmarks.md)")
 def test_an_interaction_term_alone_with_the_truth_in_its_interval():
     rep, coef = _interaction()
     assert len(rep.effects) == 1
