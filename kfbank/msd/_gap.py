@@ -251,12 +251,16 @@ def _describe(c: _Cand, coef: float, se: float, f: float) -> Effect:
         return Effect(c.equation, "lag", c.term, f"{c.equation} sensor time constant {tau + dtau[0]:.3g} s, "
                       f"not the model's {tau:g} s", dtau[0], "s", (lo, hi), f, None)
     if c.kind == "scale":
-        return Effect(c.equation, "scale", c.term, f"{c.equation} sensor reads {100 * coef:.3g} % off scale",
-                      coef, c.unit, ci, f, None)
+        # the candidate's signal is the measured value, (1 + s) times the true one: the
+        # fitted c is s / (1 + s); reported is s (monotone, so the interval maps too)
+        sc = [v / (1.0 - v) if v < 1.0 else math.inf for v in (coef, *ci)]
+        return Effect(c.equation, "scale", c.term, f"{c.equation} sensor reads {100 * sc[0]:.3g} % off scale",
+                      sc[0], c.unit, (sc[1], sc[2]), f, None)
     return Effect(c.equation, "poly", c.term, f"missing polynomial term {c.term} in {c.equation}", coef, c.unit,
                   ci, f, None)
 
 
+STARTUP_S = 6.0  # s, the filter's start-up transient, not fitted (see analyze)
 MAX_POLY_POOL = 30  # exhaustive search of one equation's polynomial family up to this size
 
 
@@ -280,10 +284,12 @@ def _poly_families(cands, n_known) -> tuple[tuple[int, ...], ...]:
     return tuple(fams)
 
 
-def _segments(valid, k_fit):
-    """(fit, validation) sample masks: the valid samples before and from ``k_fit``."""
+def _segments(valid, k_fit, k_start=0):
+    """(fit, validation) sample masks: the valid samples from ``k_start`` to ``k_fit``,
+    and from ``k_fit`` on."""
     fit, val = valid.copy(), valid.copy()
     fit[k_fit:] = False
+    fit[:k_start] = False
     val[:k_fit] = False
     return fit, val
 
@@ -503,8 +509,11 @@ def _known(terms, t, dt, bidx, G, sigs, n, m):
 
 
 def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fit_fraction: float = 0.7,
-            max_terms: int = 6, rounds: int = 3) -> GapReport:
-    """Find the terms the model is missing (see the module docstring). Each round runs the
+            max_terms: int = 6, rounds: int = 3, startup_s: float = STARTUP_S) -> GapReport:
+    """Find the terms the model is missing (see the module docstring). The first
+    ``startup_s`` seconds are not fitted: the filter starts from the first readings, which
+    already carry any effect present from the start, and the signatures (which start from
+    no effect) do not describe that transient. Each round runs the
     filter with the terms found so far entered as known effects, re-estimates their
     coefficients on what is left (a correction, so the linearization of a large effect
     does not leave a residue that looks like other terms) and adds new terms if any pass."""
@@ -512,6 +521,7 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
     N, m = y.shape
     n = len(model.states)
     k_fit = int(N * fit_fraction)
+    k_start = min(int(round(startup_s / dt)), k_fit // 2)
     known: list[tuple[_Cand, float]] = []
     library = sigs = None
     bidx = G = None  # the previous round's bands and ZOH tables
@@ -528,7 +538,7 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
             disagreement = _disagreement(model, t, u, xs, w, valid)
         else:
             _refresh_signals(model, library, sigs, xs, u)
-        fit, val = _segments(valid, k_fit)
+        fit, val = _segments(valid, k_fit, k_start)
         args = (t, dt, bidx, A, G, H, K, W)
         cands = [c for c, _ in known] + library
         XtX, Xtw, wtw, n_obs = signatures(*args, *_pack(cands), sigs, w, fit)
@@ -583,7 +593,7 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
         kx = _known(known, t, dt, bidx, G, sigs, n, m)
         bank, bidx, A, G, H, K, W, w, xs, valid = _run_filter(model, t, u, y, dt, kx)
         _refresh_signals(model, library, sigs, xs, u)
-        fit, val = _segments(valid, k_fit)
+        fit, val = _segments(valid, k_fit, k_start)
         args = (t, dt, bidx, A, G, H, K, W)
         cs = [c for c, _ in known]
         X2, Xw2, ww2, n2 = signatures(*args, *_pack(cs), sigs, w, fit)
@@ -610,7 +620,7 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
     if not known:
         if kx is not None:  # the last run had effects entered that were all dropped since
             bank, bidx, A, G, H, K, W, w, xs, valid = _run_filter(model, t, u, y, dt)
-            _, val = _segments(valid, k_fit)
+            _, val = _segments(valid, k_fit, k_start)
         w_after = w
     outs = [o.name for o in model.outputs]
     gap = {}
