@@ -29,7 +29,6 @@ from _common import args, emit, row, verdict
 
 from kfbank import Turbofan
 from kfbank._pipeline import Pipeline, PipelineConfig
-from kfbank._samples import Sample
 from kfbank.detect import threshold_for_rate
 from kfbank.models import zoh
 from kfbank.sim import FUEL_VALVE, Change, simulate
@@ -75,15 +74,11 @@ RESYNC = "--no-resync" not in sys.argv
 
 
 def run_pipeline(engine, hyps, u, y, t):
+    """The detections of one run: the whole run as one block through the pipeline (what
+    replay does; the node's per-sample calls give the same, tests/test_pipeline.py)."""
     pipe = Pipeline(engine, hyps, PipelineConfig(resync=RESYNC))
-    outs = tuple(c.name for c in engine.outputs)
-    dets = []
-    for k in range(len(t)):
-        s = Sample("mc", k, float(t[k]), {"Wf": float(u[k, 0])}, dict(zip(outs, map(float, y[k]))))
-        r = pipe.process(s)
-        if r.detection is not None:
-            dets.append(r.detection)
-    return dets
+    blk = pipe.run(np.arange(len(t)), t, u, y)
+    return [d for _, d in blk.detections]
 
 
 def main():
