@@ -32,7 +32,9 @@ def _ws(buf, i, end):
 
 @njit(inline="always")
 def _string(buf, i, end):
-    """At an opening quote: (start, stop, next) of a plain ASCII string, or start = -1."""
+    """(start, stop, next) of a plain ASCII string at i, or start = -1 if there is none."""
+    if i >= end or buf[i] != 34:
+        return -1, -1, -1
     i += 1
     s = i
     while i < end:
@@ -154,8 +156,6 @@ def _channels(buf, i, end, names, offs, row, p10):
     if i < end and buf[i] == 125:
         return True, i + 1
     while True:
-        if i >= end or buf[i] != 34:
-            return False, i
         s, e, i = _string(buf, i, end)
         if s < 0:
             return False, i
@@ -207,9 +207,6 @@ def decode_block(buf, start, size, max_size, u_names, u_offs, y_names, y_offs, k
         got = 0  # bit set of stand, seq, t, u, y
         good = True
         while good:
-            if i >= end or buf[i] != 34:
-                good = False
-                break
             s, e, i = _string(buf, i, end)
             if s < 0:
                 good = False
@@ -228,9 +225,6 @@ def decode_block(buf, start, size, max_size, u_names, u_offs, y_names, y_offs, k
                 break
             i = _ws(buf, i + 1, end)
             if kk == 0:  # stand
-                if i >= end or buf[i] != 34:
-                    good = False
-                    break
                 s, e, i = _string(buf, i, end)
                 if s < 0:
                     good = False

@@ -49,7 +49,6 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
     nu = U.shape[1]
     NB = slot_of.shape[0]
     uk = np.empty(nu)
-    up = np.empty(nu)
     Ub = np.empty((M, nu))
     Uh = np.empty((M, nu))
     xs = np.empty((M, n))

@@ -90,7 +90,6 @@ def run_demo(out_dir: Path, *, scenario: str = "sensor-bias", window: float = 25
             node.kill()
             node.wait()
         reader.join(timeout=10)
-        node_out = "".join(lines)
     truth = [(c.t_on, c.hypothesis.name) for c in sc.changes]
     if not got:
         print("  no detection arrived")

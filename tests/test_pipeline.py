@@ -4,7 +4,6 @@ import json
 import math
 
 import numpy as np
-import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -199,3 +198,24 @@ def test_bulk_decoder_decodes_plain_payloads_itself():
     fj.decode_block(buf, start, size, 65536, un, uo, yn, yo, *fj.KEYS, fj.P10, *out)
     assert out[5].all()
     assert [float(v) for v in out[3][:, 2]] == [json.loads(r)["y"]["P25"] for r in raws]
+
+
+def test_numba_caches_are_cleared_when_a_source_changes(tmp_path, monkeypatch):
+    """numba checks a cache against its own function's file only; kfbank clears its
+    caches when any of its sources changes (an inlined helper of another module)."""
+    from kfbank import _jitcache
+
+    (tmp_path / "sub" / "__pycache__").mkdir(parents=True)
+    (tmp_path / "a.py").write_text("x = 1\n")
+    (tmp_path / "sub" / "b.py").write_text("y = 2\n")
+    cache = tmp_path / "sub" / "__pycache__" / "b.f-3.py311.nbi"
+    monkeypatch.setattr(_jitcache, "_ROOT", tmp_path)
+    cache.write_bytes(b"old")
+    _jitcache.refresh()  # no stamp yet: caches of unknown sources go
+    assert not cache.exists() and (tmp_path / "__pycache__" / _jitcache._STAMP).exists()
+    cache.write_bytes(b"new")
+    _jitcache.refresh()  # sources unchanged: kept
+    assert cache.exists()
+    (tmp_path / "a.py").write_text("x = 3\n")  # another module changed
+    _jitcache.refresh()
+    assert not cache.exists()
