@@ -116,6 +116,47 @@ def test_a_ramp_degradation_along_one_health_direction():
         assert rep.gap[ch]["after"] < 0.5 * rep.gap[ch]["before"]
 
 
+def test_a_fan_efficiency_ramp_is_not_taken_for_a_plain_ramp_in_the_fan_spool():
+    """Fan efficiency acts on d(N1)/dt and, a little (17.6 lbf per %), on Fn: on the
+    nominal filter's linearization the plain d(N1)/dt ramp fits better; the exchange test
+    on the run with the found term entered puts the health ramp in its place."""
+    from kfbank.models import Hypothesis
+    from kfbank.sim import Change
+
+    sc = dataclasses.replace(get_scenario("hidden-power-extraction"), terms=(), duration=200.0,
+                             changes=(Change(Hypothesis("f", "health", "fan_eta", -0.015), 71.3, ramp=True),))
+    r = run_scenario(sc, seed=5)
+    rep = analyze(Turbofan(), r.t, r.u[0], r.y[0], dt=0.015)
+    assert [(e.equation, e.kind) for e in rep.effects] == [("health:fan_eta", "ramp")], rep.effects
+    e = rep.effects[0]
+    assert e.ci95[0] <= -0.015 <= e.ci95[1], e
+    assert abs(e.t_change - 71.3) < 1.5
+
+
+def test_found_terms_are_entered_as_the_model_would_have_them():
+    """Noise-free: the nominal filter with an LPT efficiency step entered as a found term
+    has innovations of ~0 after the change, as a filter with the change in its model has
+    (entered through the band's linearization instead they were 7000 times more)."""
+    from kfbank.models import Hypothesis
+    from kfbank.msd import _gap
+    from kfbank.sim import FUEL_VALVE, Change, simulate
+
+    hyp = Hypothesis("l", "health", "lpt_eta", -1.5)
+    sc = get_scenario("hidden-power-extraction")
+    model = Turbofan()
+    r = simulate(model, sc.command(0.015, 1)[: int(120 / 0.015)], 0.015, changes=(Change(hyp, 55.5),),
+                 actuator=FUEL_VALVE, seed=1, noise=False)
+    t, u, y = r.t, r.u[0], r.y[0]
+    bank, _, _, _, _, _, _, w0, xs, _ = _gap._run_filter(model, t, u, y, 0.015)
+    lib, _ = _gap._candidates(model, bank, t, u, y, xs, 10.0)
+    c = next(c for c in lib if c.equation == "health:lpt_eta" and c.kind == "health")
+    c.tau = 55.5
+    w = _gap._run_filter(model, t, u, y, 0.015, _gap._Known(model, [(c, -1.5)], t, 0.015, y))[7]
+    late = t >= 70.0
+    assert float((w0[late] ** 2).sum()) > 1e4  # the change is there to be seen
+    assert float((w[late] ** 2).sum()) < 1.0
+
+
 def test_a_polynomial_term_in_a_spool_equation():
     """-40 rpm/s ((N2 - 12000 rpm) / 1000 rpm)^2 in d(N2)/dt: found as N2^2 with its lower
     orders, the coefficient in raw units (rpm/s per rpm^2)."""
@@ -135,22 +176,18 @@ def _interaction():
     return _run([term]), 30.0 / (500.0 * 0.5)
 
 
-def test_an_interaction_term_is_named_with_its_size():
+def test_an_interaction_term_is_named_alone_with_its_size_and_the_truth_in_its_interval():
+    """N1 * Wf in d(N1)/dt: found as a hierarchical polynomial (its lower orders kept, so
+    the fit does not depend on where N1 and Wf are centred), alone, the truth inside its
+    interval (before the exact entry of found terms, the hierarchy and the final fit through
+    the filter: 2.8 % high, an interval too narrow to hold it, step residues beside it)."""
     rep, coef = _interaction()
-    poly = [e for e in rep.effects if e.kind == "poly"]
-    assert [(e.equation, e.term) for e in poly] == [("d(N1)/dt", "N1*Wf")]
-    assert poly[0].unit == "rpm/s/(rpm*lbm/s)"
-    assert abs(poly[0].coefficient - coef) < 0.05 * coef, poly[0]  # within 5 % (see the next test)
+    assert [(e.equation, e.kind, e.term) for e in rep.effects] == [("d(N1)/dt", "poly", "N1*Wf")]
+    e = rep.effects[0]
+    assert e.unit == "rpm/s/(rpm*lbm/s)"
+    assert abs(e.coefficient - coef) < 0.05 * coef, e
+    assert e.ci95[0] <= coef <= e.ci95[1], e
     assert rep.gap["N1"]["after"] < 0.4 * rep.gap["N1"]["before"]
-
-
-@pytest.mark.xfail(strict=True, reason="known: the interaction's coefficient is 2.8 % high and its "
-                   "interval too narrow to hold the truth; small step residues enter beside it (an exact "
-                   "prediction-error refinement through the filter only moves it to 2.4 %: docs/benchmarks.md)")
-def test_an_interaction_term_alone_with_the_truth_in_its_interval():
-    rep, coef = _interaction()
-    assert len(rep.effects) == 1
-    assert rep.effects[0].ci95[0] <= coef <= rep.effects[0].ci95[1]
 
 
 def test_no_effect_names_nothing_in_at_least_95_percent_of_seeds():

@@ -30,7 +30,7 @@ from .._errors import HypothesisError
 from ..bank import Bank
 from ..models._discretize import zoh
 from ..models._hypotheses import Hypothesis
-from ._regress import best_subset, stepwise
+from ._regress import _partialled, best_subset, stepwise
 from ._sensitivity import RAMP, SIGNAL, STEP, _block, forcing_series, signatures
 
 __all__ = ["Effect", "GapReport", "analyze", "effect_hypotheses"]
@@ -97,8 +97,8 @@ class _Cand:
 
 
 def _run_filter(model, t, u, y, dt, known=None):
-    """The nominal filter over the recording; ``known`` (dx (N, n), dy (N, m)): effects
-    already found, entered as known offsets (so the next round sees what is left)."""
+    """The nominal filter over the recording; ``known`` (``_Known``): effects already
+    found, entered as the model would have them (so the next round sees what is left)."""
     bank = Bank(model, (Hypothesis("nominal", "nominal"),), dt)
     N, m = y.shape
     st = bank.init(u[0], y[0])
@@ -109,7 +109,10 @@ def _run_filter(model, t, u, y, dt, known=None):
     xs[0] = st.x[0]
     band[0] = st.band[0]
     for k in range(1, N):
-        st, out = bank.step(st, u[k], y[k], known=None if known is None else (known[0][k], known[1][k]))
+        kn = None
+        if known is not None:
+            kn = (known.increment(k, st.x, bank._hold(st, u[k])), known.dy[k])
+        st, out = bank.step(st, u[k], y[k], known=kn)
         band[k] = st.band[0]
         xs[k] = st.x[0]
         if out.w.shape[1] == m:
@@ -261,7 +264,8 @@ def _describe(c: _Cand, coef: float, se: float, f: float) -> Effect:
 
 
 STARTUP_S = 6.0  # s, the filter's start-up transient, not fitted (see analyze)
-MAX_POLY_POOL = 30  # exhaustive search of one equation's polynomial family up to this size
+MAX_POLY_POOL = 30
+POLISH_TOL = 0.05  # stop correcting the coefficients when each moves less than this many standard errors  # exhaustive search of one equation's polynomial family up to this size
 
 
 def _poly_families(cands, n_known) -> tuple[tuple[int, ...], ...]:
@@ -312,10 +316,35 @@ def _refresh_signals(model, library, sigs, xs, u) -> None:
             sigs[c.sig] = sig
 
 
+def _contains(a: _Cand, b: _Cand) -> bool:
+    """Polynomial candidate a contains b (b is one of its lower orders: the same equation,
+    b's variables among a's, no degree higher), a is not b."""
+    if a is b or a.kind != "poly" or b.kind != "poly" or a.equation != b.equation:
+        return False
+    da = dict(a.poly)
+    return all(v in da and d <= da[v] for v, d in b.poly) and sum(d for _, d in b.poly) < sum(da.values())
+
+
+def _required_by(cands) -> dict[int, frozenset]:
+    """Each polynomial candidate -> the candidates that contain it (the hierarchy a
+    polynomial keeps: its lower orders stay while it is in)."""
+    polys = [i for i, c in enumerate(cands) if c.kind == "poly"]
+    out = {}
+    for i in polys:
+        sup = frozenset(j for j in polys if _contains(cands[j], cands[i]))
+        if sup:
+            out[i] = sup
+    return out
+
+
 def _exhaustive_poly(cands, selected, n_known, XtX, Xtw, wtw, n_obs, penalty):
     """Where stepwise entered polynomial terms in an equation (whole families at a time),
     the best subset of them (branch and bound, penalty the F test's critical value), the
-    other selected terms kept: drops the lower orders the missing term does not have.
+    other selected terms kept, among the subsets that keep a polynomial's lower orders
+    with it (a hierarchical polynomial: its fit does not depend on where the variables are
+    centred, as a polynomial without its lower orders does: an N2 * Wf interaction fitted
+    without its N2 term, which an operating line makes look redundant, came out 6 % off,
+    its interval six times too narrow). Drops whole families the data do not need.
     Only among the entered terms: over the equation's whole polynomial library the
     linearized signatures let a look-alike (P2(N1), N1 N2 for N2^2 on an operating line)
     fit a few nats better than the true family, which stepwise by families does not pick."""
@@ -326,7 +355,13 @@ def _exhaustive_poly(cands, selected, n_known, XtX, Xtw, wtw, n_obs, penalty):
         if len(pool) > MAX_POLY_POOL:
             continue
         forced = [i for i in sel if i not in pool]
-        best, _, _ = best_subset(XtX, Xtw, wtw, n_obs, pool, forced=forced, penalty=penalty)
+
+        def hierarchical(sub, pool=pool):
+            chosen = set(sub)
+            return all(j in chosen for i in sub for j in pool if _contains(cands[i], cands[j]))
+
+        best, _, _ = best_subset(XtX, Xtw, wtw, n_obs, pool, forced=forced, penalty=penalty,
+                                 admissible=hierarchical)
         sel = forced + list(best)
     return tuple(sel)
 
@@ -473,16 +508,18 @@ def _disagreement(model, t, u, xs, w, valid) -> dict:
 def _simulate(model, t, u, y, dt, known=None):
     """Output error: the model run open loop with the measured inputs (held as the bank
     holds them: the mean of the two ends of each interval) from its initial state at the
-    first sample; ``known`` (dx, dy) adds found terms. Returns the outputs (N, m)."""
+    first sample; ``known`` (``_Known``) adds found terms. Returns the outputs (N, m)."""
     p0 = model.parameters(Hypothesis("nominal", "nominal"))[None]
     x = np.asarray(model.initial_state(u[0], y[0]), float)[None]
     out = np.empty_like(y)
     for k in range(len(t)):
         if k:
-            x = model.predict(x, (0.5 * (u[k - 1] + u[k]))[None], p0, dt)
+            uh = (0.5 * (u[k - 1] + u[k]))[None]
+            xn = model.predict(x, uh, p0, dt)
             if known is not None:
-                x = x + known[0][k]
-        out[k] = model.h(x, u[k][None], p0)[0] + (0.0 if known is None else known[1][k])
+                xn = xn + known.increment(k, x, uh)
+            x = xn
+        out[k] = model.h(x, u[k][None], p0)[0] + (0.0 if known is None else known.dy[k])
     return out
 
 
@@ -496,20 +533,77 @@ def _ljung_box(x, lags=20):
     return float(stats.chi2.sf(q, lags))
 
 
-def _known(terms, t, dt, bidx, G, sigs, n, m):
-    """Per-sample offsets of found terms with their coefficients: the state effect over
-    the interval before sample k (through that band's ZOH) and the output effect at k."""
-    N = len(t)
-    dx, dy = np.zeros((N, n)), np.zeros((N, m))
-    for c, theta in terms:
-        a, cc = forcing_series(c.shape, c.tau, t, dt, sigs[c.sig])
-        dx[1:] += theta * np.einsum("kij,j->ki", G[bidx[:-1]], c.fvec) * a[:-1, None]
-        dy += theta * c.hvec[None, :] * cc[:, None]
-    return dx, dy
+class _Known:
+    """Found terms with their coefficients, entered into the filter (and the open-loop
+    simulation) as the model would have them: a state term is an added state rate,
+    integrated with the model's dynamics over each interval (one RK4 step of f + g minus
+    one of f, added to the model's prediction), a polynomial or lag term evaluated at the
+    state inside the step; an output term is an offset. Entering them through a
+    linearization instead (the ZOH of the band's frozen-schedule Jacobian, the signals of
+    the previous run) left a residue the size of a few percent of a large effect, which
+    the next round read as a smaller or larger coefficient."""
+
+    def __init__(self, model, terms, t, dt, y):
+        N, n, m = len(t), len(model.states), len(model.outputs)
+        self.model, self.dt = model, dt
+        self.p0 = np.ascontiguousarray(model.parameters(Hypothesis("nominal", "nominal"))[None])
+        self.g_time = np.zeros((N, n))  # row k: the added rate over the interval before sample k
+        self.dy = np.zeros((N, m))
+        self.state_terms = []  # (theta * fvec, kind, spec)
+        self.states = [c.name for c in model.states]
+        self.inputs = [c.name for c in model.inputs]
+        yz = np.where(np.isfinite(y), y, 0.0)
+        for c, theta in terms:
+            if c.shape in (STEP, RAMP):
+                a, cc = forcing_series(c.shape, c.tau, t, dt, np.zeros(N))
+                self.g_time[1:] += theta * c.fvec[None, :] * a[:-1, None]
+                self.dy += theta * c.hvec[None, :] * cc[:, None]
+            elif c.kind == "scale":
+                self.dy += theta * c.hvec[None, :] * yz
+            elif c.kind == "poly":  # (coefficient vector, [(is_state, index, centre, half, degree)])
+                spec = [(name in self.states, self.states.index(name) if name in self.states
+                         else self.inputs.index(name), *c.norm[name][:2], deg) for name, deg in c.poly]
+                self.state_terms.append((theta * c.fvec, "poly", spec))
+            elif c.kind == "lag":
+                self.state_terms.append((theta * c.fvec, "lag", self.states.index(f"{c.equation}_sensed")))
+            else:  # pragma: no cover - every candidate kind is one of the above
+                raise ValueError(f"cannot enter a {c.kind} term")
+        self.active = self.g_time.any(axis=1) | bool(self.state_terms)
+
+    def _rate(self, k, x, u, fx):
+        g = self.g_time[k].copy()
+        for coef, kind, spec in self.state_terms:
+            if kind == "lag":  # y_true - x_s = tau times the model's rate of the sensed state
+                sig = self.model.sensor_tau * fx[0, spec]
+            else:
+                sig = 1.0
+                for is_state, j, centre, half, deg in spec:
+                    sig *= _legendre(((x if is_state else u)[0, j] - centre) / half, deg)
+            g += coef * sig
+        return g
+
+    def increment(self, k, x, uh):
+        """The terms' change of the state over the interval before sample k, from x (1, n)
+        with the input uh (1, nu) held."""
+        if not self.active[k]:
+            return 0.0
+        f, p, h = self.model.f, self.p0, self.dt
+        z = []
+        for forced in (False, True):
+            xx, acc = x, 0.0
+            for a, b in ((0.5, 1.0), (0.5, 2.0), (1.0, 2.0), (0.0, 1.0)):  # RK4 stages
+                r = f(xx, uh, p)
+                if forced:
+                    r = r + self._rate(k, xx, uh, r)
+                acc = acc + b * r
+                xx = x + (a * h) * r
+            z.append(x + (h / 6.0) * acc)
+        return (z[1] - z[0])[0]
 
 
 def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fit_fraction: float = 0.7,
-            max_terms: int = 6, rounds: int = 3, startup_s: float = STARTUP_S) -> GapReport:
+            max_terms: int = 6, rounds: int = 3, max_swaps: int = 3, max_polish: int = 6,
+            startup_s: float = STARTUP_S) -> GapReport:
     """Find the terms the model is missing (see the module docstring). The first
     ``startup_s`` seconds are not fitted: the filter starts from the first readings, which
     already carry any effect present from the start, and the signatures (which start from
@@ -527,10 +621,11 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
     bidx = G = None  # the previous round's bands and ZOH tables
     f_crit = None
     path: tuple = ()
-    for _round in range(rounds):
+    _round = 0
+    while _round < rounds:
         kx = None
         if known:
-            kx = _known(known, t, dt, bidx, G, sigs, n, m)
+            kx = _Known(model, known, t, dt, y)
         bank, bidx, A, G, H, K, W, w, xs, valid = _run_filter(model, t, u, y, dt, kx)
         if library is None:  # round 0: the plain filter; its innovations are the gap before
             library, sigs = _candidates(model, bank, t, u, y, xs, grid_s)
@@ -543,7 +638,7 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
         cands = [c for c, _ in known] + library
         XtX, Xtw, wtw, n_obs = signatures(*args, *_pack(cands), sigs, w, fit)
         res = stepwise(XtX, Xtw, wtw, n_obs, alpha=alpha, max_terms=max_terms, include=tuple(range(len(known))),
-                       groups=_poly_families(cands, len(known)))
+                       groups=_poly_families(cands, len(known)), required_by=_required_by(cands))
         if _round == 0:
             path = res.path
         f_crit = stats.f.isf(alpha, 1, max(n_obs - max_terms - 1, 1))
@@ -572,7 +667,8 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
             beta = np.linalg.solve(X2, Xw2)
             s2 = rss / max(n_obs - len(chosen), 1)
             fpar = beta ** 2 / (s2 * np.diag(np.linalg.inv(X2)))
-            i_new = [i for i in range(len(known), len(chosen))]
+            i_new = [i for i in range(len(known), len(chosen))
+                     if not any(_contains(o, chosen[i]) for o in chosen)]
             worst = min(i_new, key=lambda i: fpar[i])
             if fpar[worst] >= f_crit:
                 break
@@ -584,13 +680,21 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
         rss, X2, Xw2 = refit(chosen)
         beta = np.linalg.solve(X2, Xw2)
         known = [(c, float(base[i] + beta[i])) for i, c in enumerate(chosen)]
+        _round += 1
         if not new:
             break
-    # final round's fit: coefficients are the accumulated ones; intervals and F from the
-    # last regression (on what was left with the terms entered)
+    # final fit: the coefficients are corrected (Gauss-Newton through the filter, the
+    # terms entered exactly) until the correction is a small part of its standard error
+    # (the signatures leave out the found terms' own effect on the dynamics, so a large
+    # lag change takes a few iterations); intervals and F from the last regression
     effects = []
+    polish = max_polish
+    exact_done = False
+    swap_budget = max_swaps
+    trial = None  # (found terms before an exchange, their filter's RSS, the exchange, polish steps left)
+    refused: set = set()
     while known:
-        kx = _known(known, t, dt, bidx, G, sigs, n, m)
+        kx = _Known(model, known, t, dt, y)
         bank, bidx, A, G, H, K, W, w, xs, valid = _run_filter(model, t, u, y, dt, kx)
         _refresh_signals(model, library, sigs, xs, u)
         fit, val = _segments(valid, k_fit, k_start)
@@ -602,10 +706,51 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
         s2 = rss / max(n2 - len(cs), 1)
         cov = s2 * np.linalg.inv(X2)
         coefs = np.array([th for _, th in known]) + corr
+        if trial is not None:  # an exchange is kept only if the filter fits better with it
+            prev_known, prev_rss, key, tries = trial
+            if ww2 < prev_rss:
+                trial = None
+            elif tries > 0:  # its coefficients once more first (they were linearized)
+                trial = (prev_known, prev_rss, key, tries - 1)
+                known = [(c, float(coefs[i])) for i, c in enumerate(cs)]
+                continue
+            else:
+                trial = None
+                refused.add(key)
+                known = prev_known
+                continue
+        if polish > 0 and np.max(np.abs(corr) / np.sqrt(np.diag(cov))) > POLISH_TOL:
+            polish -= 1
+            known = [(c, float(coefs[i])) for i, c in enumerate(cs)]
+            continue
+        # a term that only absorbed another's linearization error goes (judged on the
+        # signatures first, then on the exact fit); a polynomial's lower orders stay while
+        # it does
+        free = [i for i in range(len(cs)) if not any(_contains(o, cs[i]) for o in cs)]
+        if not exact_done:
+            fs = coefs ** 2 / np.diag(cov)
+            worst = min(free, key=lambda i: fs[i])
+            if fs[worst] < f_crit:
+                known.pop(worst)
+                continue
+            if swap_budget > 0:
+                XtXs, Xtws, wtws, _ = signatures(*args, *_pack(cs + library), sigs, w, fit)
+                sw = _swap(known, library, XtXs, Xtws, wtws, args, sigs, w, fit, grid_s, refused)
+                if sw is not None:
+                    swap_budget -= 1
+                    trial = (known, ww2 - float(corr @ Xw2), sw[1], 1)
+                    known = sw[0]
+                    polish = max(polish, 2)
+                    continue
+            coefs, cov, w = _exact_fit(model, cs, np.array([th for _, th in known]), t, u, y, dt, fit, w,
+                                       np.sqrt(np.diag(cov)))
+            exact_done = True
+            known = [(c, float(coefs[i])) for i, c in enumerate(cs)]
         fs = coefs ** 2 / np.diag(cov)  # each term's whole coefficient against its standard error
-        worst = int(np.argmin(fs))
-        if fs[worst] < f_crit:  # a term that only absorbed another's linearization error
+        worst = min(free, key=lambda i: fs[i])
+        if fs[worst] < f_crit:
             known.pop(worst)
+            exact_done = False
             continue
         polys: dict[str, list[int]] = {}
         for i, c in enumerate(cs):
@@ -615,7 +760,7 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
                 effects.append(_describe(c, float(coefs[i]), math.sqrt(cov[i, i]), float(fs[i])))
         for eq, idx in polys.items():
             effects.extend(_poly_effects([cs[i] for i in idx], coefs[idx], cov[np.ix_(idx, idx)]))
-        w_after = w - (corr @ _signature_rows(args, cs, sigs, N, m)).reshape(N, m)
+        w_after = w
         break
     if not known:
         if kx is not None:  # the last run had effects entered that were all dropped since
@@ -636,7 +781,7 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
     # output error: the model simulated open loop with the measured inputs, before and
     # after the found terms are added, on the validation segment
     oe_before = _simulate(model, t, u, y, dt)
-    oe_after = oe_before if not known else _simulate(model, t, u, y, dt, _known(known, t, dt, bidx, G, sigs, n, m))
+    oe_after = oe_before if not known else _simulate(model, t, u, y, dt, _Known(model, known, t, dt, y))
     if val.any():
         for j, o in enumerate(outs):
             ok = val & np.isfinite(y[:, j])
@@ -645,6 +790,110 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
     series = {"t": t, "before": w_before, "after": w_after, "channels": outs,
               "sd": 1.0 / np.array([W[bidx, j, j] for j in range(m)]).T}
     return GapReport(tuple(effects), gap, validation, path, len(library), series, disagreement)
+
+
+def _exact_fit(model, cs, theta, t, u, y, dt, fit, w, se, *, iters: int = 2):
+    """The coefficients of the found terms, and the change times of the state-equation
+    steps and of the ramps, by Gauss-Newton through the filter itself (the terms entered
+    exactly): the innovations' sensitivity to each parameter by a forward difference (one
+    filter run each; a step of one standard error, of two samples for a change time), the
+    step kept only where it lowers the sum of squares. The signatures' cross products leave
+    out what a found term does to the dynamics it is in, and hold the change times fixed;
+    the intervals (the coefficients' block of the joint covariance) include the change
+    time's uncertainty. (An output step's time is not refined here: its offset jumps at a
+    sample, and the sum of squares is a staircase in it.) Returns (coefficients, their
+    covariance, the innovations at them); the candidates' change times are updated."""
+    timed = [i for i, c in enumerate(cs) if c.shape == RAMP or (c.shape == STEP and not np.any(c.hvec))]
+    p = len(theta)
+
+    def run(par):
+        for k, i in enumerate(timed):
+            cs[i].tau = float(par[p + k])
+        return _run_filter(model, t, u, y, dt, _Known(model, list(zip(cs, par[:p])), t, dt, y))[7]
+
+    par = np.concatenate([np.asarray(theta, float), [cs[i].tau for i in timed]])
+    se = np.where(np.isfinite(se) & (se > 0), se, np.maximum(1e-6 * np.abs(theta), 1e-12))
+    h = np.concatenate([se, np.full(len(timed), 2.0 * dt)])
+    wf = w[fit].ravel()
+    JtJ = None
+    for _ in range(iters):
+        J = np.empty((wf.size, len(par)))
+        for i in range(len(par)):
+            pp = par.copy()
+            pp[i] += h[i]
+            J[:, i] = (run(pp)[fit].ravel() - wf) / h[i]
+        JtJ = J.T @ J
+        step = -np.linalg.solve(JtJ, J.T @ wf)
+        w_new = run(par + step)
+        if float(w_new[fit].ravel() @ w_new[fit].ravel()) >= float(wf @ wf):
+            run(par)  # the change times back where they were
+            break
+        par, w, wf = par + step, w_new, w_new[fit].ravel()
+        if np.max(np.abs(step) / h) < 0.1:
+            break
+    for k, i in enumerate(timed):
+        cs[i].tau = float(par[p + k])
+    s2 = float(wf @ wf) / max(wf.size - len(par), 1)
+    return par[:p], s2 * np.linalg.inv(JtJ)[:p, :p], w
+
+
+def _swap(known, library, XtX, Xtw, wtw, args, sigs, w, fit, grid_s, refused):
+    """The best exchange of one found term (not a polynomial) for another single candidate,
+    judged on the filter run with the found terms entered, where the linearization is
+    taken near the true trajectory (round 0's is taken on the nominal one, and for a large
+    effect it can prefer a look-alike: a fan efficiency ramp read as a plain ramp in
+    d(N1)/dt). Removing term i of coefficient theta_i makes the innovations, to first
+    order, w + theta_i r_i; the rival j is fitted to that with the other found terms
+    (their corrections free). Returns (new known list, key) if a rival fits better than
+    keeping i (the caller confirms it on the next filter run), else None."""
+    nk = len(known)
+    rss_keep = wtw - float(np.linalg.solve(XtX[:nk, :nk], Xtw[:nk]) @ Xtw[:nk])
+    found = {id(c) for c, _ in known}
+    best = None
+    for i, (ci, th) in enumerate(known):
+        if ci.kind == "poly":
+            continue
+        y_c = Xtw + th * XtX[:, i]
+        y_y = wtw + 2 * th * Xtw[i] + th * th * XtX[i, i]
+        S = [k for k in range(nk) if k != i]
+        C, c = _partialled(XtX, y_c, S)
+        rss_s = y_y - (float(np.linalg.solve(XtX[np.ix_(S, S)], y_c[S]) @ y_c[S]) if S else 0.0)
+        d = np.diag(C)
+        for j in range(nk, len(XtX)):
+            cj = library[j - nk]
+            if id(cj) in found or cj.kind == "poly" or d[j] <= 1e-12 * max(XtX[j, j], 1e-300):
+                continue
+            if (id(ci), id(cj)) in refused:
+                continue
+            r = rss_s - c[j] ** 2 / d[j]
+            if r < rss_keep and (best is None or r < best[0]):
+                best = (r, i, cj)
+    if best is None:
+        return None
+    _, i, cj = best
+    ci, th = known[i]
+    others = [kc for k, kc in enumerate(known) if k != i]
+
+    def fit_swap(cs):  # cs: the other found terms and the rival, on w + theta_i r_i
+        X2, Xw2, ww2, _ = signatures(*args, *_pack(cs + [ci]), sigs, w, fit)
+        q = len(cs)
+        y_c = Xw2[:q] + th * X2[:q, q]
+        y_y = ww2 + 2 * th * Xw2[q] + th * th * X2[q, q]
+        b = np.linalg.solve(X2[:q, :q], y_c)
+        return y_y - float(b @ y_c), b
+
+    cs = [c for c, _ in others] + [cj]
+    if cj.shape in (STEP, RAMP):
+        def rss_at(tau):
+            cj.tau = float(tau)
+            return fit_swap(cs)[0]
+
+        r = minimize_scalar(rss_at, bounds=(cj.tau - grid_s, cj.tau + grid_s), method="bounded",
+                            options={"xatol": 1e-3})
+        cj.tau = float(r.x)
+    _, b = fit_swap(cs)
+    new_known = [(c, th_c + float(b[k])) for k, (c, th_c) in enumerate(others)] + [(cj, float(b[-1]))]
+    return new_known, (id(ci), id(cj))
 
 
 def _signature_rows(args, cs, sigs, N, m):

@@ -61,7 +61,7 @@ def _fit(XtX, Xty, idx):
 
 def stepwise(XtX: np.ndarray, Xty: np.ndarray, yty: float, n_obs: int, *, alpha: float = 1e-6,
              max_terms: int = 12, sigma2: float | None = None, include: tuple[int, ...] = (),
-             groups: tuple[tuple[int, ...], ...] = ()) -> StepwiseResult:
+             groups: tuple[tuple[int, ...], ...] = (), required_by: dict | None = None) -> StepwiseResult:
     """Forward stepwise selection by partial F (ranked by F, not p-value), each entry
     tested at level ``alpha``, with a backward removal check after every entry.
 
@@ -70,7 +70,9 @@ def stepwise(XtX: np.ndarray, Xty: np.ndarray, yty: float, n_obs: int, *, alpha:
     ``groups``: moves of several terms at once besides the single terms (a polynomial
     term with its lower orders), entered together by their partial F on q degrees of
     freedom; single terms and groups are then ranked by the log of the F tail
-    probability (``scipy.stats.f.logsf``: no underflow), which orders single terms by F."""
+    probability (``scipy.stats.f.logsf``: no underflow), which orders single terms by F.
+    ``required_by``: term -> the terms that need it (a polynomial's lower orders): the
+    backward check does not drop a term while one that needs it is in."""
     p = XtX.shape[0]
     sel: list[int] = list(include)
     rss = yty
@@ -133,7 +135,9 @@ def stepwise(XtX: np.ndarray, Xty: np.ndarray, yty: float, n_obs: int, *, alpha:
             s2 = sigma2 if sigma2 is not None else rss / (n_obs - len(sel))
             inv_diag = np.sum(np.linalg.solve(L, np.eye(len(sel))) ** 2, axis=0)
             fpar = beta ** 2 / (s2 * inv_diag)
-            free = [i for i in range(len(sel)) if sel[i] not in include]
+            chosen = set(sel)
+            free = [i for i in range(len(sel)) if sel[i] not in include
+                    and not (required_by and required_by.get(sel[i], frozenset()) & chosen)]
             if not free:
                 break
             worst = min(free, key=lambda i: fpar[i])
@@ -172,14 +176,17 @@ def _rss(XtX, Xty, yty, idx):
 
 
 def best_subset(XtX: np.ndarray, Xty: np.ndarray, yty: float, n_obs: int, pool, *, forced=(),
-                max_size: int | None = None, penalty: float | None = None) -> tuple[tuple[int, ...], float, int]:
+                max_size: int | None = None, penalty: float | None = None,
+                admissible=None) -> tuple[tuple[int, ...], float, int]:
     """Exhaustive best subset of ``pool`` (candidate indices), ``forced`` always in, by the
     criterion ``n log(RSS / n) + k * penalty`` (``penalty`` = ln n: BIC, the default; the
     F test's critical value makes it the subset an F test at that level would keep), by
     branch and bound: a branch (chosen set S, candidates still open R) is cut when the
     best it could reach, ``n log(RSS(S + R) / n) + (|forced| + |S| + 1) penalty``, is no
     better than the best found (RSS only falls as terms are added). Exact; practical up to
-    about 30 candidates. Returns (selected pool members, their criterion, nodes visited)."""
+    about 30 candidates. ``admissible``: a test of a subset (tuple of pool members); only
+    subsets that pass it can be chosen (the bound stays valid: it only looks at RSS).
+    Returns (selected pool members, their criterion, nodes visited)."""
     pool = list(pool)
     forced = list(forced)
     p = len(pool)
@@ -204,7 +211,7 @@ def best_subset(XtX: np.ndarray, Xty: np.ndarray, yty: float, n_obs: int, pool, 
                 return  # no subset of chosen + pool[i:] with one more term beats the best
             cand = chosen + [pool[i]]
             b = bic(_rss(XtX, Xty, yty, forced + cand), len(forced) + len(cand))
-            if b < best[0]:
+            if b < best[0] and (admissible is None or admissible(tuple(cand))):
                 best[0], best[1] = b, tuple(cand)
             visit(cand, i + 1)
 
