@@ -69,7 +69,7 @@ def run_msd(path, out_dir, *, alpha: float = 1e-6, grid_s: float = 10.0, model_p
         lines.append(f"- **{e['label']}**: `{e['term']}` in `{e['equation']}`, coefficient {e['coefficient']:.4g} "
                      f"{e['unit']} (95 % {e['ci95'][0]:.4g} .. {e['ci95'][1]:.4g}), F = {e['f_ratio']:.1f}")
     if found:
-        lines += ["", f"Added to the bank in `model.json` (load it with `--hypotheses`): "
+        lines += ["", "Added to the bank in `model.json` (load it with `--hypotheses`): "
                       + ", ".join(f"`{h.name}`" for h in found) + "."]
     dis = rep["disagreement"]["channels"]
     if dis:

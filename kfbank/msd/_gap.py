@@ -31,7 +31,7 @@ from ..bank import Bank
 from ..models._discretize import zoh
 from ..models._hypotheses import Hypothesis
 from ._regress import _partialled, best_subset, stepwise
-from ._sensitivity import RAMP, SIGNAL, STEP, _block, forcing_series, signatures
+from ._sensitivity import RAMP, SIGNAL, STEP, forcing_series, signatures
 
 __all__ = ["Effect", "GapReport", "analyze", "effect_hypotheses"]
 
@@ -613,7 +613,6 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
     does not leave a residue that looks like other terms) and adds new terms if any pass."""
     t, u, y = np.asarray(t, float), np.asarray(u, float), np.asarray(y, float)
     N, m = y.shape
-    n = len(model.states)
     k_fit = int(N * fit_fraction)
     k_start = min(int(round(startup_s / dt)), k_fit // 2)
     known: list[tuple[_Cand, float]] = []
@@ -894,11 +893,3 @@ def _swap(known, library, XtX, Xtw, wtw, args, sigs, w, fit, grid_s, refused):
     _, b = fit_swap(cs)
     new_known = [(c, th_c + float(b[k])) for k, (c, th_c) in enumerate(others)] + [(cj, float(b[-1]))]
     return new_known, (id(ci), id(cj))
-
-
-def _signature_rows(args, cs, sigs, N, m):
-    fv, hv, kind, tau, sig = _pack(cs)
-    e_state = np.zeros((len(cs), args[3].shape[1]))
-    Z = np.zeros((len(cs), N * m))
-    _block(0, N, *args, fv, hv, kind, tau, sig, sigs, e_state, Z)
-    return Z

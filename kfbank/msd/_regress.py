@@ -73,7 +73,6 @@ def stepwise(XtX: np.ndarray, Xty: np.ndarray, yty: float, n_obs: int, *, alpha:
     probability (``scipy.stats.f.logsf``: no underflow), which orders single terms by F.
     ``required_by``: term -> the terms that need it (a polynomial's lower orders): the
     backward check does not drop a term while one that needs it is in."""
-    p = XtX.shape[0]
     sel: list[int] = list(include)
     rss = yty
     if sel:
