@@ -10,11 +10,15 @@ how much of the gap it closes on data not used for fitting.
    (``_sensitivity``); forward stepwise regression on their cross products at a small
    alpha selects terms (F-ratio ranking, BIC on the path). A polynomial term enters with
    its lower orders as one family (a missing (N1 - c)(Wf - d) is four Legendre terms);
-   the best subset of the entered family (branch and bound) drops the orders it lacks;
+   the best subset of the entered families (branch and bound) keeps whole hierarchies;
    found polynomials are reported as raw-unit monomials (``N2^2``, ``N1*Wf``).
 3. Change times of the selected steps and ramps are refined continuously (bounded
    scalar minimization of the residual sum of squares, around the coarse knot).
-4. The gap before and after, per channel, on the validation segment (the last part of
+4. Rounds: the found terms are entered into the filter as the model would have them
+   (``_Known``) and re-estimated on what is left; each is tested against its look-alikes
+   on that run (``_swap``); the final fit is Gauss-Newton through the filter itself
+   (``_exact_fit``: coefficients, change times, their covariance).
+5. The gap before and after, per channel, on the validation segment (the last part of
    the recording, not used for fitting), and the whiteness of what is left (Ljung-Box).
 """
 from __future__ import annotations
@@ -264,8 +268,8 @@ def _describe(c: _Cand, coef: float, se: float, f: float) -> Effect:
 
 
 STARTUP_S = 6.0  # s, the filter's start-up transient, not fitted (see analyze)
-MAX_POLY_POOL = 30
-POLISH_TOL = 0.05  # stop correcting the coefficients when each moves less than this many standard errors  # exhaustive search of one equation's polynomial family up to this size
+MAX_POLY_POOL = 30  # exhaustive search of one equation's polynomial family up to this size
+POLISH_TOL = 0.05  # stop correcting the coefficients when each moves less than this many standard errors
 
 
 def _poly_families(cands, n_known) -> tuple[tuple[int, ...], ...]:
@@ -610,18 +614,19 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
     no effect) do not describe that transient. Each round runs the
     filter with the terms found so far entered as known effects, re-estimates their
     coefficients on what is left (a correction, so the linearization of a large effect
-    does not leave a residue that looks like other terms) and adds new terms if any pass."""
+    does not leave a residue that looks like other terms) and adds new terms if any pass.
+    Then, on the settled set: corrections until they are small, terms that no longer
+    pass dropped, each found term tested against its look-alikes (``_swap``, at most
+    ``max_swaps`` exchanges), and the final fit through the filter (``_exact_fit``)."""
     t, u, y = np.asarray(t, float), np.asarray(u, float), np.asarray(y, float)
     N, m = y.shape
     k_fit = int(N * fit_fraction)
     k_start = min(int(round(startup_s / dt)), k_fit // 2)
     known: list[tuple[_Cand, float]] = []
     library = sigs = None
-    bidx = G = None  # the previous round's bands and ZOH tables
     f_crit = None
     path: tuple = ()
-    _round = 0
-    while _round < rounds:
+    for _round in range(rounds):
         kx = None
         if known:
             kx = _Known(model, known, t, dt, y)
@@ -679,7 +684,6 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
         rss, X2, Xw2 = refit(chosen)
         beta = np.linalg.solve(X2, Xw2)
         known = [(c, float(base[i] + beta[i])) for i, c in enumerate(chosen)]
-        _round += 1
         if not new:
             break
     # final fit: the coefficients are corrected (Gauss-Newton through the filter, the
