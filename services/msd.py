@@ -68,6 +68,11 @@ def run_msd(path, out_dir, *, alpha: float = 1e-6, grid_s: float = 10.0, model_p
     for e in rep["effects"]:
         lines.append(f"- **{e['label']}**: `{e['term']}` in `{e['equation']}`, coefficient {e['coefficient']:.4g} "
                      f"{e['unit']} (95 % {e['ci95'][0]:.4g} .. {e['ci95'][1]:.4g}), F = {e['f_ratio']:.1f}")
+        la = e.get("look_alike")
+        if la:
+            lines.append(f"  - closest look-alike: `{la['term']}` in `{la['equation']}` ({la['coefficient']:.4g} "
+                         f"{la['unit']}), fits worse by {la['delta_chi2']:.1f} in chi-square"
+                         + (" (the data hardly tell them apart)" if la["delta_chi2"] < 10 else ""))
     if found:
         lines += ["", "Added to the bank in `model.json` (load it with `--hypotheses`): "
                       + ", ".join(f"`{h.name}`" for h in found) + "."]

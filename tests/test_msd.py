@@ -119,7 +119,8 @@ def test_a_ramp_degradation_along_one_health_direction():
 def test_a_fan_efficiency_ramp_is_not_taken_for_a_plain_ramp_in_the_fan_spool():
     """Fan efficiency acts on d(N1)/dt and, a little (17.6 lbf per %), on Fn: on the
     nominal filter's linearization the plain d(N1)/dt ramp fits better; the exchange test
-    on the run with the found term entered puts the health ramp in its place."""
+    on the run with the found term entered puts the health ramp in its place, and the
+    report says which look-alike it was told apart from."""
     from kfbank.models import Hypothesis
     from kfbank.sim import Change
 
@@ -131,6 +132,10 @@ def test_a_fan_efficiency_ramp_is_not_taken_for_a_plain_ramp_in_the_fan_spool():
     e = rep.effects[0]
     assert e.ci95[0] <= -0.015 <= e.ci95[1], e
     assert abs(e.t_change - 71.3) < 1.5
+    # the report names the look-alike it was told apart from, and by how much
+    la = e.look_alike
+    assert (la["equation"], la["kind"]) == ("d(N1)/dt", "ramp"), la
+    assert la["delta_chi2"] > 20.0, la
 
 
 def test_found_terms_are_entered_as_the_model_would_have_them():

@@ -24,7 +24,7 @@ how much of the gap it closes on data not used for fitting.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy import stats
@@ -56,6 +56,7 @@ class Effect:
     t_change: float | None
     expression: str | None = None  # poly: the whole polynomial found in the equation, raw units
     monomials: tuple = ()  # poly: that polynomial as ((((var, power), ...), coefficient), ...)
+    look_alike: dict | None = None  # the single candidate that would best take its place
 
     def to_dict(self) -> dict:
         d = {"equation": self.equation, "kind": self.kind, "term": self.term, "label": self.label,
@@ -65,6 +66,8 @@ class Effect:
             d["expression"] = self.expression
         if self.monomials:
             d["monomials"] = [{"powers": dict(m), "coefficient": c} for m, c in self.monomials]
+        if self.look_alike is not None:
+            d["look_alike"] = self.look_alike
         return d
 
 
@@ -755,12 +758,14 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
             known.pop(worst)
             exact_done = False
             continue
+        looks = _look_alikes(known, library, args, sigs, w, fit, grid_s)
         polys: dict[str, list[int]] = {}
         for i, c in enumerate(cs):
             if c.kind == "poly":
                 polys.setdefault(c.equation, []).append(i)
             else:
-                effects.append(_describe(c, float(coefs[i]), math.sqrt(cov[i, i]), float(fs[i])))
+                e = _describe(c, float(coefs[i]), math.sqrt(cov[i, i]), float(fs[i]))
+                effects.append(replace(e, look_alike=looks.get(i)))
         for eq, idx in polys.items():
             effects.extend(_poly_effects([cs[i] for i in idx], coefs[idx], cov[np.ix_(idx, idx)]))
         w_after = w
@@ -840,19 +845,17 @@ def _exact_fit(model, cs, theta, t, u, y, dt, fit, w, se, *, iters: int = 2):
     return par[:p], s2 * np.linalg.inv(JtJ)[:p, :p], w
 
 
-def _swap(known, library, XtX, Xtw, wtw, args, sigs, w, fit, grid_s, refused):
-    """The best exchange of one found term (not a polynomial) for another single candidate,
-    judged on the filter run with the found terms entered, where the linearization is
-    taken near the true trajectory (round 0's is taken on the nominal one, and for a large
-    effect it can prefer a look-alike: a fan efficiency ramp read as a plain ramp in
-    d(N1)/dt). Removing term i of coefficient theta_i makes the innovations, to first
-    order, w + theta_i r_i; the rival j is fitted to that with the other found terms
-    (their corrections free). Returns (new known list, key) if a rival fits better than
-    keeping i (the caller confirms it on the next filter run), else None."""
+def _best_rivals(known, library, XtX, Xtw, wtw, refused=frozenset()):
+    """For each found term i (not a polynomial), the single candidate that would best take
+    its place, on the run with the found terms entered: removing term i of coefficient
+    theta_i makes the innovations, to first order, w + theta_i r_i; rival j is fitted to
+    that with the other found terms (their corrections free). ``XtX``, ``Xtw``: cross
+    products over the found terms followed by the library. Returns (the sum of squares
+    keeping them all, {i: (the sum of squares with the best rival instead, rival)})."""
     nk = len(known)
     rss_keep = wtw - float(np.linalg.solve(XtX[:nk, :nk], Xtw[:nk]) @ Xtw[:nk])
     found = {id(c) for c, _ in known}
-    best = None
+    out = {}
     for i, (ci, th) in enumerate(known):
         if ci.kind == "poly":
             continue
@@ -866,18 +869,23 @@ def _swap(known, library, XtX, Xtw, wtw, args, sigs, w, fit, grid_s, refused):
             cj = library[j - nk]
             if id(cj) in found or cj.kind == "poly" or d[j] <= 1e-12 * max(XtX[j, j], 1e-300):
                 continue
+            if (cj.equation, cj.kind) == (ci.equation, ci.kind) and cj.shape in (STEP, RAMP):
+                continue  # the same term at another time: its change time is fitted, not a rival
             if (id(ci), id(cj)) in refused:
                 continue
             r = rss_s - c[j] ** 2 / d[j]
-            if r < rss_keep and (best is None or r < best[0]):
-                best = (r, i, cj)
-    if best is None:
-        return None
-    _, i, cj = best
-    ci, th = known[i]
-    others = [kc for k, kc in enumerate(known) if k != i]
+            if i not in out or r < out[i][0]:
+                out[i] = (r, cj)
+    return rss_keep, out
 
-    def fit_swap(cs):  # cs: the other found terms and the rival, on w + theta_i r_i
+
+def _refine_rival(known, i, cj, args, sigs, w, fit, grid_s):
+    """The rival cj in place of found term i, its change time refined (steps, ramps):
+    (sum of squares, coefficients of the other found terms' corrections and of cj)."""
+    ci, th = known[i]
+    cs = [c for k, (c, _) in enumerate(known) if k != i] + [cj]
+
+    def fit_swap():  # on w + theta_i r_i
         X2, Xw2, ww2, _ = signatures(*args, *_pack(cs + [ci]), sigs, w, fit)
         q = len(cs)
         y_c = Xw2[:q] + th * X2[:q, q]
@@ -885,15 +893,53 @@ def _swap(known, library, XtX, Xtw, wtw, args, sigs, w, fit, grid_s, refused):
         b = np.linalg.solve(X2[:q, :q], y_c)
         return y_y - float(b @ y_c), b
 
-    cs = [c for c, _ in others] + [cj]
     if cj.shape in (STEP, RAMP):
         def rss_at(tau):
             cj.tau = float(tau)
-            return fit_swap(cs)[0]
+            return fit_swap()[0]
 
         r = minimize_scalar(rss_at, bounds=(cj.tau - grid_s, cj.tau + grid_s), method="bounded",
                             options={"xatol": 1e-3})
         cj.tau = float(r.x)
-    _, b = fit_swap(cs)
+    return fit_swap()
+
+
+def _look_alikes(known, library, args, sigs, w, fit, grid_s) -> dict[int, dict]:
+    """For each found term (not a polynomial), the single candidate that would best take
+    its place (its change time refined) and how much worse the data say it fits:
+    ``delta_chi2``, the rise of the whitened innovations' sum of squares (twice the
+    log-likelihood ratio), on the final run. Small (a few units) means the data hardly
+    tell the two apart."""
+    cs = [c for c, _ in known]
+    XtX, Xtw, wtw, _ = signatures(*args, *_pack(cs + library), sigs, w, fit)
+    rss_keep, rivals = _best_rivals(known, library, XtX, Xtw, wtw)
+    out = {}
+    for i, (_, cj) in rivals.items():
+        tau = cj.tau
+        r, b = _refine_rival(known, i, cj, args, sigs, w, fit, grid_s)
+        e = _describe(cj, float(b[-1]), 0.0, 0.0)
+        out[i] = {"equation": e.equation, "kind": e.kind, "term": e.term, "coefficient": e.coefficient,
+                  "unit": e.unit, "t_change": e.t_change, "delta_chi2": float(r - rss_keep)}
+        cj.tau = tau
+    return out
+
+
+def _swap(known, library, XtX, Xtw, wtw, args, sigs, w, fit, grid_s, refused):
+    """The best exchange of one found term (not a polynomial) for another single candidate,
+    judged on the filter run with the found terms entered, where the linearization is
+    taken near the true trajectory (round 0's is taken on the nominal one, and for a large
+    effect it can prefer a look-alike: a fan efficiency ramp read as a plain ramp in
+    d(N1)/dt). Returns (new known list, key) if a rival fits better than keeping the term
+    (``_best_rivals``; the caller confirms it on the next filter run), else None."""
+    rss_keep, rivals = _best_rivals(known, library, XtX, Xtw, wtw, refused)
+    better = [(r, i, cj) for i, (r, cj) in rivals.items() if r < rss_keep]
+    if not better:
+        return None
+    _, i, cj = min(better, key=lambda b: b[0])
+    ci = known[i][0]
+    others = [kc for k, kc in enumerate(known) if k != i]
+    _, b = _refine_rival(known, i, cj, args, sigs, w, fit, grid_s)
     new_known = [(c, th_c + float(b[k])) for k, (c, th_c) in enumerate(others)] + [(cj, float(b[-1]))]
     return new_known, (id(ci), id(cj))
+
+
