@@ -831,7 +831,10 @@ def _exact_fit(model, cs, theta, t, u, y, dt, fit, w, se, *, iters: int = 2):
             pp[i] += h[i]
             J[:, i] = (run(pp)[fit].ravel() - wf) / h[i]
         JtJ = J.T @ J
-        step = -np.linalg.solve(JtJ, J.T @ wf)
+        try:
+            step = -np.linalg.solve(JtJ, J.T @ wf)
+        except np.linalg.LinAlgError:  # a parameter the fit segment does not see
+            break
         w_new = run(par + step)
         if float(w_new[fit].ravel() @ w_new[fit].ravel()) >= float(wf @ wf):
             run(par)  # the change times back where they were
@@ -842,7 +845,7 @@ def _exact_fit(model, cs, theta, t, u, y, dt, fit, w, se, *, iters: int = 2):
     for k, i in enumerate(timed):
         cs[i].tau = float(par[p + k])
     s2 = float(wf @ wf) / max(wf.size - len(par), 1)
-    return par[:p], s2 * np.linalg.inv(JtJ)[:p, :p], w
+    return par[:p], s2 * np.linalg.pinv(JtJ)[:p, :p], w
 
 
 def _best_rivals(known, library, XtX, Xtw, wtw, refused=frozenset()):
