@@ -34,6 +34,7 @@ from .._errors import HypothesisError
 from ..bank import Bank
 from ..models._discretize import zoh
 from ..models._hypotheses import Hypothesis
+from ..models._protocol import rk4_predict
 from ._regress import _partialled, best_subset, stepwise
 from ._sensitivity import RAMP, SIGNAL, STEP, forcing_series, signatures
 
@@ -594,18 +595,14 @@ class _Known:
         with the input uh (1, nu) held."""
         if not self.active[k]:
             return 0.0
-        f, p, h = self.model.f, self.p0, self.dt
-        z = []
-        for forced in (False, True):
-            xx, acc = x, 0.0
-            for a, b in ((0.5, 1.0), (0.5, 2.0), (1.0, 2.0), (0.0, 1.0)):  # RK4 stages
-                r = f(xx, uh, p)
-                if forced:
-                    r = r + self._rate(k, xx, uh, r)
-                acc = acc + b * r
-                xx = x + (a * h) * r
-            z.append(x + (h / 6.0) * acc)
-        return (z[1] - z[0])[0]
+        f, h = self.model.f, self.dt
+
+        def forced(xx, uu, p):
+            r = f(xx, uu, p)
+            return r + self._rate(k, xx, uu, r)
+
+        # one RK4 step over the interval each
+        return (rk4_predict(forced, x, uh, self.p0, h, h) - rk4_predict(f, x, uh, self.p0, h, h))[0]
 
 
 def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fit_fraction: float = 0.7,
