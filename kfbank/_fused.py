@@ -3,7 +3,7 @@ one call (numba), for the constant-gain bank of a model with compiled kernels
 (``models._compiled``). ``Pipeline`` drives it; the streaming node calls it with blocks
 of one sample, replay with the whole recording. It computes what ``Pipeline`` computes
 sample by sample through ``Bank.step`` and ``Detector.step`` (the same kernels:
-``cg_update``'s ``_cg_update``, ``next_band``, ``detector_advance``), a test holds them equal.
+``cg_update``'s ``_cg_update``, ``next_band_into``, ``detector_advance``), a test holds them equal.
 
 The loop returns to Python when it needs what only Python does:
 
@@ -17,8 +17,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .bank._kernels import cg_rows, hold_into, next_band
-from .detect._kernels import ACTIVE, NONE, SCALE, UNEXPL, V, advance
+from .bank._kernels import cg_rows, hold_into, next_band_into
+from .detect._kernels import ACTIVE, NONE, P_BASE, SCALE, UNEXPL, V, advance
 from .models._compiled import h_into, op_into, predict_into, scratch_for
 
 __all__ = ["DONE", "EVENT", "MISS", "RESTART", "run_block", "C_LAST", "COUNTS"]
@@ -62,6 +62,7 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
     z = np.empty((M, m))
     ld = np.empty(M)
     slots = np.empty(M, np.int64)
+    nb = np.empty(M, np.int64)
     nu_s = np.empty(m)
     scratch = scratch_for(tb)
     for k in range(k0, N):
@@ -101,15 +102,15 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
             nis[:] = 0.0
             ld[:] = 0.0
             z[:, :] = np.nan
-            nb = band
+            nb[:] = band
         else:
             hold_into(uk, uk, False, Ub)
             h_into(tb, xp, Ub, params, yhat)
             if scheduled:
                 op_into(tb, xp, Ub, sig)
-                nb, _changed = next_band(band, sig, width, hyst)
+                next_band_into(band, sig, width, hyst, nb)
             else:
-                nb = band
+                nb[:] = band
             miss = False
             for q in range(M):
                 r = nb[q] - b_lo
@@ -134,8 +135,9 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
         code = advance(di, df, g, onset, post, G, e, e_on, ll, wf, ms, ld, ts[k], prm, ev)
         c = di[ACTIVE]
         if resync:  # restart every alternative whose CUSUM restarted from the model in force
+            base = int(prm[P_BASE])  # (not the base model while another is in force: it sizes that one)
             for q in range(M):
-                if q != c and g[q] == 0.0:
+                if q != c and g[q] == 0.0 and (q != base or c == base):
                     x[q, :] = x[c, :]
         ctr[C_LAST] = s
         ctr[_PROC] += 1

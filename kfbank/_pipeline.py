@@ -297,10 +297,17 @@ class Pipeline:
         hypothesizes a change from now on, so it starts where the in-force filter is,
         instead of from the biased estimate its wrong model carried so far (which would
         make it lose evidence to a static look-alike for a spool time constant after a
-        real change)."""
+        real change). Not the base model while another one is in force: the detector sizes
+        the model in force from the difference of its innovations and the base filter's
+        (``detect._cusum``), which holds for the base filter's own trajectory; a base filter
+        restarted from the in-force estimate every sample would make a health change of
+        another size than its hypothesis' look unexplained."""
         c = int(self._det[0][DK.ACTIVE])
         sel = self._det[2] == 0.0
         sel[c] = False
+        base = int(self._prm[DK.P_BASE])
+        if c != base:
+            sel[base] = False
         if not sel.any():
             return st
         x = st.x.copy()

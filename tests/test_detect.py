@@ -104,6 +104,40 @@ def test_each_scenario_gives_the_right_events_in_time(name):
         assert m["false_alarms"] == 0 and m["isolated"] == len(EXPECT[name])
 
 
+@pytest.mark.parametrize("kind, target, size, expect", [
+    ("health", "lpt_flow", -3.0, "health:lpt_flow:-2%"),
+    ("health", "fan_flow", -2.5, "health:fan_flow:-2%"),
+    ("input_bias", "Wf", 0.021, "flowmeter_bias:+2%"),  # +1.3 % of the take-off fuel flow
+])
+def test_a_change_of_another_size_than_its_hypothesis_gives_one_event(kind, target, size, expect):
+    """A health or flowmeter change (it moves the states, not only the readings) of
+    another size than the catalogue's: one event, the right hypothesis, sized, and nothing
+    after it (the model in force is sized against the base filter's own trajectory, which
+    therefore is not restarted from the in-force estimate)."""
+    from kfbank import Hypothesis, Turbofan
+    from kfbank._pipeline import Pipeline
+    from kfbank.sim import FUEL_VALVE, simulate
+    from kfbank.sim._truth import Change
+
+    eng = Turbofan()
+    dt, T, t_on = 0.015, 70.0, 31.37
+    t = np.arange(int(T / dt)) * dt
+    cmd = np.where(t < 15.0, 0.9, 1.4) + 0.02 * np.sin(2 * np.pi * 0.31 * t)  # two power levels
+    res = simulate(eng, cmd[:, None], dt, changes=[Change(Hypothesis("x", kind, target, size), t_on)],
+                   actuator=FUEL_VALVE, seed=3)
+    K = t.size
+    pipe = Pipeline(eng, eng.default_hypotheses())
+    blk = pipe.run(np.arange(K), t, res.u[0], res.y[0], keep=True)
+    got = [(d.from_, d.to) for _, d in blk.detections]
+    assert got == [("nominal", expect)], [(d.to, d.t_detect) for _, d in blk.detections]
+    d = blk.detections[0][1]
+    assert 0 <= d.t_detect - t_on < 1.0 and abs(d.t_onset - t_on) < 0.3, d
+    ref = abs(eng.parameters(pipe.bank.hypotheses[pipe.bank.names.index(expect)]) - eng.parameters(
+        pipe.bank.hypotheses[0])).max()
+    true = abs(eng.parameters(Hypothesis("x", kind, target, size)) - eng.parameters(pipe.bank.hypotheses[0])).max()
+    assert blk.f[-1, 0] == pytest.approx(true / ref, rel=0.15)  # the size, as a scale of the hypothesis'
+
+
 def test_a_change_outside_the_bank_is_declared_once_as_unexplained():
     """The hidden power extraction is in no hypothesis: one event, no chatter between
     catalogue hypotheses; the onset estimate is the change time."""

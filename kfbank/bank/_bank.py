@@ -17,6 +17,7 @@ missing channels updates with the channels present; a gap predicts across it.
 """
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import NamedTuple, Sequence
 
@@ -33,6 +34,44 @@ __all__ = ["Bank", "BankConfig", "BankState", "GainTable", "StepOutput"]
 
 MODES = ("constant-gain", "ekf")
 INPUT_HOLDS = ("mean", "previous")
+
+
+_DARE_CACHE: OrderedDict[bytes, np.ndarray] = OrderedDict()
+DARE_CACHE_SIZE = 4096  # solutions kept (a 5-state solution is 200 bytes)
+
+
+def _dare(Ad: np.ndarray, H: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """The steady-state prior covariance of the filter of (Ad, H, Q, R): the solution of
+    the discrete Riccati equation (``scipy.linalg.solve_discrete_are``), symmetrized.
+    Solutions are kept process-wide, keyed by the exact bytes of the four matrices: the
+    same linearization (another hypothesis, another pipeline of the same model, the next
+    recording replayed) is solved once; a key is the problem itself, so a hit is always
+    the right answer."""
+    key = b"".join(np.ascontiguousarray(a, float).tobytes() + repr(a.shape).encode() for a in (Ad, H, Q, R))
+    P = _DARE_CACHE.get(key)
+    if P is None:
+        P = symmetrize(solve_discrete_are(Ad.T, H.T, Q, R))
+        P.setflags(write=False)
+        _DARE_CACHE[key] = P
+        if len(_DARE_CACHE) > DARE_CACHE_SIZE:
+            _DARE_CACHE.popitem(last=False)
+    else:
+        _DARE_CACHE.move_to_end(key)
+    return P
+
+
+def _distinct_rows(*arrays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows (leading axis) of the arrays taken together: (index of the first of each
+    distinct row, the distinct row of every row). The bank's hypotheses mostly share
+    their linearization: one comparison finds that; otherwise rows are told apart by
+    their bytes."""
+    key = np.concatenate([np.ascontiguousarray(a, float).reshape(a.shape[0], -1) for a in arrays], axis=1)
+    if (key == key[0]).all():
+        return np.zeros(1, np.int64), np.zeros(key.shape[0], np.int64)
+    seen: dict[bytes, int] = {}
+    back = np.array([seen.setdefault(r.tobytes(), len(seen)) for r in key], np.int64)
+    first = np.array([int(np.flatnonzero(back == q)[0]) for q in range(len(seen))], np.int64)
+    return first, back
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -135,8 +174,13 @@ class Bank:
             x0, u0 = self.model.schedule_point(sigma)
             X = np.broadcast_to(x0, (self.M, self.n)).copy()
             U = np.broadcast_to(u0, (self.M, self.nu)).copy()
-            _, _, Hx, Hu = self.model.jacobians(X, U, self.params)
-            Ad, Bd = self._transition(X, U)
+            Fx, Fu, Hx, Hu = self.model.jacobians(X, U, self.params)
+            if getattr(self.model, "transition_jacobians", None) is not None:
+                Ad, Bd = self._transition(X, U)
+            else:  # hypotheses of the same linearization share one matrix exponential
+                first, back = _distinct_rows(Fx, Fu)
+                Ad, Bd = zoh(Fx[first], Fu[first], self.dt)
+                Ad, Bd = Ad[back], Bd[back]
             Q = self.Qd + Bd @ self.Ru @ np.swapaxes(Bd, 1, 2)
             Rr = self.R + Hu @ self.Ru @ np.swapaxes(Hu, 1, 2)
             hit = (Ad, Bd, Hx, Hu, symmetrize(Q), symmetrize(Rr))
@@ -150,15 +194,12 @@ class Bank:
         if P is None:
             Ad, _, H, _, Q, Rr = self._linearization(band)
             P = np.empty((self.M, self.n, self.n))
-            seen: dict[bytes, np.ndarray] = {}
-            for j in range(self.M):  # once per band; identical linearizations share one solve
-                key = Ad[j].tobytes() + H[j].tobytes() + Q[j].tobytes() + Rr[j].tobytes()
-                if key not in seen:
-                    try:
-                        seen[key] = symmetrize(solve_discrete_are(Ad[j].T, H[j].T, Q[j], Rr[j]))
-                    except (ValueError, np.linalg.LinAlgError) as exc:
-                        raise NumericalError(f"no steady-state gain for {self.names[j]!r} in band {band}: {exc}") from None
-                P[j] = seen[key]
+            first, back = _distinct_rows(Ad, H, Q, Rr)  # identical linearizations share one solve
+            for j in first:
+                try:
+                    P[back == back[j]] = _dare(Ad[j], H[j], Q[j], Rr[j])
+                except (ValueError, np.linalg.LinAlgError) as exc:
+                    raise NumericalError(f"no steady-state gain for {self.names[j]!r} in band {band}: {exc}") from None
             self._band_P[band] = P
         return P
 
@@ -177,11 +218,14 @@ class Bank:
                 P[sel] = Pb[sel]
                 H[sel] = Hb[sel][:, idx]
                 Rr[sel] = Rb[sel][:, idx][:, :, idx]
+            first, back = _distinct_rows(P, H, Rr)  # computed once per distinct filter
+            P, H, Rr = P[first], H[first], Rr[first]
             S = symmetrize(H @ P @ np.swapaxes(H, 1, 2) + Rr)
             L = chol(S, "innovation covariance S")
             K = np.swapaxes(chol_solve(L, H @ P), 1, 2)  # P H^T S^-1
-            g = _Gains(np.ascontiguousarray(K), np.ascontiguousarray(np.tril(tri_inverse(L))), chol_logdet(L),
-                       np.ascontiguousarray(np.sqrt(np.diagonal(S, axis1=1, axis2=2))), idx.astype(np.int64))
+            g = _Gains(np.ascontiguousarray(K[back]), np.ascontiguousarray(np.tril(tri_inverse(L))[back]),
+                       chol_logdet(L)[back], np.ascontiguousarray(np.sqrt(np.diagonal(S, axis1=1, axis2=2))[back]),
+                       idx.astype(np.int64))
             self._gains[key] = g
         return g
 

@@ -35,9 +35,17 @@ def inputs(u_prev, u, M, mean):
 def next_band(band, sigma, width, hyst):
     """Gain-schedule band of every filter: kept while sigma stays within its band widened
     by the hysteresis, else the band sigma is in. Returns (bands, changed)."""
-    out = band.copy()
+    out = np.empty_like(band)
+    changed = next_band_into(band, sigma, width, hyst, out)
+    return out, changed
+
+
+@njit(inline="always", error_model="numpy")
+def next_band_into(band, sigma, width, hyst, out):
+    """``next_band`` into out; returns changed."""
     changed = False
     for m in range(band.shape[0]):
+        out[m] = band[m]
         lo = band[m] * width - hyst
         hi = (band[m] + 1) * width + hyst
         if sigma[m] < lo or sigma[m] >= hi:
@@ -45,7 +53,7 @@ def next_band(band, sigma, width, hyst):
             if nb != band[m]:
                 out[m] = nb
                 changed = True
-    return out, changed
+    return changed
 
 
 @njit(cache=True, error_model="numpy")

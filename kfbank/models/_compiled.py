@@ -50,7 +50,7 @@ def op_into(tb, x, u, out):  # pragma: no cover - compiled only
 @overload(scratch_for)
 def _scratch_ov(tb):
     if _cls(tb) is TurbofanTables:
-        return lambda tb: np.empty((6, 5))
+        return lambda tb: np.empty((6, _tf.LANES, 5))
     if _cls(tb) is LinearTables:
         return lambda tb: np.empty((1, 1))
 

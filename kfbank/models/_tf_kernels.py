@@ -24,6 +24,7 @@ ROW = 41
 _A, _B, _C, _D, _XT, _UT, _YT = 0, 4, 6, 22, 30, 32, 33
 TEMPS = (3, 5, 6)  # T25, T3, T5 among the 8 outputs
 MAX_STEP = 0.02  # s, longest RK4 step of the prediction
+LANES = 16  # rows of the bank advanced together by the RK4 prediction
 
 _fast = dict(cache=True, error_model="numpy")
 _inl = dict(inline="always", error_model="numpy")
@@ -54,30 +55,38 @@ def _v(flat, dflat, i, w, f):
 
 
 @njit(**_inl)
-def _ytrue_j(x, wf, p, m, flat, dflat, i, w, j):
-    """True output j (temperatures before their lag) of row m at knot interval i, weight w."""
-    d0 = x[0] - _v(flat, dflat, i, w, _XT)
-    d1 = x[1] - _v(flat, dflat, i, w, _XT + 1)
-    dw = wf - p[m, 0] - _v(flat, dflat, i, w, _UT)
+def _ytrue_d(d0, d1, dw, p, m, flat, dflat, i, w, j):
+    """True output j (temperatures before their lag) of row m at knot interval i, weight w,
+    from the state's and the input's offsets from trim d0, d1, dw."""
     return (_v(flat, dflat, i, w, _YT + j) + _v(flat, dflat, i, w, _C + 2 * j) * d0
             + _v(flat, dflat, i, w, _C + 2 * j + 1) * d1 + _v(flat, dflat, i, w, _D + j) * dw + p[m, 3 + j])
 
 
 @njit(**_inl)
-def _f(x, wf, p, m, tau, ref, smin, smax, knots, dk, flat, dflat, out):
-    """xdot of row m at state x (5,) and burned-fuel reading wf."""
-    s = _sigma(x[0], ref, smin, smax)
-    i = _knot(s, knots)
-    w = (s - knots[i]) * dk[i]
+def _ytrue_j(x, wf, p, m, flat, dflat, i, w, j):
+    """True output j of row m at state x (5,) and burned-fuel reading wf."""
     d0 = x[0] - _v(flat, dflat, i, w, _XT)
     d1 = x[1] - _v(flat, dflat, i, w, _XT + 1)
     dw = wf - p[m, 0] - _v(flat, dflat, i, w, _UT)
-    out[0] = _v(flat, dflat, i, w, _A) * d0 + _v(flat, dflat, i, w, _A + 1) * d1 + _v(flat, dflat, i, w, _B) * dw + p[m, 1]
-    out[1] = (_v(flat, dflat, i, w, _A + 2) * d0 + _v(flat, dflat, i, w, _A + 3) * d1
-              + _v(flat, dflat, i, w, _B + 1) * dw + p[m, 2])
-    out[2] = (_ytrue_j(x, wf, p, m, flat, dflat, i, w, 3) - x[2]) / tau
-    out[3] = (_ytrue_j(x, wf, p, m, flat, dflat, i, w, 5) - x[3]) / tau
-    out[4] = (_ytrue_j(x, wf, p, m, flat, dflat, i, w, 6) - x[4]) / tau
+    return _ytrue_d(d0, d1, dw, p, m, flat, dflat, i, w, j)
+
+
+@njit(**_inl)
+def _f(X, r, wf, p, m, tau, ref, smin, smax, knots, dk, flat, dflat, out, ro):
+    """xdot of row m at state X[r] (burned-fuel reading wf) into out[ro]."""
+    s = _sigma(X[r, 0], ref, smin, smax)
+    i = _knot(s, knots)
+    w = (s - knots[i]) * dk[i]
+    d0 = X[r, 0] - _v(flat, dflat, i, w, _XT)
+    d1 = X[r, 1] - _v(flat, dflat, i, w, _XT + 1)
+    dw = wf - p[m, 0] - _v(flat, dflat, i, w, _UT)
+    out[ro, 0] = (_v(flat, dflat, i, w, _A) * d0 + _v(flat, dflat, i, w, _A + 1) * d1
+                  + _v(flat, dflat, i, w, _B) * dw + p[m, 1])
+    out[ro, 1] = (_v(flat, dflat, i, w, _A + 2) * d0 + _v(flat, dflat, i, w, _A + 3) * d1
+                  + _v(flat, dflat, i, w, _B + 1) * dw + p[m, 2])
+    out[ro, 2] = (_ytrue_d(d0, d1, dw, p, m, flat, dflat, i, w, 3) - X[r, 2]) / tau
+    out[ro, 3] = (_ytrue_d(d0, d1, dw, p, m, flat, dflat, i, w, 5) - X[r, 3]) / tau
+    out[ro, 4] = (_ytrue_d(d0, d1, dw, p, m, flat, dflat, i, w, 6) - X[r, 4]) / tau
 
 
 @njit(**_fast)
@@ -108,16 +117,9 @@ def ytrue_rows(x, u, p, ref, smin, smax, knots, dk, flat, dflat):
 
 @njit(**_fast)
 def f_rows(x, u, p, tau, ref, smin, smax, knots, dk, flat, dflat):
-    M = x.shape[0]
-    out = np.empty((M, 5))
-    k = np.empty(5)
-    xs = np.empty(5)
-    for m in range(M):
-        for i in range(5):
-            xs[i] = x[m, i]
-        _f(xs, u[m, 0], p, m, tau, ref, smin, smax, knots, dk, flat, dflat, k)
-        for i in range(5):
-            out[m, i] = k[i]
+    out = np.empty((x.shape[0], 5))
+    for m in range(x.shape[0]):
+        _f(x, m, u[m, 0], p, m, tau, ref, smin, smax, knots, dk, flat, dflat, out, m)
     return out
 
 
@@ -156,35 +158,48 @@ def _nsteps(dt):
 @njit(**_inl)
 def _rk4_into(x, u, p, dt, nsteps, tau, ref, smin, smax, knots, dk, flat, dflat, out, scratch):
     """State after dt with the input held: classical RK4 in ``nsteps`` equal steps
-    (scratch: (6, 5) work space)."""
+    (scratch: (6, LANES, 5) work space). The rows go through in groups of LANES, each
+    stage for the whole group before the next stage: the rows of a group are independent,
+    so the processor overlaps their evaluations (1.9x faster than row after row, the same
+    bits)."""
     M = x.shape[0]
     k1, k2, k3, k4, z, xs = scratch[0], scratch[1], scratch[2], scratch[3], scratch[4], scratch[5]
     h = dt / nsteps
-    for m in range(M):
-        for i in range(5):
-            xs[i] = x[m, i]
-        wf = u[m, 0]
+    for m0 in range(0, M, LANES):
+        L = min(LANES, M - m0)
+        for q in range(L):
+            for i in range(5):
+                xs[q, i] = x[m0 + q, i]
         for _ in range(nsteps):
-            _f(xs, wf, p, m, tau, ref, smin, smax, knots, dk, flat, dflat, k1)
+            for q in range(L):
+                _f(xs, q, u[m0 + q, 0], p, m0 + q, tau, ref, smin, smax, knots, dk, flat, dflat, k1, q)
+            for q in range(L):
+                for i in range(5):
+                    z[q, i] = xs[q, i] + 0.5 * h * k1[q, i]
+            for q in range(L):
+                _f(z, q, u[m0 + q, 0], p, m0 + q, tau, ref, smin, smax, knots, dk, flat, dflat, k2, q)
+            for q in range(L):
+                for i in range(5):
+                    z[q, i] = xs[q, i] + 0.5 * h * k2[q, i]
+            for q in range(L):
+                _f(z, q, u[m0 + q, 0], p, m0 + q, tau, ref, smin, smax, knots, dk, flat, dflat, k3, q)
+            for q in range(L):
+                for i in range(5):
+                    z[q, i] = xs[q, i] + h * k3[q, i]
+            for q in range(L):
+                _f(z, q, u[m0 + q, 0], p, m0 + q, tau, ref, smin, smax, knots, dk, flat, dflat, k4, q)
+            for q in range(L):
+                for i in range(5):
+                    xs[q, i] = xs[q, i] + (h / 6.0) * (k1[q, i] + 2.0 * k2[q, i] + 2.0 * k3[q, i] + k4[q, i])
+        for q in range(L):
             for i in range(5):
-                z[i] = xs[i] + 0.5 * h * k1[i]
-            _f(z, wf, p, m, tau, ref, smin, smax, knots, dk, flat, dflat, k2)
-            for i in range(5):
-                z[i] = xs[i] + 0.5 * h * k2[i]
-            _f(z, wf, p, m, tau, ref, smin, smax, knots, dk, flat, dflat, k3)
-            for i in range(5):
-                z[i] = xs[i] + h * k3[i]
-            _f(z, wf, p, m, tau, ref, smin, smax, knots, dk, flat, dflat, k4)
-            for i in range(5):
-                xs[i] = xs[i] + (h / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
-        for i in range(5):
-            out[m, i] = xs[i]
+                out[m0 + q, i] = xs[q, i]
 
 
 @njit(**_fast)
 def rk4_rows(x, u, p, dt, nsteps, tau, ref, smin, smax, knots, dk, flat, dflat):
     out = np.empty((x.shape[0], 5))
-    _rk4_into(x, u, p, dt, nsteps, tau, ref, smin, smax, knots, dk, flat, dflat, out, np.empty((6, 5)))
+    _rk4_into(x, u, p, dt, nsteps, tau, ref, smin, smax, knots, dk, flat, dflat, out, np.empty((6, LANES, 5)))
     return out
 
 
@@ -197,7 +212,7 @@ def predict_tb(x, u, p, dt, tb, out, scratch):
 
 @njit(**_fast)
 def predict_into(x, u, p, dt, tb, out):
-    predict_tb(x, u, p, dt, tb, out, np.empty((6, 5)))
+    predict_tb(x, u, p, dt, tb, out, np.empty((6, LANES, 5)))
 
 
 @njit(**_inl)
