@@ -62,3 +62,82 @@ class IndependentEngine:
                 k4 = self.deriv(z + h * k3, wf)
                 z = z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
         return np.array(ys)
+
+
+# ---- an independent test stand: its own throttle, fuel valve, integrator, noise and writer
+SIGMA = {"N1": 2.6, "N2": 7.3, "P25": 0.066, "T25": 1.5, "Ps3": 0.62, "T3": 3.0, "T5": 3.1, "Fn": 55.0}
+
+
+def _health(name):
+    data = json.loads(resources.files("kfbank").joinpath("data/health_influence.json").read_text())
+    p = next(q for q in data["parameters"] if q["name"] == name)
+    return np.array([p["L"]["N1"], p["L"]["N2"]]), np.array([p["M"].get(o, 0.0) for o in OUT])
+
+
+def stand_run(T, dt, seed, change=None):
+    """A stand run of T seconds as another implementation of ENGINE.md would make it:
+    dwell levels of fuel flow with a small excitation, the fuel valve (lag 0.1 s, rate
+    limit 2.25 lbm/s^2) by Euler, the engine by the explicit midpoint rule on 5 substeps,
+    process noise after each sample, sensor and flowmeter noise (ENGINE.md's table).
+    change: (kind, target, size, t_on), kind "sensor", "flowmeter" or "health" (size in
+    the reading's units, lbm/s, or percent). Returns (Wf measured (K,), y (K, 8))."""
+    rng = np.random.default_rng(seed)
+    eng = IndependentEngine()
+    K = int(round(T / dt))
+    levels, t0 = [], 0.0
+    while t0 < T:
+        levels.append((t0, rng.uniform(0.4, 1.6)))
+        t0 += rng.uniform(12.0, 30.0)
+    t = np.arange(K) * dt
+    cmd = np.array([[w for (ta, w) in levels if ta <= tk][-1] for tk in t])
+    cmd += 0.02 * np.sin(2 * np.pi * 0.31 * t) + 0.015 * np.sin(2 * np.pi * 1.7 * t)
+    kind, target, size, t_on = change if change else (None, None, 0.0, np.inf)
+    L, Mh = _health(target) if kind == "health" else (np.zeros(2), np.zeros(8))
+    z = np.array([2400.0, 9500.0, 500.0, 700.0, 1000.0])
+    for _ in range(4000):  # settle at the first fuel flow
+        z = z + 0.005 * eng.deriv(z, cmd[0])
+    valve, n = cmd[0], 5
+    h = dt / n
+    us, ys = np.empty(K), np.empty((K, 8))
+    sig = np.array([SIGMA[o] for o in OUT])
+    for k in range(K):
+        dh = size if (kind == "health" and t[k] >= t_on) else 0.0
+
+        def deriv(zz, wf):
+            d = eng.deriv(zz, wf)
+            if dh:
+                d[:2] += L * dh
+                d[2:] += np.array([Mh[3], Mh[5], Mh[6]]) * dh / 0.7
+            return d
+
+        y = eng.outputs(z, valve) + Mh * dh
+        y[3], y[5], y[6] = z[2], z[3], z[4]
+        if kind == "sensor" and t[k] >= t_on:
+            y[OUT.index(target)] += size
+        ys[k] = y + rng.normal(0.0, sig)
+        us[k] = valve + rng.normal(0.0, 0.0029) + (size if kind == "flowmeter" and t[k] >= t_on else 0.0)
+        for _ in range(n):
+            w0 = valve
+            valve += h * max(-2.25, min(2.25, (cmd[k] - valve) / 0.1))
+            k1 = deriv(z, w0)
+            z = z + h * deriv(z + 0.5 * h * k1, 0.5 * (w0 + valve))
+        z[:2] += rng.normal(0.0, [np.sqrt(16.0 * dt), np.sqrt(64.0 * dt)])
+    return us, ys
+
+
+def write_mcap(path, us, ys, dt, stand="other-stand"):
+    """/samples only, written with the mcap library alone (no kfbank code)."""
+    from mcap.writer import CompressionType, Writer
+
+    with open(path, "wb") as f:
+        w = Writer(f, compression=CompressionType.ZSTD)
+        w.start(profile="", library="independent-stand")
+        sid = w.register_schema(name="sample", encoding="jsonschema", data=b'{"type": "object"}')
+        cid = w.register_channel(topic="/samples", message_encoding="json", schema_id=sid)
+        for k in range(len(us)):
+            t = round(k * dt, 6)
+            msg = {"stand": stand, "seq": k, "t": t, "u": {"Wf": round(float(us[k]), 5)},
+                   "y": {o: round(float(ys[k, j]), 4) for j, o in enumerate(OUT)}}
+            ns = int(round(t * 1e9))
+            w.add_message(cid, log_time=ns, publish_time=ns, data=json.dumps(msg).encode())
+        w.finish()

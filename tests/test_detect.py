@@ -107,7 +107,7 @@ def test_each_scenario_gives_the_right_events_in_time(name):
 @pytest.mark.parametrize("kind, target, size, expect", [
     ("health", "lpt_flow", -3.0, "health:lpt_flow:-2%"),
     ("health", "fan_flow", -2.5, "health:fan_flow:-2%"),
-    ("input_bias", "Wf", 0.021, "flowmeter_bias:+2%"),  # +1.3 % of the take-off fuel flow
+    ("input_bias", "Wf", 0.021, "flowmeter_bias:+2%"),  # 0.73 % of the take-off fuel flow (the bank: 2 %)
 ])
 def test_a_change_of_another_size_than_its_hypothesis_gives_one_event(kind, target, size, expect):
     """A health or flowmeter change (it moves the states, not only the readings) of

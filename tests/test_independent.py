@@ -1,0 +1,48 @@
+"""Recordings made by an independent implementation of ENGINE.md (tests/independent_engine:
+its own throttle, fuel valve, integrator, noise and MCAP writer; no kfbank code): replay
+raises no false alarm on nominal running and declares each change, of sizes and at times
+off the catalogue, once, with the right hypothesis (a bias of another size counts as that
+sensor and sign)."""
+import numpy as np
+import pytest
+
+from independent_engine import stand_run, write_mcap
+
+DT = 0.015
+
+
+def _replay(tmp_path, us, ys, name):
+    from services.replay import replay
+
+    path = tmp_path / f"{name}.mcap"
+    write_mcap(path, us, ys, DT)
+    return replay(path, progress=False)
+
+
+def test_no_false_alarm_on_independent_nominal_running(tmp_path):
+    us, ys = stand_run(240.0, DT, seed=101)
+    rep = _replay(tmp_path, us, ys, "nominal")
+    assert rep["metrics"]["processed"] == len(us)
+    assert rep["detections"] == []
+
+
+@pytest.mark.parametrize("change, kind, target, sign", [
+    (("sensor", "T3", 12.0, 37.31), "sensor_bias", "T3", +1),  # +4 sigma (the bank holds 5)
+    (("sensor", "N2", -22.0, 41.77), "sensor_bias", "N2", -1),  # -3 sigma
+    (("flowmeter", "Wf", 0.021, 39.23), "input_bias", "Wf", +1),  # 0.73 % of take-off fuel flow (the bank: 2 %)
+    (("health", "lpt_flow", -3.0, 44.12), "health", "lpt_flow", -1),
+    (("health", "fan_flow", -2.5, 36.58), "health", "fan_flow", -1),
+])
+def test_each_independent_change_is_declared_once_with_the_right_hypothesis(tmp_path, change, kind, target, sign):
+    from kfbank import Turbofan
+
+    us, ys = stand_run(75.0, DT, seed=202, change=change)
+    rep = _replay(tmp_path, us, ys, target)
+    by_name = {h.name: h for h in Turbofan().default_hypotheses()}
+    got = [(d["from"], d["to"]) for d in rep["detections"]]
+    assert len(got) == 1 and got[0][0] == "nominal", rep["detections"]
+    h = by_name[got[0][1]]
+    assert (h.kind, h.target, np.sign(h.size)) == (kind, target, sign), got
+    d = rep["detections"][0]
+    t_on = change[3]
+    assert 0.0 <= d["t_detect"] - t_on < 1.5 and abs(d["t_onset"] - t_on) < 0.5, d
