@@ -36,7 +36,7 @@ _PROC, _DUP, _LATE, _GAPS, _GAPN, _DROP, _RESTART, _DET = range(1, 9)
 def run_block(tb, scheduled, seqs, ts, U, Y, k0,
               x, band, u_prev, params, dt, mean_hold, width, hyst,
               slot_of, b_lo, K, W, logdet, sd, pidx, pms,
-              di, df, g, onset, post, G, e, e_on, prm,
+              di, df, g, onset, post, G, e, e_on, sz, prm,
               ctr, resync, max_gap,
               keep, r_ll, r_nis, r_z, r_g, r_post, r_f, r_act, status, ev, need):
     """Samples k0 .. len(seqs) - 1. Returns (k, code): DONE (k = len), MISS at sample k
@@ -132,7 +132,7 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
             ctr[_GAPN] += gap
         if present < m:
             ctr[_DROP] += 1
-        code = advance(di, df, g, onset, post, G, e, e_on, ll, wf, ms, ld, ts[k], prm, ev)
+        code = advance(di, df, g, onset, post, G, e, e_on, sz, ll, wf, ms, ld, ts[k], prm, ev)
         c = di[ACTIVE]
         if resync:  # restart every alternative whose CUSUM restarted from the model in force
             base = int(prm[P_BASE])  # (not the base model while another is in force: it sizes that one)

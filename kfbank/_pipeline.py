@@ -32,6 +32,11 @@ from .models._hypotheses import Hypothesis
 
 __all__ = ["Block", "Pipeline", "PipelineConfig", "PipelineResult"]
 
+# hypothesis kinds the detector sizes as alternatives (a sensor bias of any size is that
+# fault); health and flowmeter changes keep their sizes: their directions are shared by
+# changes outside the bank (a spool power extraction fits a quarter of an HPC efficiency
+# change, or a flowmeter bias, for about a second)
+SIZABLE = ("sensor_bias",)
 MAX_GAP = 10_000  # samples predicted across at most; a longer gap restarts the filters
 STATUS = {F.S_PROCESSED: "processed", F.S_DUPLICATE: "duplicate", F.S_LATE: "late", F.S_STARTED: "processed"}
 
@@ -87,7 +92,8 @@ class Pipeline:
         self.bank = Bank(model, hypotheses, self.config.dt, self.config.bank)
         self.detector = Detector(self.bank.names, self.config.dt,
                                  false_alarms_per_hour=self.config.false_alarms_per_hour,
-                                 initial=self.config.initial, stand=stand, settle_s=self.config.settle_s)
+                                 initial=self.config.initial, stand=stand, settle_s=self.config.settle_s,
+                                 sizable=[h.kind in SIZABLE for h in self.bank.hypotheses])
         self.outputs = tuple(c.name for c in model.outputs)
         self.inputs = tuple(c.name for c in model.inputs)
         self.stand = stand

@@ -18,6 +18,15 @@ gains), so with whitened innovations ``w`` the estimate is
 (with a prior of ``PRIOR_SAMPLES`` samples at a = 1), clipped to [0.05, 20]. The reference
 log-likelihood is that of the sized model; the scale is reported in the state.
 
+Sensor biases of any size: while the base model is in force, each alternative marked
+``sizable`` (the pipeline marks sensor biases) enters its CUSUM and the pairwise
+statistics at its own size a, estimated from the samples before the current one since its
+restart (exponential memory ``SIZE_MEMORY_S``, a prior of one sample at a = 1): the
+sample's log-likelihood ratio of innovations ``v + a (w_j - v)``. A predictable estimate
+keeps each increment a likelihood ratio, so the threshold below keeps its false-alarm rate
+(Lorden and Pollak 2005). A +2 sigma bias where the bank holds +5 sigma is detected as
+that sensor and sign (at a = 1 its CUSUM would drift down).
+
 Isolation (Nikiforov's multi-hypothesis rule with pairwise statistics): alongside
 ``g_j`` the detector keeps ``G[j, i] = max(0, G[j, i] + ll_j - ll_i)`` for every pair.
 A change is detected when some ``g_j >= h``; j is declared when it also beats every other
@@ -73,6 +82,7 @@ PRIOR_SAMPLES = 10.0
 SCALE_RANGE = (0.05, 20.0)
 INFLATION = 2.0  # the consistency test's alternative: innovation covariance INFLATION x S
 CHATTER_S = 10.0
+SIZE_MEMORY_S = 1.0  # memory of each alternative's size estimate (exponential forgetting)
 UNEXPLAINED = "unexplained"
 
 
@@ -130,6 +140,7 @@ class DetectorState(NamedTuple):
     e: np.ndarray | None = None  # (M,) evidence that each hypothesis fits, capped at 2 h
     e_on: np.ndarray | None = None  # (M,) their last restarts
     declared_at: float = -math.inf
+    sz: np.ndarray | None = None  # (2, M) each alternative's size sums (memory SIZE_MEMORY_S)
 
 
 class Detector:
@@ -138,7 +149,7 @@ class Detector:
     def __init__(self, names, dt: float, *, false_alarms_per_hour: float = 0.1,
                  initial: str | None = None, stand: str = "", settle_s: float = 1.0,
                  isolation_nats: float | None = None, isolation_wait_s: float = 1.0,
-                 warmup_s: float = 2.0) -> None:
+                 warmup_s: float = 2.0, sizable=None) -> None:
         self.names = tuple(names)
         self.M = len(self.names)
         self.dt = dt
@@ -163,6 +174,8 @@ class Detector:
             raise ConfigError(f"warmup_s must be >= 0 s, got {warmup_s!r}")
         self.warmup_s = float(warmup_s)
         self.chatter_s = CHATTER_S
+        # the alternatives sized while the base model is in force (default: none)
+        self.sizable = np.zeros(self.M) if sizable is None else np.asarray(sizable, float).reshape(self.M)
 
     def init(self, t: float) -> DetectorState:
         lp = np.full(self.M, -math.log(self.M))
@@ -170,21 +183,23 @@ class Detector:
         # held at zero (so every alternative is restarted from the model in force)
         return DetectorState(self.initial, np.zeros(self.M), np.full(self.M, t), lp,
                              G=np.zeros((self.M, self.M)), armed_at=t + self.warmup_s, v_on=t,
-                             e=np.zeros(self.M), e_on=np.full(self.M, t))
+                             e=np.zeros(self.M), e_on=np.full(self.M, t), sz=np.zeros((2, self.M)))
 
     def params(self) -> np.ndarray:
         """The kernel's parameter vector (``_kernels.P_*``)."""
-        prm = np.empty(_k.N_PRM)
+        prm = np.empty(_k.N_PRM + self.M)
+        prm[_k.N_PRM:] = self.sizable
         prm[_k.P_H], prm[_k.P_H_ISO], prm[_k.P_ISO_WAIT] = self.h, self.h_iso, self.iso_wait
         prm[_k.P_SCALE_LO], prm[_k.P_SCALE_HI] = SCALE_RANGE
         prm[_k.P_SWITCH_P], prm[_k.P_FLOOR] = math.exp(SWITCH_LOGPROB), math.exp(LOG_POST_FLOOR)
         prm[_k.P_LAM], prm[_k.P_SETTLE], prm[_k.P_CHATTER] = INFLATION, self.settle_s, self.chatter_s
         prm[_k.P_PRIOR], prm[_k.P_BASE] = PRIOR_SAMPLES, self.initial
+        prm[_k.P_FORGET] = math.exp(-self.dt / SIZE_MEMORY_S)
         return prm
 
     def pack(self, state: DetectorState) -> tuple:
-        """The state as the kernel's arrays (copies): (di, df, g, onset, post, G, e, e_on),
-        post = exp(log_post)."""
+        """The state as the kernel's arrays (copies): (di, df, g, onset, post, G, e, e_on,
+        sz), post = exp(log_post)."""
         di = np.array([state.active, int(state.unexplained)], np.int64)
         df = np.empty(_k.N_DF)
         df[_k.Q_UNTIL], df[_k.FIT_DD], df[_k.FIT_BD], df[_k.SCALE] = (state.quiet_until, state.fit_dd,
@@ -195,16 +210,18 @@ class Detector:
         G = state.G if state.G is not None else np.zeros((M, M))
         e = state.e if state.e is not None else np.zeros(M)
         e_on = state.e_on if state.e_on is not None else np.full(M, state.v_on)
+        sz = state.sz if state.sz is not None else np.zeros((2, M))
         return (di, df, np.array(state.g, float), np.array(state.onset_t, float), np.exp(np.asarray(state.log_post, float)),
-                np.array(G, float), np.array(e, float), np.array(e_on, float))
+                np.array(G, float), np.array(e, float), np.array(e_on, float), np.array(sz, float))
 
     def unpack(self, packed: tuple) -> DetectorState:
-        di, df, g, onset, post, G, e, e_on = packed
+        di, df, g, onset, post, G, e, e_on, sz = packed
         return DetectorState(int(di[_k.ACTIVE]), g, onset, np.log(post), quiet_until=float(df[_k.Q_UNTIL]),
                              fit_dd=float(df[_k.FIT_DD]), fit_bd=float(df[_k.FIT_BD]), scale=float(df[_k.SCALE]),
                              G=G, alarm_since=float(df[_k.ALARM_SINCE]), armed_at=float(df[_k.ARMED_AT]),
                              unexplained=bool(di[_k.UNEXPL]), v=float(df[_k.V]), v_on=float(df[_k.V_ON]),
-                             v_since=float(df[_k.V_SINCE]), e=e, e_on=e_on, declared_at=float(df[_k.DECLARED_AT]))
+                             v_since=float(df[_k.V_SINCE]), e=e, e_on=e_on, declared_at=float(df[_k.DECLARED_AT]),
+                             sz=sz)
 
     def event(self, seq: int, t: float, code: int, ev: np.ndarray) -> Detection:
         """The Detection of a declaration the kernel returned (``code``, ``ev``)."""

@@ -6,7 +6,8 @@ the fused pipeline loop for every sample. See ``_cusum`` for the method.
 State, packed so the kernel updates it in place: ``di`` (int64) [active, unexplained];
 ``df`` (float64) the scalars below (``Q_UNTIL`` ...); arrays g (M,), onset (M,),
 post (M,) posterior probabilities (floored, normalized; the log posterior is their log),
-G (M, M), e (M,), e_on (M,). Parameters ``prm`` (float64) ``P_H`` ...
+G (M, M), e (M,), e_on (M,), sz (2, M) each alternative's size sums. Parameters ``prm``
+(float64) ``P_H`` ...
 """
 from __future__ import annotations
 
@@ -26,18 +27,19 @@ Q_UNTIL, FIT_DD, FIT_BD, SCALE, ALARM_SINCE, ARMED_AT, V, V_ON, V_SINCE, DECLARE
 N_DF = 10
 # prm
 (P_H, P_H_ISO, P_ISO_WAIT, P_SCALE_LO, P_SCALE_HI, P_SWITCH_P, P_FLOOR, P_LAM, P_SETTLE, P_CHATTER,
- P_PRIOR, P_BASE) = range(12)
-N_PRM = 12
+ P_PRIOR, P_BASE, P_FORGET) = range(13)
+N_PRM = 13  # then one entry per hypothesis: 1 if it is sized as an alternative
+ALT_PRIOR = 1.0  # samples at a = 1 in an alternative's size estimate
 
 
 @njit(cache=True, error_model="numpy")
-def detector_advance(di, df, g, onset, post, G, e, e_on, ll, w, logdet, t, prm, ev):
+def detector_advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, logdet, t, prm, ev):
     """One sample (see ``advance``); w (M, ms)."""
-    return advance(di, df, g, onset, post, G, e, e_on, ll, w, w.shape[1], logdet, t, prm, ev)
+    return advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, w.shape[1], logdet, t, prm, ev)
 
 
 @njit(inline="always", error_model="numpy")
-def advance(di, df, g, onset, post, G, e, e_on, ll, w, ms, logdet, t, prm, ev):
+def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, ms, logdet, t, prm, ev):
     """One sample: ll (M,) log-likelihoods, w[:, :ms] whitened innovations, logdet (M,). Returns the declared index j, ``NONE`` or ``UNEXPLAINED``; on a
     declaration ``ev`` = [from (index or UNEXPLAINED), onset time, llr] and the state is
     restarted (the declared model in force, re-armed, settling)."""
@@ -87,9 +89,9 @@ def advance(di, df, g, onset, post, G, e, e_on, ll, w, ms, logdet, t, prm, ev):
         if vc <= 0.0:
             vc = 0.0
             v_on = t
-        for k in range(M):
-            nis_k = zz_c
-            if k != c:
+        for k in range(M):  # each at its hypothesis' size (the in-force one too, if sized: that
+            nis_k = zz_c     # it fits again at a re-estimated size is no news)
+            if k != c or c != b:
                 nis_k = 0.0
                 for a in range(ms):
                     nis_k += w[k, a] * w[k, a]
@@ -102,9 +104,34 @@ def advance(di, df, g, onset, post, G, e, e_on, ll, w, ms, logdet, t, prm, ev):
         v_since = min(v_since, t)
     else:
         v_since = math.inf
-    # pairwise CUSUMs on the log-likelihoods, the in-force one sized
+    # the alternatives marked sizable (prm[N_PRM + j]) at their sizes, while the base model is
+    # in force: the sample's log-likelihood ratio against it of j's change at a times its
+    # hypothesis' size, innovations v + a d, d = w_j - v (a = 1: j as given), with a
+    # estimated from the samples before this one since j's restart (sums with an exponential
+    # memory, a prior of ALT_PRIOR samples at a = 1): a non-anticipating estimate keeps every
+    # increment a likelihood ratio, so the threshold and its false-alarm rate stay (Lorden
+    # and Pollak). Not with another model in force: there v + a d mixes that change with
+    # j's (a = 1/2 of the opposite bias of the same sensor is the base model).
     lle = ll.copy()
     lle[c] = ref
+    if ms > 0 and c == b:
+        lo, hi, lam_s, prior = prm[P_SCALE_LO], prm[P_SCALE_HI], prm[P_FORGET], ALT_PRIOR
+        for j in range(M):
+            if j == c or prm[N_PRM + j] == 0.0:  # j in force, or not to be sized
+                continue
+            qv = 0.0
+            qq = 0.0
+            for a in range(ms):
+                dj = w[j, a] - w[c, a]
+                qv += dj * w[c, a]
+                qq += dj * dj
+            if qq > 0.0:
+                aj = (prior * qq - sz[0, j]) / (prior * qq + sz[1, j])
+                aj = min(max(aj, lo), hi)
+                lle[j] = ref - aj * qv - 0.5 * aj * aj * qq + aj * 0.5 * (logdet[c] - logdet[j])
+            sz[0, j] = lam_s * sz[0, j] + qv
+            sz[1, j] = lam_s * sz[1, j] + qq
+    # pairwise CUSUMs on the (sized) log-likelihoods
     for j in range(M):
         lj = lle[j]
         for i in range(M):
@@ -119,6 +146,8 @@ def advance(di, df, g, onset, post, G, e, e_on, ll, w, ms, logdet, t, prm, ev):
                 G[j, i] = 0.0
             g[j] = 0.0
             onset[j] = t
+            sz[0, j] = 0.0  # and its size estimate
+            sz[1, j] = 0.0
     # posterior with a Markov switching prior (probability p of a switch to each other
     # model per sample), floored, normalized; in probabilities: one exp per model
     switch_p = prm[P_SWITCH_P]
@@ -203,6 +232,7 @@ def advance(di, df, g, onset, post, G, e, e_on, ll, w, ms, logdet, t, prm, ev):
     g[:] = 0.0
     onset[:] = t
     G[:, :] = 0.0
+    sz[:, :] = 0.0
     df[Q_UNTIL] = t + prm[P_SETTLE]
     df[ALARM_SINCE] = math.inf
     df[V], df[V_ON], df[V_SINCE] = 0.0, t, math.inf
