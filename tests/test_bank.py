@@ -152,3 +152,24 @@ def test_bad_config():
         BankConfig(mode="ukf")
     with pytest.raises(ConfigError, match="hysteresis"):
         BankConfig(band_width=1.0, hysteresis=2.0)
+
+
+def test_dare_solutions_are_shared_by_identical_problems_only():
+    """The process-wide DARE cache is keyed by the problem itself: the same matrices give
+    the solution already found, any other problem its own (scipy's)."""
+    from scipy.linalg import solve_discrete_are
+
+    from kfbank.bank._bank import _dare
+
+    rng = np.random.default_rng(7)
+    A = 0.9 * np.eye(3) + 0.05 * rng.normal(size=(3, 3))
+    H, Q, R = rng.normal(size=(2, 3)), 0.1 * np.eye(3), np.eye(2)
+    P = _dare(A, H, Q, R)
+    assert _dare(A.copy(), H.copy(), Q.copy(), R.copy()) is P
+    np.testing.assert_allclose(P, solve_discrete_are(A.T, H.T, Q, R), rtol=1e-12, atol=1e-12)
+    A2 = A.copy()
+    A2[0, 0] += 1e-9
+    P2 = _dare(A2, H, Q, R)
+    assert P2 is not P
+    np.testing.assert_allclose(P2, solve_discrete_are(A2.T, H.T, Q, R), rtol=1e-12, atol=1e-12)
+    assert not P.flags.writeable  # shared: nobody may change it in place

@@ -31,6 +31,8 @@ def test_no_false_alarm_on_independent_nominal_running(tmp_path):
     (("sensor", "N2", -22.0, 41.77), "sensor_bias", "N2", -1),  # -3 sigma
     (("sensor", "T5", 6.2, 38.64), "sensor_bias", "T5", +1),  # +2 sigma: the bank's +5 sigma sized
     (("sensor", "Fn", -110.0, 40.05), "sensor_bias", "Fn", -1),  # -2 sigma
+    (("sensor", "T3", 36.0, 37.31), "sensor_bias", "T3", +1),  # +12 sigma, on a lagged sensor
+    (("sensor", "N1", -26.0, 40.2), "sensor_bias", "N1", -1),  # -10 sigma
     (("flowmeter", "Wf", 0.021, 39.23), "input_bias", "Wf", +1),  # 0.73 % of take-off fuel flow (the bank: 2 %)
     (("health", "lpt_flow", -3.0, 44.12), "health", "lpt_flow", -1),
     (("health", "fan_flow", -2.5, 36.58), "health", "fan_flow", -1),

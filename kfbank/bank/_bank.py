@@ -17,6 +17,7 @@ missing channels updates with the channels present; a gap predicts across it.
 """
 from __future__ import annotations
 
+import threading
 from collections import OrderedDict
 from dataclasses import dataclass
 from typing import NamedTuple, Sequence
@@ -38,6 +39,7 @@ INPUT_HOLDS = ("mean", "previous")
 
 _DARE_CACHE: OrderedDict[bytes, np.ndarray] = OrderedDict()
 DARE_CACHE_SIZE = 4096  # solutions kept (a 5-state solution is 200 bytes)
+_DARE_LOCK = threading.Lock()  # pipelines may run in threads of one process
 
 
 def _dare(Ad: np.ndarray, H: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -48,15 +50,17 @@ def _dare(Ad: np.ndarray, H: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.nda
     recording replayed) is solved once; a key is the problem itself, so a hit is always
     the right answer."""
     key = b"".join(np.ascontiguousarray(a, float).tobytes() + repr(a.shape).encode() for a in (Ad, H, Q, R))
-    P = _DARE_CACHE.get(key)
-    if P is None:
-        P = symmetrize(solve_discrete_are(Ad.T, H.T, Q, R))
-        P.setflags(write=False)
+    with _DARE_LOCK:
+        P = _DARE_CACHE.get(key)
+        if P is not None:
+            _DARE_CACHE.move_to_end(key)
+            return P
+    P = symmetrize(solve_discrete_are(Ad.T, H.T, Q, R))
+    P.setflags(write=False)
+    with _DARE_LOCK:
         _DARE_CACHE[key] = P
-        if len(_DARE_CACHE) > DARE_CACHE_SIZE:
+        while len(_DARE_CACHE) > DARE_CACHE_SIZE:
             _DARE_CACHE.popitem(last=False)
-    else:
-        _DARE_CACHE.move_to_end(key)
     return P
 
 

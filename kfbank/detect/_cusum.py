@@ -78,7 +78,7 @@ __all__ = ["UNEXPLAINED", "Detection", "Detector", "DetectorState", "threshold_f
 
 LOG_POST_FLOOR = math.log(1e-12)
 SWITCH_LOGPROB = math.log(1e-6)  # per-sample prior probability of a model switch
-PRIOR_SAMPLES = 10.0
+PRIOR_SAMPLES = 2.0
 SCALE_RANGE = (0.05, 20.0)
 INFLATION = 2.0  # the consistency test's alternative: innovation covariance INFLATION x S
 CHATTER_S = 10.0

@@ -89,8 +89,10 @@ def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, ms, logdet, t, prm, e
         if vc <= 0.0:
             vc = 0.0
             v_on = t
-        for k in range(M):  # each at its hypothesis' size (the in-force one too, if sized: that
-            nis_k = zz_c     # it fits again at a re-estimated size is no news)
+        # each hypothesis at its own size; the in-force one too when it is sized (that it
+        # fits again at a re-estimated size is no news)
+        for k in range(M):
+            nis_k = zz_c
             if k != c or c != b:
                 nis_k = 0.0
                 for a in range(ms):
