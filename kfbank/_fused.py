@@ -65,6 +65,7 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
     nb = np.empty(M, np.int64)
     nu_s = np.empty(m)
     scratch = scratch_for(tb)
+    base = int(prm[P_BASE])
     for k in range(k0, N):
         s = seqs[k]
         last = ctr[C_LAST]
@@ -135,8 +136,7 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
         code = advance(di, df, g, onset, post, G, e, e_on, sz, ll, wf, ms, ld, ts[k], prm, ev)
         c = di[ACTIVE]
         if resync:  # restart every alternative whose CUSUM restarted from the model in force
-            base = int(prm[P_BASE])  # (not the base model while another is in force: it sizes that one)
-            for q in range(M):
+            for q in range(M):  # (not the base model while another is in force: it sizes that one)
                 if q != c and g[q] == 0.0 and (q != base or c == base):
                     x[q, :] = x[c, :]
         ctr[C_LAST] = s

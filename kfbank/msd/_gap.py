@@ -657,14 +657,7 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
             return ww2 - float(beta @ Xw2), X2, Xw2
 
         for c in new:  # refine the change times of new steps and ramps around their knot
-            if c.shape in (STEP, RAMP):
-                def rss_at(tau, c=c):
-                    c.tau = float(tau)
-                    return refit(chosen)[0]
-
-                r = minimize_scalar(rss_at, bounds=(c.tau - grid_s, c.tau + grid_s), method="bounded",
-                                    options={"xatol": 1e-3})
-                c.tau = float(r.x)
+            _refine_tau(c, lambda: refit(chosen)[0], grid_s)
         # drop new terms that no longer pass after refinement (one at a time)
         while new:
             rss, X2, Xw2 = refit(chosen)
@@ -893,15 +886,23 @@ def _refine_rival(known, i, cj, args, sigs, w, fit, grid_s):
         b = np.linalg.solve(X2[:q, :q], y_c)
         return y_y - float(b @ y_c), b
 
-    if cj.shape in (STEP, RAMP):
-        def rss_at(tau):
-            cj.tau = float(tau)
-            return fit_swap()[0]
-
-        r = minimize_scalar(rss_at, bounds=(cj.tau - grid_s, cj.tau + grid_s), method="bounded",
-                            options={"xatol": 1e-3})
-        cj.tau = float(r.x)
+    _refine_tau(cj, lambda: fit_swap()[0], grid_s)
     return fit_swap()
+
+
+def _refine_tau(c: _Cand, rss, grid_s: float) -> None:
+    """The change time of a step or ramp candidate refined continuously: ``c.tau`` set to
+    the minimizer of ``rss()`` (the sum of squares with c at its current tau) within
+    +-grid_s of the coarse knot (bounded scalar minimization). Other shapes: unchanged."""
+    if c.shape not in (STEP, RAMP):
+        return
+
+    def rss_at(tau):
+        c.tau = float(tau)
+        return rss()
+
+    r = minimize_scalar(rss_at, bounds=(c.tau - grid_s, c.tau + grid_s), method="bounded", options={"xatol": 1e-3})
+    c.tau = float(r.x)
 
 
 def _look_alikes(known, library, args, sigs, w, fit, grid_s) -> dict[int, dict]:
