@@ -11,6 +11,7 @@ import tempfile
 from pathlib import Path
 
 from kfbank import KfbankError
+from kfbank.msd import CRITERIA
 
 __all__ = ["main"]
 
@@ -139,7 +140,7 @@ def _cmd_recover(args) -> int:
 def _cmd_msd(args) -> int:
     from .msd import run_msd
 
-    rep = run_msd(args.file, args.out, alpha=args.alpha, model_path=args.model)
+    rep = run_msd(args.file, args.out, alpha=args.alpha, criterion=args.criterion, model_path=args.model)
     if not rep["effects"]:
         print(f"{args.file}: no effect found; report in {args.out}/report.md")
     for e in rep["effects"]:
@@ -229,6 +230,10 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("msd", help="the gap workflow: what the model is missing, and the gap before/after")
     s.add_argument("file", help=".mcap recording with /samples (its /truth is never read)")
     s.add_argument("--out", required=True, help="output directory (report.json, report.md, model.json)")
+    s.add_argument("--criterion", default="f", choices=CRITERIA,
+                   help="what a term must do to enter: f (partial F test at --alpha, the default), bic, aic, pse "
+                        "(the seed's prediction error), pse-holdout (prediction error on held-out blocks); "
+                        "aic and pse admit spurious terms at thousands of samples")
     s.add_argument("--alpha", type=float, default=1e-6, help="entry level of the F test (default 1e-6)")
     s.add_argument("--model", help="start from this model file (a model.json of an earlier run; default: the "
                                    "reference engine)")

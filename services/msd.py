@@ -35,7 +35,8 @@ def load_arrays(path, model):
     return t, u, y, float(np.round(np.median(dts), 9))
 
 
-def run_msd(path, out_dir, *, alpha: float = 1e-6, grid_s: float = 10.0, model_path=None) -> dict:
+def run_msd(path, out_dir, *, alpha: float = 1e-6, criterion: str = "f", grid_s: float = 10.0,
+            model_path=None) -> dict:
     """The gap workflow on a recording, from the reference engine or from a model file
     (an earlier run's model.json: its terms are kept and written again with the new ones)."""
     model = load_model(model_path) if model_path else Turbofan()
@@ -45,7 +46,7 @@ def run_msd(path, out_dir, *, alpha: float = 1e-6, grid_s: float = 10.0, model_p
     except OSError as exc:
         raise KfbankError(f"cannot create {out}: {exc.strerror}") from None
     t, u, y, dt = load_arrays(path, model)
-    result = analyze(model, t, u, y, dt=dt, alpha=alpha, grid_s=grid_s)
+    result = analyze(model, t, u, y, dt=dt, alpha=alpha, criterion=criterion, grid_s=grid_s)
     rep = result.to_dict()
     rep["recording"] = str(path)
     rep["model"] = {"name": model.name, "digest": model.digest()}
@@ -88,6 +89,9 @@ def run_msd(path, out_dir, *, alpha: float = 1e-6, grid_s: float = 10.0, model_p
     for ch, g in rep["gap"].items():
         lines.append(f"| {ch} | {g['before']:.4g} | {g['after']:.4g} | {g['output_error_before']:.4g} "
                      f"| {g['output_error_after']:.4g} |")
+    sel = rep["selection"]
+    lines += ["", f"Selection: criterion `{sel['criterion']}`" + (f" at level {sel['alpha']:g}" if sel["alpha"] else "")
+              + f" (partial F to enter and to stay: {sel['entry_f']:.3g}); {rep['candidates']} candidate terms."]
     v = rep["validation"]
     lines += ["", f"Validation segment {v['t_start']} .. {v['t_end']} s (not used for fitting); "
                   f"whiteness of the residual (Ljung-Box p): {v['whiteness_p']:.3f}."]
@@ -135,6 +139,8 @@ def write_plots(result, directory: Path) -> list[Path]:
         for key in ("aic", "bic"):
             ax.plot(k, [r[key] for r in result.path], "o-", label=key.upper())
         ax.plot(k, [r["n"] * math.log(r["pse"]) for r in result.path], "^-", label="n ln PSE")
+        if "pse_holdout" in result.path[0]:
+            ax.plot(k, [r["n"] * math.log(r["pse_holdout"]) for r in result.path], "v-", label="n ln PSE held out")
         ax2 = ax.twinx()
         ax2.semilogy(k, [r["f_enter"] for r in result.path], "s--", color="gray", label="F to enter")
         ax.set_xlabel("number of terms")

@@ -74,13 +74,19 @@ def _health(name):
     return np.array([p["L"]["N1"], p["L"]["N2"]]), np.array([p["M"].get(o, 0.0) for o in OUT])
 
 
-def stand_run(T, dt, seed, change=None):
+def stand_run(T, dt, seed, change=None, effects=()):
     """A stand run of T seconds as another implementation of ENGINE.md would make it:
     dwell levels of fuel flow with a small excitation, the fuel valve (lag 0.1 s, rate
     limit 2.25 lbm/s^2) by Euler, the engine by the explicit midpoint rule on 5 substeps,
     process noise after each sample, sensor and flowmeter noise (ENGINE.md's table).
     change: (kind, target, size, t_on), kind "sensor", "flowmeter" or "health" (size in
-    the reading's units, lbm/s, or percent). Returns (Wf measured (K,), y (K, 8))."""
+    the reading's units, lbm/s, or percent).
+    effects: what a model could be missing, each a tuple: ("step", spool, size, t_on) and
+    ("ramp", spool, slope, t_on) add to d(N1)/dt (spool 0) or d(N2)/dt (spool 1) in rpm/s;
+    ("poly", spool, fn) adds fn(N1, N2, Wf) there; ("health_ramp", name, percent per s,
+    t_on); ("scale", output, factor, t_on) multiplies the reading by 1 + factor;
+    ("lag", output, tau) gives a temperature sensor the time constant tau (s).
+    Returns (Wf measured (K,), y (K, 8))."""
     rng = np.random.default_rng(seed)
     eng = IndependentEngine()
     K = int(round(T / dt))
@@ -93,6 +99,11 @@ def stand_run(T, dt, seed, change=None):
     cmd += 0.02 * np.sin(2 * np.pi * 0.31 * t) + 0.015 * np.sin(2 * np.pi * 1.7 * t)
     kind, target, size, t_on = change if change else (None, None, 0.0, np.inf)
     L, Mh = _health(target) if kind == "health" else (np.zeros(2), np.zeros(8))
+    ramp_dirs = {e[1]: _health(e[1]) for e in effects if e[0] == "health_ramp"}
+    taus = np.array([0.7, 0.7, 0.7])  # T25, T3, T5 sensors
+    for e in effects:
+        if e[0] == "lag":
+            taus[["T25", "T3", "T5"].index(e[1])] = e[2]
     z = np.array([2400.0, 9500.0, 500.0, 700.0, 1000.0])
     for _ in range(4000):  # settle at the first fuel flow
         z = z + 0.005 * eng.deriv(z, cmd[0])
@@ -102,18 +113,36 @@ def stand_run(T, dt, seed, change=None):
     sig = np.array([SIGMA[o] for o in OUT])
     for k in range(K):
         dh = size if (kind == "health" and t[k] >= t_on) else 0.0
+        extra = np.zeros(2)
+        for e in effects:
+            if e[0] == "step" and t[k] >= e[3]:
+                extra[e[1]] += e[2]
+            elif e[0] == "ramp" and t[k] >= e[3]:
+                extra[e[1]] += e[2] * (t[k] - e[3])
+            elif e[0] == "health_ramp" and t[k] >= e[3]:
+                L, Mh = ramp_dirs[e[1]]
+                dh = e[2] * (t[k] - e[3])
+        polys = [e for e in effects if e[0] == "poly"]
 
         def deriv(zz, wf):
             d = eng.deriv(zz, wf)
+            # the sensors lag the true temperature with their own time constants
+            d[2:] = d[2:] * 0.7 / taus
             if dh:
                 d[:2] += L * dh
-                d[2:] += np.array([Mh[3], Mh[5], Mh[6]]) * dh / 0.7
+                d[2:] += np.array([Mh[3], Mh[5], Mh[6]]) * dh / taus
+            d[:2] += extra
+            for e in polys:
+                d[e[1]] += e[2](zz[0], zz[1], wf)
             return d
 
         y = eng.outputs(z, valve) + Mh * dh
         y[3], y[5], y[6] = z[2], z[3], z[4]
         if kind == "sensor" and t[k] >= t_on:
             y[OUT.index(target)] += size
+        for e in effects:
+            if e[0] == "scale" and t[k] >= e[3]:
+                y[OUT.index(e[1])] *= 1.0 + e[2]
         ys[k] = y + rng.normal(0.0, sig)
         us[k] = valve + rng.normal(0.0, 0.0029) + (size if kind == "flowmeter" and t[k] >= t_on else 0.0)
         for _ in range(n):

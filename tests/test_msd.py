@@ -100,6 +100,24 @@ def test_msd_command_on_the_shipped_recording(tmp_path):
     assert 0 <= dets[0]["t_detect"] - 47.31 < 0.5
 
 
+def test_msd_command_with_the_held_out_prediction_error_as_criterion(tmp_path):
+    """--criterion pse-holdout: the selection fits leave out every fourth 5 s block and
+    the path is cut at its least error on them; the report says which criterion chose."""
+    r = run_cli("msd", str(ROOT / "recordings" / "hidden-power-extraction.mcap"), "--out", str(tmp_path),
+                "--criterion", "pse-holdout", timeout=600)
+    assert r.returncode == 0, r.stderr
+    import json
+
+    rep = json.loads((tmp_path / "report.json").read_text())
+    assert rep["selection"] == {"criterion": "pse-holdout", "alpha": None, "entry_f": 2.0}
+    # the step is named at its time (a criterion that lets a term stay at F > 2 may name a
+    # small step beside it: PSE-type criteria overfit at thousands of samples)
+    assert ("d(N2)/dt", "step", "step(t-47.31)") in [(e["equation"], e["kind"], e["term"]) for e in rep["effects"]]
+    path = rep["path"]
+    assert path and all(r["pse_holdout"] > 0 for r in path)
+    assert "criterion `pse-holdout`" in (tmp_path / "report.md").read_text()
+
+
 def test_a_ramp_degradation_along_one_health_direction():
     from kfbank.models import Hypothesis
     from kfbank.sim import Change
@@ -228,6 +246,44 @@ def test_best_subset_by_branch_and_bound_matches_stepwise_and_brute_force():
     assert sel == brute[1] and crit == pytest.approx(brute[0], rel=1e-12)
     assert visited < 2 ** p  # the bound cut branches
     assert tuple(sorted(stepwise(XtX, Xty, yty, N, alpha=1e-6).selected)) == sel == (2, 4, 9)
+
+
+def test_the_criteria_at_twenty_thousand_samples_aic_and_pse_overfit_f_and_bic_do_not():
+    """100 candidates, 3 true terms, N = 20,000, five seeds: the F test at a small alpha and
+    BIC select the true terms (at most one spurious term in all); AIC and the seed's PSE
+    (a term enters at F > 2) admit several in every seed. The held-out PSE on the path is
+    the prediction error of each step's fit on rows left out of it, and "pse-holdout"
+    keeps the path up to its least."""
+    spurious = {"f": 0, "bic": 0}
+    for seed in range(5):
+        rng = np.random.default_rng(40 + seed)
+        N, p = 20000, 100
+        X = rng.normal(size=(N, p))
+        beta = np.zeros(p)
+        beta[[11, 50, 83]] = [0.1, -0.08, 0.06]
+        y = X @ beta + rng.normal(size=N)
+        held = np.arange(N) % 4 == 3
+        Xa, ya, Xb, yb = X[~held], y[~held], X[held], y[held]
+        args = (Xa.T @ Xa, Xa.T @ ya, float(ya @ ya), len(ya))
+        hold = (Xb.T @ Xb, Xb.T @ yb, float(yb @ yb), len(yb))
+        got = {c: stepwise(*args, criterion=c, max_terms=15, holdout=hold)
+               for c in ("f", "bic", "aic", "pse", "pse-holdout")}
+        for c in spurious:
+            assert {11, 50, 83} <= set(got[c].selected), (seed, c, got[c].selected)
+            spurious[c] += len(got[c].selected) - 3
+        assert len(got["aic"].selected) - 3 >= 4 and len(got["pse"].selected) - 3 >= 4, seed
+        for r in got["aic"].path:  # each step's held-out error, computed here from the rows
+            idx = r["selected"]
+            b = np.linalg.lstsq(Xa[:, idx], ya, rcond=None)[0]
+            assert r["pse_holdout"] == pytest.approx(float(np.mean((yb - Xb[:, idx] @ b) ** 2)), rel=1e-9)
+        best = min(got["pse-holdout"].path, key=lambda r: r["pse_holdout"])
+        assert sorted(got["pse-holdout"].selected) == sorted(best["selected"])
+        assert {11, 50, 83} <= set(got["pse-holdout"].selected)
+    assert spurious["f"] <= 1 and spurious["bic"] <= 1, spurious
+    with pytest.raises(ValueError, match="criterion"):
+        stepwise(*args, criterion="cp")
+    with pytest.raises(ValueError, match="held-out"):
+        stepwise(*args, criterion="pse-holdout")
 
 
 def test_selection_does_not_depend_on_the_units_of_data_or_candidates():

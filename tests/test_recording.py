@@ -132,6 +132,8 @@ def test_shipped_recordings_are_small_and_complete():
     (["replay", "/no/such.mcap"], "cannot read /no/such.mcap"),
     (["msd", "/no/such.mcap", "--out", "{tmp}/o"], "cannot read /no/such.mcap"),
     (["msd", "{root}/recordings/sensor-bias.mcap", "--out", "/proc/nope/o"], "cannot create /proc/nope/o"),
+    (["msd", "{root}/recordings/sensor-bias.mcap", "--out", "{tmp}/o", "--criterion", "cp"],
+     "argument --criterion: invalid choice: 'cp'"),
     (["inspect", "{root}/README.md"], "not a readable MCAP file"),
     (["teststand", "--scenario", "sensor-bias", "--speed", "0"], "--speed must be > 0"),
     (["node", "--rerun", "bogus"], "rerun must be off"),

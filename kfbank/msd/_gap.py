@@ -35,8 +35,8 @@ from ..bank import Bank
 from ..models._discretize import zoh
 from ..models._hypotheses import Hypothesis
 from ..models._protocol import rk4_predict
-from ._regress import _partialled, best_subset, stepwise
-from ._sensitivity import RAMP, SIGNAL, STEP, forcing_series, signatures
+from ._regress import CRITERIA, _partialled, best_subset, entry_penalty, stepwise
+from ._sensitivity import RAMP, SIGNAL, STEP, forcing_series, signatures, signatures_split
 
 __all__ = ["Effect", "GapReport", "analyze", "effect_hypotheses"]
 
@@ -81,10 +81,12 @@ class GapReport:
     candidates: int = 0
     series: dict = field(default_factory=dict, repr=False)  # arrays for plots; not in to_dict
     disagreement: dict = field(default_factory=dict)
+    selection: dict = field(default_factory=dict)  # the criterion and its level
 
     def to_dict(self) -> dict:
         return {"effects": [e.to_dict() for e in self.effects], "gap": self.gap, "validation": self.validation,
-                "disagreement": self.disagreement, "path": list(self.path), "candidates": self.candidates}
+                "disagreement": self.disagreement, "path": list(self.path), "candidates": self.candidates,
+                "selection": self.selection}
 
 
 @dataclass(eq=False)  # candidates are compared by identity
@@ -605,8 +607,16 @@ class _Known:
         return (rk4_predict(forced, x, uh, self.p0, h, h) - rk4_predict(f, x, uh, self.p0, h, h))[0]
 
 
-def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fit_fraction: float = 0.7,
-            max_terms: int = 6, rounds: int = 3, max_swaps: int = 3, max_polish: int = 6,
+HOLDOUT_BLOCK_S = 5.0  # criterion "pse-holdout": every HOLDOUT_EVERY-th block of the fit segment is
+HOLDOUT_EVERY = 4  # held out of the selection's fits and scores them
+
+
+def _holdout_mask(t, dt):
+    return (np.floor((t - t[0]) / HOLDOUT_BLOCK_S + 1e-9).astype(int) % HOLDOUT_EVERY) == HOLDOUT_EVERY - 1
+
+
+def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, criterion: str = "f",
+            fit_fraction: float = 0.7, max_terms: int = 6, rounds: int = 3, max_swaps: int = 3, max_polish: int = 6,
             startup_s: float = STARTUP_S) -> GapReport:
     """Find the terms the model is missing (see the module docstring). The first
     ``startup_s`` seconds are not fitted: the filter starts from the first readings, which
@@ -617,7 +627,15 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
     does not leave a residue that looks like other terms) and adds new terms if any pass.
     Then, on the settled set: corrections until they are small, terms that no longer
     pass dropped, each found term tested against its look-alikes (``_swap``, at most
-    ``max_swaps`` exchanges), and the final fit through the filter (``_exact_fit``)."""
+    ``max_swaps`` exchanges), and the final fit through the filter (``_exact_fit``).
+
+    ``criterion`` (``CRITERIA``): what a term must do to enter and to stay: "f" (partial F
+    test at level ``alpha``, the default; with "bic" the one that does not overfit at
+    thousands of samples), "aic", "pse" (the seed's), "pse-holdout" (the selection's
+    fits leave out every fourth 5 s block of the fit segment and its path is cut where
+    the prediction error on those blocks is least; 2 as the F to stay, as AIC)."""
+    if criterion not in CRITERIA:
+        raise ValueError(f"criterion must be one of {', '.join(CRITERIA)}, got {criterion!r}")
     t, u, y = np.asarray(t, float), np.asarray(u, float), np.asarray(y, float)
     N, m = y.shape
     k_fit = int(N * fit_fraction)
@@ -640,12 +658,19 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
         fit, val = _segments(valid, k_fit, k_start)
         args = (t, dt, bidx, A, G, H, K, W)
         cands = [c for c, _ in known] + library
-        XtX, Xtw, wtw, n_obs = signatures(*args, *_pack(cands), sigs, w, fit)
-        res = stepwise(XtX, Xtw, wtw, n_obs, alpha=alpha, max_terms=max_terms, include=tuple(range(len(known))),
-                       groups=_poly_families(cands, len(known)), required_by=_required_by(cands))
+        sel_kw = dict(alpha=alpha, max_terms=max_terms, include=tuple(range(len(known))), criterion=criterion,
+                      groups=_poly_families(cands, len(known)), required_by=_required_by(cands))
+        if criterion == "pse-holdout":
+            held = _holdout_mask(t, dt)
+            tr, ho = signatures_split(*args, *_pack(cands), sigs, w, [fit & ~held, fit & held])
+            XtX, Xtw, wtw, n_obs = (a + b for a, b in zip(tr, ho))
+            res = stepwise(*tr, holdout=ho, **sel_kw)
+        else:
+            XtX, Xtw, wtw, n_obs = signatures(*args, *_pack(cands), sigs, w, fit)
+            res = stepwise(XtX, Xtw, wtw, n_obs, **sel_kw)
         if _round == 0:
             path = res.path
-        f_crit = stats.f.isf(alpha, 1, max(n_obs - max_terms - 1, 1))
+        f_crit = entry_penalty(criterion, alpha, n_obs, max_terms)
         selected = _exhaustive_poly(cands, res.selected, len(known), XtX, Xtw, wtw, n_obs, f_crit)
         new = [cands[i] for i in selected if i >= len(known)]
         chosen = [c for c, _ in known] + new
@@ -787,7 +812,8 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, fi
             gap[o]["output_error_after"] = float(np.sqrt(np.mean((y[ok, j] - oe_after[ok, j]) ** 2)))
     series = {"t": t, "before": w_before, "after": w_after, "channels": outs,
               "sd": 1.0 / np.array([W[bidx, j, j] for j in range(m)]).T}
-    return GapReport(tuple(effects), gap, validation, path, len(library), series, disagreement)
+    selection = {"criterion": criterion, "alpha": alpha if criterion == "f" else None, "entry_f": f_crit}
+    return GapReport(tuple(effects), gap, validation, path, len(library), series, disagreement, selection)
 
 
 def _exact_fit(model, cs, theta, t, u, y, dt, fit, w, se, *, iters: int = 2):

@@ -10,7 +10,27 @@ import numpy as np
 from scipy import stats
 from scipy.linalg import solve_triangular
 
-__all__ = ["StepwiseResult", "ar_prewhiten", "best_subset", "stepwise"]
+__all__ = ["CRITERIA", "StepwiseResult", "ar_prewhiten", "best_subset", "entry_penalty", "stepwise"]
+
+# selection criteria: "f" (a partial F test at level alpha, the default), "bic", "aic",
+# "pse" (the seed's prediction error, sigma^2 known) and "pse-holdout" (the prediction
+# error on rows held out of the fit: the path is taken as far as AIC would, then cut
+# where the held-out error is least)
+CRITERIA = ("f", "bic", "aic", "pse", "pse-holdout")
+
+
+def entry_penalty(criterion: str, alpha: float, n_obs: int, max_terms: int, q: int = 1) -> float:
+    """The partial F (per degree of freedom, q terms entered at once) a move must reach to
+    lower the criterion: F's critical value at ``alpha``; ln n for BIC (a term lowers
+    n ln(RSS/n) + k ln n when RSS falls by more than ln n residual variances); 2 for AIC and
+    PSE (and for the path of the held-out PSE, which is then cut)."""
+    if criterion == "f":
+        return float(stats.f.isf(alpha, q, max(n_obs - max_terms - 1, 1)))
+    if criterion == "bic":
+        return math.log(n_obs)
+    if criterion in ("aic", "pse", "pse-holdout"):
+        return 2.0
+    raise ValueError(f"criterion must be one of {', '.join(CRITERIA)}, got {criterion!r}")
 
 
 @dataclass(frozen=True)
@@ -61,9 +81,11 @@ def _fit(XtX, Xty, idx):
 
 def stepwise(XtX: np.ndarray, Xty: np.ndarray, yty: float, n_obs: int, *, alpha: float = 1e-6,
              max_terms: int = 12, sigma2: float | None = None, include: tuple[int, ...] = (),
-             groups: tuple[tuple[int, ...], ...] = (), required_by: dict | None = None) -> StepwiseResult:
+             groups: tuple[tuple[int, ...], ...] = (), required_by: dict | None = None, criterion: str = "f",
+             holdout: tuple | None = None) -> StepwiseResult:
     """Forward stepwise selection by partial F (ranked by F, not p-value), each entry
-    tested at level ``alpha``, with a backward removal check after every entry.
+    tested against the ``criterion``'s penalty (``entry_penalty``: at level ``alpha`` for
+    the F test), with a backward removal check after every entry.
 
     ``sigma2``: known noise variance (1 for whitened innovations); else estimated.
     ``include``: terms kept in the model from the start (never removed).
@@ -72,15 +94,20 @@ def stepwise(XtX: np.ndarray, Xty: np.ndarray, yty: float, n_obs: int, *, alpha:
     freedom; single terms and groups are then ranked by the log of the F tail
     probability (``scipy.stats.f.logsf``: no underflow), which orders single terms by F.
     ``required_by``: term -> the terms that need it (a polynomial's lower orders): the
-    backward check does not drop a term while one that needs it is in."""
+    backward check does not drop a term while one that needs it is in.
+    ``holdout``: (X'X, X'y, y'y, n) of rows held out of the fit; each path step then
+    carries its held-out prediction error ``pse_holdout`` (RSS on those rows of the
+    step's fit, over n), and ``criterion="pse-holdout"`` (which needs it) keeps the path's
+    terms up to its least held-out error."""
+    if criterion == "pse-holdout" and holdout is None:
+        raise ValueError("criterion 'pse-holdout' needs the held-out cross products (holdout=...)")
     sel: list[int] = list(include)
     rss = yty
     if sel:
         beta, _ = _fit(XtX, Xty, sel)
         rss = yty - float(beta @ Xty[sel])
     path = []
-    dof_c = max(n_obs - max_terms - 1, 1)
-    f_crit = stats.f.isf(alpha, 1, dof_c)
+    f_crit = entry_penalty(criterion, alpha, n_obs, max_terms)
     diag = np.diag(XtX).copy()
     moves = [tuple(g) for g in groups]
     for _ in range(max_terms - len(sel)):
@@ -115,7 +142,7 @@ def stepwise(XtX: np.ndarray, Xty: np.ndarray, yty: float, n_obs: int, *, alpha:
             s2 = sigma2 if sigma2 is not None else max(r / dof, 1e-300)
             q = len(add)
             f = (rss - r) / (q * s2)
-            if f < stats.f.isf(alpha, q, dof_c):
+            if f < entry_penalty(criterion, alpha, n_obs, max_terms, q):
                 continue
             score = log_tail(f, q, dof)
             if score < best_score:
@@ -145,6 +172,7 @@ def stepwise(XtX: np.ndarray, Xty: np.ndarray, yty: float, n_obs: int, *, alpha:
             sel.pop(worst)
             beta, _ = _fit(XtX, Xty, sel)
             rss = yty - float(beta @ Xty[sel])
+        path[-1]["selected"] = list(sel)
     # the seed's prediction error PSE = (RSS + 2 sigma^2 k) / n along the path, sigma^2
     # known or the residual variance of the largest model on it
     if path:
@@ -152,6 +180,21 @@ def stepwise(XtX: np.ndarray, Xty: np.ndarray, yty: float, n_obs: int, *, alpha:
         for r in path:
             r["pse"] = (r["rss"] + 2.0 * s2p * r["k"]) / n_obs
             r["n"] = n_obs
+    if holdout is not None:
+        Xh, yh, yyh, nh = holdout
+
+        def pse_h(idx):
+            if not idx:
+                return yyh / nh
+            beta, _ = _fit(XtX, Xty, idx)
+            return float(yyh - 2.0 * beta @ yh[idx] + beta @ Xh[np.ix_(idx, idx)] @ beta) / nh
+
+        for r in path:
+            r["pse_holdout"] = pse_h(r["selected"])
+        if criterion == "pse-holdout":
+            best = min([(pse_h(list(include)), list(include))] + [(r["pse_holdout"], r["selected"]) for r in path],
+                       key=lambda c: c[0])[1]
+            sel = list(best)
     if not sel:
         return StepwiseResult((), np.zeros(0), np.zeros(0), np.zeros(0), yty, n_obs, tuple(path), True,
                               "no candidate enters")

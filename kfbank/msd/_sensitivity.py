@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["signatures"]
+__all__ = ["signatures", "signatures_split"]
 
 STEP, RAMP, SIGNAL = 0, 1, 2
 
@@ -88,23 +88,31 @@ def signatures(t, dt, band, A, G, H, K, W, fvec, hvec, kind, tau, sig_idx, signa
     """Cross products of the whitened signatures with themselves and with the whitened
     innovations ``w`` (N, m): (XtX (p, p), Xtw (p,), wtw, n_obs). Rows where ``valid`` is
     False (the first sample, dropouts) are left out of the sums (the recursion runs on)."""
+    return signatures_split(t, dt, band, A, G, H, K, W, fvec, hvec, kind, tau, sig_idx, signals, w, [valid],
+                            block=block)[0]
+
+
+def signatures_split(t, dt, band, A, G, H, K, W, fvec, hvec, kind, tau, sig_idx, signals, w, masks, *,
+                     block: int = 400):
+    """``signatures`` summed over each of several row masks from one run of the
+    recursion: a list of (XtX, Xtw, wtw, n_obs), one per mask."""
     N = len(t)
     p, n = fvec.shape
     m = H.shape[1]
     e = np.zeros((p, n))
-    XtX = np.zeros((p, p))
-    Xtw = np.zeros(p)
-    wtw = 0.0
-    n_obs = 0
+    sums = [[np.zeros((p, p)), np.zeros(p), 0.0, 0] for _ in masks]
     for k0 in range(0, N, block):
         k1 = min(N, k0 + block)
         out = np.empty((p, (k1 - k0) * m))
         _block(k0, k1, t, dt, band, A, G, H, K, W, fvec, hvec, kind, tau, sig_idx, signals, e, out)
-        keep = np.repeat(valid[k0:k1], m)
-        Z = out[:, keep]
-        wz = w[k0:k1].reshape(-1)[keep]
-        XtX += Z @ Z.T
-        Xtw += Z @ wz
-        wtw += float(wz @ wz)
-        n_obs += int(keep.sum())
-    return XtX, Xtw, wtw, n_obs
+        for acc, mask in zip(sums, masks):
+            keep = np.repeat(mask[k0:k1], m)
+            if not keep.any():
+                continue
+            Z = out[:, keep]
+            wz = w[k0:k1].reshape(-1)[keep]
+            acc[0] += Z @ Z.T
+            acc[1] += Z @ wz
+            acc[2] += float(wz @ wz)
+            acc[3] += int(keep.sum())
+    return [tuple(a) for a in sums]
