@@ -58,7 +58,7 @@ def run_msd(path, out_dir, *, alpha: float = 1e-6, criterion: str = "f", grid_s:
     kept = list(getattr(model, "terms", []))
     augmented = {"base": base.name, "base_digest": base.digest(),
                  "terms": kept + [{k: e[k] for k in ("equation", "kind", "term", "coefficient", "unit", "t_change",
-                                                     "monomials") if k in e} for e in rep["effects"]],
+                                                     "monomials", "variable", "knots") if k in e} for e in rep["effects"]],
                  "hypotheses": hypotheses_to_data(model.default_hypotheses() + found)["hypotheses"]}
     rep["hypotheses_added"] = [h.name for h in found]
     (out / "report.json").write_text(json.dumps(rep, indent=1) + "\n")

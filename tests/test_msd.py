@@ -193,6 +193,24 @@ def test_a_polynomial_term_in_a_spool_equation():
     assert rep.gap["N2"]["after"] < 0.85 * rep.gap["N2"]["before"]
 
 
+def test_a_local_nonlinearity_is_named_as_a_b_spline_with_its_knots():
+    """-200 rpm/s times a cubic B-spline of N2 on knots 12900..13900 rpm in d(N2)/dt (the
+    candidates' knots are a coarse grid over the recorded range, 503 rpm apart): named
+    as a spline of N2 in that equation, its knots refined onto the truth's, the size
+    inside its interval (the knots' uncertainty included), the N2 gap smaller."""
+    term = Term("d(N2)/dt", "spline", -200.0, 0.0, variable="N2", knots=(12900.0, 13150.0, 13400.0, 13650.0, 13900.0))
+    rep = _run([term])
+    assert [(e.equation, e.kind) for e in rep.effects] == [("d(N2)/dt", "spline")], rep.effects
+    e = rep.effects[0]
+    var, kn = e.spline
+    assert var == "N2" and e.term == f"bspline3(N2; {kn[0]:.6g}, {kn[-1]:.6g})" and e.unit == "rpm/s"
+    assert abs(kn[2] - 13400.0) < 100.0 and abs((kn[4] - kn[0]) - 1000.0) < 200.0, kn
+    assert e.ci95[0] <= -200.0 <= e.ci95[1], e
+    assert rep.gap["N2"]["after"] < 0.9 * rep.gap["N2"]["before"]
+    d = e.to_dict()
+    assert d["variable"] == "N2" and d["knots"] == list(kn)
+
+
 def _interaction():
     term = Term("d(N1)/dt", "poly", 30.0, 0.0, powers={"N1": 1, "Wf": 1}, center={"N1": 3500.0, "Wf": 1.2},
                 scale={"N1": 500.0, "Wf": 0.5})
@@ -337,7 +355,7 @@ def test_a_sensor_lag_mismatch():
 
 
 def test_the_model_file_loads_as_a_model_with_its_terms():
-    """model.json is data: the base plus structural terms (polynomial, lag, scale); the
+    """model.json is data: the base plus structural terms (polynomial, spline, lag, scale); the
     augmented model's Jacobians are its own derivatives; bad files are refused by name."""
     import json
 
@@ -354,28 +372,34 @@ def test_the_model_file_loads_as_a_model_with_its_terms():
                        {"powers": {}, "coefficient": -5760.0}]},
         {"equation": "d(N1)/dt", "kind": "poly", "term": "N1*Wf", "coefficient": 0.12,
          "monomials": [{"powers": {"N1": 1, "Wf": 1}, "coefficient": 0.12}]},
+        {"equation": "d(N1)/dt", "kind": "spline", "term": "bspline3(N2; 13300, 14100)", "coefficient": -90.0,
+         "variable": "N2", "knots": [13300, 13500, 13700, 13900, 14100]},
         {"equation": "T5", "kind": "lag", "term": "lag(T5)", "coefficient": 0.3},
         {"equation": "Ps3", "kind": "scale", "term": "Ps3", "coefficient": 0.01},
         {"equation": "d(N2)/dt", "kind": "step", "term": "step(t-47.31)", "coefficient": -150.0, "t_change": 47.31}]}
     m = model_from_data(data)
-    assert m.name == base.name + "+4terms" and m.digest() != base.digest()
+    assert m.name == base.name + "+5terms" and m.digest() != base.digest()
     rng = np.random.default_rng(0)
     x = np.tile(base.equilibrium(1.6), (3, 1)) + rng.normal(0, [30, 60, 5, 5, 5], (3, 5))
+    x[:, 1] = [13350.0, 13640.0, 14000.0]  # inside the spline's knots: its first, second and fourth piece
     u = np.full((3, 1), 1.6) + rng.normal(0, 0.05, (3, 1))
     p = np.zeros((3, 19))
     f0, f1 = base.f(x, u, p), m.f(x, u, p)
     np.testing.assert_allclose(f1[:, 1] - f0[:, 1], -4e-5 * x[:, 1] ** 2 + 0.96 * x[:, 1] - 5760.0, rtol=1e-12)
-    np.testing.assert_allclose(f1[:, 0] - f0[:, 0], 0.12 * x[:, 0] * u[:, 0], rtol=1e-12)
+    s_ = (x[:, 1] - 13300.0) / 200.0  # the uniform cubic B-spline, written out piece by piece
+    bsp = np.select([s_ < 1, s_ < 2, s_ < 3, s_ < 4], [s_ ** 3, -3 * s_ ** 3 + 12 * s_ ** 2 - 12 * s_ + 4,
+                                                      3 * s_ ** 3 - 24 * s_ ** 2 + 60 * s_ - 44, (4 - s_) ** 3]) / 6
+    np.testing.assert_allclose(f1[:, 0] - f0[:, 0], 0.12 * x[:, 0] * u[:, 0] - 90.0 * bsp, rtol=1e-12)
     np.testing.assert_allclose(f1[:, 4], f0[:, 4] * 0.7 / 1.0, rtol=1e-12)  # T5 sensor: tau 0.7 + 0.3 s
     np.testing.assert_allclose(m.h(x, u, p)[:, 4], 1.01 * base.h(x, u, p)[:, 4], rtol=1e-12)
     Fx, Fu, Hx, Hu = m.jacobians(x, u, p)
     lag = np.array([1, 1, 1, 1, 0.7])  # the lag scales the T5 sensor's row
 
-    def g(xx, uu):  # the augmented model without its polynomials
+    def g(xx, uu):  # the augmented model without its polynomials and spline
         return base.f(xx, uu, p) * lag
 
     bFx, bFu = base.jacobians(x, u, p)[:2]
-    for i in range(5):  # the polynomials' derivatives by central differences
+    for i in range(5):  # the polynomials' and the spline's derivatives by central differences
         d = np.zeros(5)
         d[i] = 1e-3
         num = (m.f(x + d, u, p) - m.f(x - d, u, p) - g(x + d, u) + g(x - d, u)) / 2e-3
@@ -383,11 +407,16 @@ def test_the_model_file_loads_as_a_model_with_its_terms():
     num_u = (m.f(x, u + 1e-5, p) - m.f(x, u - 1e-5, p) - g(x, u + 1e-5) + g(x, u - 1e-5)) / 2e-5
     np.testing.assert_allclose(Fu[:, :, 0] - bFu[:, :, 0] * lag, num_u, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(Fx[:, 0, 0] - bFx[:, 0, 0], 0.12 * u[:, 0])  # d(0.12 N1 Wf)/dN1
+    assert np.all(np.abs(Fx[:, 0, 1] - bFx[:, 0, 1]) > 1e-3)  # the spline's slope in N2 is there
     np.testing.assert_allclose(Hx[:, 4], 1.01 * base.jacobians(x, u, p)[2][:, 4])
     bad = [({"base": "other"}, "unknown base model"), ({"base": base.name, "base_digest": "x"}, "digest"),
            ({**data, "terms": [{"equation": "d(N2)/dt", "kind": "poly", "coefficient": 1.0,
                                 "monomials": [{"powers": {"Q": 1}, "coefficient": 1.0}]}]}, "unknown variable 'Q'"),
            ({**data, "terms": [{"equation": "N1", "kind": "lag", "coefficient": 0.1}]}, "lagged sensor"),
+           ({**data, "terms": [{"equation": "d(N1)/dt", "kind": "spline", "coefficient": 1.0, "variable": "N2",
+                                "knots": [1, 3, 2, 4, 5]}]}, "five increasing numbers"),
+           ({**data, "terms": [{"equation": "d(N1)/dt", "kind": "spline", "coefficient": 1.0, "variable": "Q",
+                                "knots": [1, 2, 3, 4, 5]}]}, "variable must be a state or an input"),
            ({**data, "terms": [{"equation": "T5", "kind": "exp", "coefficient": 0.1}]}, "kind must be"),
            ({**data, "terms": [{"equation": "T5", "kind": "scale", "coefficient": "__import__('os')"}]}, "finite number")]
     for d, msg in bad:

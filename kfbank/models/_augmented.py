@@ -6,6 +6,9 @@
      "terms": [{"equation": "d(N1)/dt", "kind": "poly", "term": "N1*Wf", "coefficient": 0.12,
                 "unit": "...", "monomials": [{"powers": {"N1": 1, "Wf": 1}, "coefficient": 0.12},
                                              {"powers": {"N1": 1}, "coefficient": -0.144}, ...]},
+               {"equation": "d(N2)/dt", "kind": "spline", "term": "bspline3(N2; 11800, 13000)",
+                "coefficient": -60.0, "unit": "rpm/s", "variable": "N2",
+                "knots": [11800, 12100, 12400, 12700, 13000]},
                {"equation": "T5", "kind": "lag", "term": "lag(T5)", "coefficient": 0.3, "unit": "s"},
                {"equation": "Ps3", "kind": "scale", "term": "Ps3", "coefficient": 0.01, "unit": "1"},
                {"equation": "d(N2)/dt", "kind": "step", "t_change": 47.31, ...}],
@@ -16,6 +19,9 @@ the engine's structure added,
 
 - ``poly`` in a state equation ``d(X)/dt`` or an output equation: the polynomial
   ``sum c * prod(v ** k)`` over the model's states and inputs by name (raw units), added;
+- ``spline`` in a state equation: ``coefficient`` times the cubic B-spline basis function
+  of one state or input ``variable`` on its five ``knots`` (raw units, increasing; zero
+  outside them, 2/3 of the coefficient at the middle knot when they are equally spaced);
 - ``lag`` of a lagged sensor: its time constant is the base's plus ``coefficient`` s;
 - ``scale`` of an output: the measured value times ``1 + coefficient``;
 
@@ -27,17 +33,40 @@ from __future__ import annotations
 
 import hashlib
 import json
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
+from scipy.interpolate import BSpline
 
 from .._errors import ConfigError
 from ._protocol import rk4_predict
 from ._turbofan import Turbofan
 
-__all__ = ["AugmentedModel", "load_model", "model_from_data"]
+__all__ = ["AugmentedModel", "bspline3", "load_model", "model_from_data"]
 
-STRUCTURAL = ("poly", "lag", "scale")
+STRUCTURAL = ("poly", "spline", "lag", "scale")
+
+
+def bspline3(knots):
+    """The cubic B-spline basis function on five increasing knots and its derivative, as
+    functions of an array (zero outside the knots). The one place msd's spline candidates
+    and the model file's spline terms are evaluated."""
+    return _bspline3(tuple(float(k) for k in knots))
+
+
+@lru_cache(maxsize=512)
+def _bspline3(knots):
+    b = BSpline.basis_element(np.asarray(knots), extrapolate=False)
+    db = b.derivative()
+
+    def value(v):
+        return np.nan_to_num(b(np.asarray(v, float)), nan=0.0)
+
+    def slope(v):
+        return np.nan_to_num(db(np.asarray(v, float)), nan=0.0)
+
+    return value, slope
 MAX_STEP = 0.02  # s, RK4 steps of the prediction (as the base turbofan)
 BASES = {"ttectra-sls-pwl": Turbofan}
 
@@ -59,6 +88,7 @@ class AugmentedModel:
         outs = [c.name for c in base.outputs]
         self._poly_x: list[tuple[int, np.ndarray, list]] = []  # (state row, coefficients, [(var kind, index, power)])
         self._poly_y: list[tuple[int, np.ndarray, list]] = []
+        self._spline: list[tuple[int, float, str, int, tuple]] = []  # (state row, c, "x"|"u", index, (b, db))
         self._lag: dict[int, float] = {}  # sensed state row -> factor tau / (tau + dtau)
         self._scale = np.ones(len(outs))
         self.terms: list[dict] = []
@@ -80,6 +110,8 @@ class AugmentedModel:
                     continue
                 seen_poly.add(key)
                 self._add_poly(t, eq, st, ins, outs, where)
+            elif t["kind"] == "spline":
+                self._add_spline(t, eq, st, ins, where)
             elif t["kind"] == "lag":
                 if eq not in outs or f"{eq}_sensed" not in st or self.sensor_tau is None:
                     raise ConfigError(f"{where}: a lag needs a lagged sensor of the base, {eq!r} is not one")
@@ -118,6 +150,20 @@ class AugmentedModel:
                 (outs.index(eq), float(mono["coefficient"]), fac)
             (self._poly_x if eq.startswith("d(") else self._poly_y).append(row)
 
+    def _add_spline(self, t, eq, st, ins, where):
+        if eq is None or not (eq.startswith("d(") and eq.endswith(")/dt") and eq[2:-4] in st):
+            raise ConfigError(f"{where}: a spline's equation must be d(<state>)/dt, got {eq!r}")
+        v = t.get("variable")
+        if v not in st and v not in ins:
+            raise ConfigError(f"{where}: a spline's variable must be a state or an input ({st + ins}), got {v!r}")
+        kn = t.get("knots")
+        if (not isinstance(kn, list) or len(kn) != 5
+                or not all(isinstance(k, (int, float)) and not isinstance(k, bool) and np.isfinite(k) for k in kn)
+                or not all(a < b for a, b in zip(kn, kn[1:]))):
+            raise ConfigError(f"{where}: a spline needs 'knots': five increasing numbers, got {kn!r}")
+        kind, j = ("x", st.index(v)) if v in st else ("u", ins.index(v))
+        self._spline.append((st.index(eq[2:-4]), float(t["coefficient"]), kind, j, bspline3(kn)))
+
     # ---- the terms and their derivatives ------------------------------------------------
     @staticmethod
     def _mono(fac, x, u):
@@ -146,6 +192,8 @@ class AugmentedModel:
             out[:, row] *= fac_row
         for row, c, fac in self._poly_x:
             out[:, row] += c * self._mono(fac, x, u)
+        for row, c, kind, j, (b, _) in self._spline:
+            out[:, row] += c * b((x if kind == "x" else u)[:, j])
         return out
 
     def h(self, x, u, p):
@@ -165,6 +213,8 @@ class AugmentedModel:
             gx, gu = self._mono_grad(fac, x, u)
             Fx[:, row] += c * gx
             Fu[:, row] += c * gu
+        for row, c, kind, j, (_, db) in self._spline:
+            (Fx if kind == "x" else Fu)[:, row, j] += c * db((x if kind == "x" else u)[:, j])
         for row, c, fac in self._poly_y:
             gx, gu = self._mono_grad(fac, x, u)
             Hx[:, row] += c * gx

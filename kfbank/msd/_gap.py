@@ -32,6 +32,7 @@ from scipy.optimize import minimize_scalar
 
 from .._errors import HypothesisError
 from ..bank import Bank
+from ..models._augmented import bspline3
 from ..models._discretize import zoh
 from ..models._hypotheses import Hypothesis
 from ..models._protocol import rk4_predict
@@ -58,6 +59,7 @@ class Effect:
     expression: str | None = None  # poly: the whole polynomial found in the equation, raw units
     monomials: tuple = ()  # poly: that polynomial as ((((var, power), ...), coefficient), ...)
     look_alike: dict | None = None  # the single candidate that would best take its place
+    spline: tuple = ()  # spline: (variable, its five knots in that variable's units)
 
     def to_dict(self) -> dict:
         d = {"equation": self.equation, "kind": self.kind, "term": self.term, "label": self.label,
@@ -67,6 +69,8 @@ class Effect:
             d["expression"] = self.expression
         if self.monomials:
             d["monomials"] = [{"powers": dict(m), "coefficient": c} for m, c in self.monomials]
+        if self.spline:
+            d["variable"], d["knots"] = self.spline[0], list(self.spline[1])
         if self.look_alike is not None:
             d["look_alike"] = self.look_alike
         return d
@@ -104,6 +108,8 @@ class _Cand:
     poly: tuple = ()  # poly: ((variable, Legendre degree), ...)
     tau_model: float = 0.0  # lag: the model's sensor time constant (s)
     norm: dict = field(default_factory=dict)  # poly: variable -> (centre, half-range, unit)
+    spline: tuple = ()  # spline: (variable, its five knots)
+    values: dict = field(default_factory=dict, repr=False)  # spline: the variables on the latest filter run
 
 
 def _run_filter(model, t, u, y, dt, known=None):
@@ -203,6 +209,23 @@ def _candidates(model, bank, t, u, y, xs, grid_s):
             cands.append(_Cand(eq, "poly", SIGNAL, e, zero_m, sig=len(signals) - 1, term=term,
                                unit=f"{units_x[states[i]]}/s", poly=pt,
                                norm={name: (norm[name][1], norm[name][2], units_v[name]) for name, _ in pt}))
+    # cubic B-splines of the same variables: SPLINE_SEGMENTS equal knot intervals over the
+    # central 98 % of each, one basis function centred on each of its knots (a local
+    # nonlinearity: more or less in some range of speed or fuel flow)
+    values = dict(vars_)  # shared by the spline candidates, refreshed in place (_refresh_signals)
+    for i in dyn:
+        eq = f"d({states[i]})/dt"
+        e = np.zeros(n)
+        e[i] = 1.0
+        for name, v in vars_:
+            lo, hi = np.percentile(v, [1, 99])
+            hk = max(hi - lo, 1e-9) / SPLINE_SEGMENTS
+            for j in range(SPLINE_SEGMENTS + 1):
+                kn = tuple(float(lo + hk * (j - 2 + q)) for q in range(5))
+                signals.append(bspline3(kn)[0](values[name]))
+                cands.append(_Cand(eq, "spline", SIGNAL, e, zero_m, sig=len(signals) - 1,
+                                   term=f"bspline3({name}; {kn[0]:.6g}, {kn[-1]:.6g})",
+                                   unit=f"{units_x[states[i]]}/s", spline=(name, kn), values=values))
     for j, o in enumerate(outs):
         e = np.zeros(m)
         e[j] = 1.0
@@ -269,10 +292,17 @@ def _describe(c: _Cand, coef: float, se: float, f: float) -> Effect:
         sc = [v / (1.0 - v) if v < 1.0 else math.inf for v in (coef, *ci)]
         return Effect(c.equation, "scale", c.term, f"{c.equation} sensor reads {100 * sc[0]:.3g} % off scale",
                       sc[0], c.unit, (sc[1], sc[2]), f, None)
+    if c.kind == "spline":
+        name, kn = c.spline
+        return Effect(c.equation, "spline", f"bspline3({name}; {kn[0]:.6g}, {kn[-1]:.6g})",
+                      f"{c.equation} off by up to {2 * coef / 3:.4g} {c.unit} for {name} between {kn[0]:.6g} and "
+                      f"{kn[-1]:.6g} (most at {kn[2]:.6g})", coef, c.unit, ci, f, None,
+                      spline=(name, tuple(round(k, 6) for k in kn)))
     return Effect(c.equation, "poly", c.term, f"missing polynomial term {c.term} in {c.equation}", coef, c.unit,
                   ci, f, None)
 
 
+SPLINE_SEGMENTS = 6  # knot intervals of the B-spline candidates over each variable's range
 STARTUP_S = 6.0  # s, the filter's start-up transient, not fitted (see analyze)
 MAX_POLY_POOL = 30  # exhaustive search of one equation's polynomial family up to this size
 POLISH_TOL = 0.05  # stop correcting the coefficients when each moves less than this many standard errors
@@ -309,7 +339,7 @@ def _segments(valid, k_fit, k_start=0):
 
 
 def _refresh_signals(model, library, sigs, xs, u) -> None:
-    """Polynomial and lag signals evaluated on the states of the latest filter run (the
+    """Polynomial, spline and lag signals evaluated on the states of the latest filter run (the
     terms found so far entered): the plain filter's states are biased by the very effect
     sought, and a polynomial of them mis-states it. Same normalization as before."""
     values = {c.name: xs[:, i] for i, c in enumerate(model.states)}
@@ -324,6 +354,9 @@ def _refresh_signals(model, library, sigs, xs, u) -> None:
                 centre, half, _ = c.norm[name]
                 sig = sig * _legendre((values[name] - centre) / half, deg)
             sigs[c.sig] = sig
+        if c.kind == "spline":
+            c.values.update(values)
+            sigs[c.sig] = bspline3(c.spline[1])[0](values[c.spline[0]])
 
 
 def _contains(a: _Cand, b: _Cand) -> bool:
@@ -574,6 +607,11 @@ class _Known:
                 spec = [(name in self.states, self.states.index(name) if name in self.states
                          else self.inputs.index(name), *c.norm[name][:2], deg) for name, deg in c.poly]
                 self.state_terms.append((theta * c.fvec, "poly", spec))
+            elif c.kind == "spline":
+                name, kn = c.spline
+                where = (name in self.states, self.states.index(name) if name in self.states
+                         else self.inputs.index(name), bspline3(kn)[0])
+                self.state_terms.append((theta * c.fvec, "spline", where))
             elif c.kind == "lag":
                 self.state_terms.append((theta * c.fvec, "lag", self.states.index(f"{c.equation}_sensed")))
             else:  # pragma: no cover - every candidate kind is one of the above
@@ -585,6 +623,9 @@ class _Known:
         for coef, kind, spec in self.state_terms:
             if kind == "lag":  # y_true - x_s = tau times the model's rate of the sensed state
                 sig = self.model.sensor_tau * fx[0, spec]
+            elif kind == "spline":
+                is_state, j, b = spec
+                sig = float(b((x if is_state else u)[0, j]))
             else:
                 sig = 1.0
                 for is_state, j, centre, half, deg in spec:
@@ -682,7 +723,7 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, cr
             return ww2 - float(beta @ Xw2), X2, Xw2
 
         for c in new:  # refine the change times of new steps and ramps around their knot
-            _refine_tau(c, lambda: refit(chosen)[0], grid_s)
+            _refine_tau(c, lambda: refit(chosen)[0], grid_s, sigs)
         # drop new terms that no longer pass after refinement (one at a time)
         while new:
             rss, X2, Xw2 = refit(chosen)
@@ -764,7 +805,7 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, cr
                     polish = max(polish, 2)
                     continue
             coefs, cov, w = _exact_fit(model, cs, np.array([th for _, th in known]), t, u, y, dt, fit, w,
-                                       np.sqrt(np.diag(cov)))
+                                       np.sqrt(np.diag(cov)), sigs=sigs)
             exact_done = True
             known = [(c, float(coefs[i])) for i, c in enumerate(cs)]
         fs = coefs ** 2 / np.diag(cov)  # each term's whole coefficient against its standard error
@@ -773,7 +814,19 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, cr
             known.pop(worst)
             exact_done = False
             continue
-        looks = _look_alikes(known, library, args, sigs, w, fit, grid_s)
+        looks, better = _look_alikes(known, library, args, sigs, w, fit, grid_s)
+        better = {i: v for i, v in better.items() if (id(cs[i]), id(v[0])) not in refused}
+        if better and swap_budget > 0:  # a rival that fits better once refined: the exchange, on trial
+            i = min(better, key=lambda j: looks[j]["delta_chi2"])
+            cj, shape, b = better[i]
+            _set_shape(cj, shape, sigs)
+            others = [kc for k, kc in enumerate(known) if k != i]
+            swap_budget -= 1
+            trial = (known, float(np.sum(w[fit] ** 2)), (id(cs[i]), id(cj)), 1)
+            known = [(c, th_c + float(b[k])) for k, (c, th_c) in enumerate(others)] + [(cj, float(b[-1]))]
+            exact_done = False
+            polish = max(polish, 2)
+            continue
         polys: dict[str, list[int]] = {}
         for i, c in enumerate(cs):
             if c.kind == "poly":
@@ -816,28 +869,39 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, cr
     return GapReport(tuple(effects), gap, validation, path, len(library), series, disagreement, selection)
 
 
-def _exact_fit(model, cs, theta, t, u, y, dt, fit, w, se, *, iters: int = 2):
-    """The coefficients of the found terms, and the change times of the state-equation
-    steps and of the ramps, by Gauss-Newton through the filter itself (the terms entered
-    exactly): the innovations' sensitivity to each parameter by a forward difference (one
-    filter run each; a step of one standard error, of two samples for a change time), the
-    step kept only where it lowers the sum of squares. The signatures' cross products leave
-    out what a found term does to the dynamics it is in, and hold the change times fixed;
-    the intervals (the coefficients' block of the joint covariance) include the change
-    time's uncertainty. (An output step's time is not refined here: its offset jumps at a
-    sample, and the sum of squares is a staircase in it.) Returns (coefficients, their
-    covariance, the innovations at them); the candidates' change times are updated."""
+def _exact_fit(model, cs, theta, t, u, y, dt, fit, w, se, *, sigs=None, iters: int = 2):
+    """The coefficients of the found terms, the change times of the state-equation steps
+    and of the ramps, and the centre and width of each spline's knots, by Gauss-Newton
+    through the filter itself (the terms entered exactly): the innovations' sensitivity to
+    each parameter by a forward difference (one filter run each; a step of one standard
+    error, of two samples for a change time, of 2 % of a spline's half-width for its
+    knots), the step kept only where it lowers the sum of squares. The signatures' cross
+    products leave out what a found term does to the dynamics it is in, and hold the
+    change times and knots fixed; the intervals (the coefficients' block of the joint
+    covariance) include their uncertainty. (An output step's time is not refined here: its
+    offset jumps at a sample, and the sum of squares is a staircase in it.) Returns
+    (coefficients, their covariance, the innovations at them); the candidates' change times
+    and knots (and their rows of ``sigs``) are updated."""
     timed = [i for i, c in enumerate(cs) if c.shape == RAMP or (c.shape == STEP and not np.any(c.hvec))]
+    splines = [i for i, c in enumerate(cs) if c.kind == "spline"]
     p = len(theta)
+    offs = np.array([-1.0, -0.5, 0.0, 0.5, 1.0])
 
-    def run(par):
+    def place(par):
         for k, i in enumerate(timed):
             cs[i].tau = float(par[p + k])
+        for k, i in enumerate(splines):
+            centre, half = par[p + len(timed) + 2 * k: p + len(timed) + 2 * k + 2]
+            cs[i].spline = (cs[i].spline[0], tuple(float(v) for v in centre + abs(half) * offs))
+
+    def run(par):
+        place(par)
         return _run_filter(model, t, u, y, dt, _Known(model, list(zip(cs, par[:p])), t, dt, y))[7]
 
-    par = np.concatenate([np.asarray(theta, float), [cs[i].tau for i in timed]])
+    knots = [v for i in splines for v in (cs[i].spline[1][2], cs[i].spline[1][4] - cs[i].spline[1][2])]
+    par = np.concatenate([np.asarray(theta, float), [cs[i].tau for i in timed], knots])
     se = np.where(np.isfinite(se) & (se > 0), se, np.maximum(1e-6 * np.abs(theta), 1e-12))
-    h = np.concatenate([se, np.full(len(timed), 2.0 * dt)])
+    h = np.concatenate([se, np.full(len(timed), 2.0 * dt), 0.02 * np.repeat(np.abs(knots[1::2]), 2)])
     wf = w[fit].ravel()
     JtJ = None
     for _ in range(iters):
@@ -853,13 +917,15 @@ def _exact_fit(model, cs, theta, t, u, y, dt, fit, w, se, *, iters: int = 2):
             break
         w_new = run(par + step)
         if float(w_new[fit].ravel() @ w_new[fit].ravel()) >= float(wf @ wf):
-            run(par)  # the change times back where they were
+            place(par)  # the change times and knots back where they were
             break
         par, w, wf = par + step, w_new, w_new[fit].ravel()
         if np.max(np.abs(step) / h) < 0.1:
             break
-    for k, i in enumerate(timed):
-        cs[i].tau = float(par[p + k])
+    place(par)
+    if sigs is not None:
+        for i in splines:
+            _set_knots(cs[i], cs[i].spline[1], sigs)
     s2 = float(wf @ wf) / max(wf.size - len(par), 1)
     return par[:p], s2 * np.linalg.pinv(JtJ)[:p, :p], w
 
@@ -890,6 +956,8 @@ def _best_rivals(known, library, XtX, Xtw, wtw, refused=frozenset()):
                 continue
             if (cj.equation, cj.kind) == (ci.equation, ci.kind) and cj.shape in (STEP, RAMP):
                 continue  # the same term at another time: its change time is fitted, not a rival
+            if cj.kind == ci.kind == "spline" and (cj.equation, cj.spline[0]) == (ci.equation, ci.spline[0]):
+                continue  # the same variable's spline elsewhere: its knots are fitted
             if (id(ci), id(cj)) in refused:
                 continue
             r = rss_s - c[j] ** 2 / d[j]
@@ -912,14 +980,66 @@ def _refine_rival(known, i, cj, args, sigs, w, fit, grid_s):
         b = np.linalg.solve(X2[:q, :q], y_c)
         return y_y - float(b @ y_c), b
 
-    _refine_tau(cj, lambda: fit_swap()[0], grid_s)
+    _refine_tau(cj, lambda: fit_swap()[0], grid_s, sigs)
     return fit_swap()
 
 
-def _refine_tau(c: _Cand, rss, grid_s: float) -> None:
+def _shape(c: _Cand):
+    return c.tau, c.spline
+
+
+def _set_shape(c: _Cand, shape, sigs) -> None:
+    """Put back what ``_shape`` saved (a rival's change time or knots, after a trial)."""
+    c.tau = shape[0]
+    if c.kind == "spline" and shape[1] != c.spline:
+        _set_knots(c, shape[1][1], sigs)
+
+
+def _set_knots(c: _Cand, kn, sigs) -> None:
+    c.spline = (c.spline[0], tuple(float(k) for k in kn))
+    sigs[c.sig] = bspline3(c.spline[1])[0](c.values[c.spline[0]])
+
+
+def _refine_knots(c: _Cand, rss, sigs) -> None:
+    """A spline candidate's knots refined like a change time (the seed's Example 3: coarse
+    knots, then a continuous search): its centre within one knot interval, then its width
+    within 0.4..1.6 of the coarse one, then the centre again (bounded scalar minimizations
+    of ``rss()``; the five knots stay equally spaced)."""
+    kn = np.array(c.spline[1])
+    centre, half = float(kn[2]), float(kn[4] - kn[2])
+    offs = np.array([-1.0, -0.5, 0.0, 0.5, 1.0])
+
+    def at(cc, hh):
+        _set_knots(c, cc + hh * offs, sigs)
+        if not np.any(sigs[c.sig] > 1e-3):  # no sample under it: nothing to fit
+            return math.inf
+        try:
+            return rss()
+        except np.linalg.LinAlgError:
+            return math.inf
+
+    step = half / 2
+    for what in ("centre", "width", "centre"):
+        if what == "centre":
+            r = minimize_scalar(lambda cc: at(cc, half), bounds=(centre - step, centre + step), method="bounded",
+                                options={"xatol": 1e-3 * step})
+            centre = float(r.x)
+        else:
+            r = minimize_scalar(lambda hh: at(centre, hh), bounds=(0.4 * half, 1.6 * half), method="bounded",
+                                options={"xatol": 1e-3 * half})
+            half = float(r.x)
+    at(centre, half)
+
+
+def _refine_tau(c: _Cand, rss, grid_s: float, sigs=None) -> None:
     """The change time of a step or ramp candidate refined continuously: ``c.tau`` set to
     the minimizer of ``rss()`` (the sum of squares with c at its current tau) within
-    +-grid_s of the coarse knot (bounded scalar minimization). Other shapes: unchanged."""
+    +-grid_s of the coarse knot (bounded scalar minimization); a spline's knots by
+    ``_refine_knots`` (``sigs``: the signal rows, its own rewritten). Other shapes:
+    unchanged."""
+    if c.kind == "spline":
+        _refine_knots(c, rss, sigs)
+        return
     if c.shape not in (STEP, RAMP):
         return
 
@@ -931,24 +1051,29 @@ def _refine_tau(c: _Cand, rss, grid_s: float) -> None:
     c.tau = float(r.x)
 
 
-def _look_alikes(known, library, args, sigs, w, fit, grid_s) -> dict[int, dict]:
+def _look_alikes(known, library, args, sigs, w, fit, grid_s):
     """For each found term (not a polynomial), the single candidate that would best take
-    its place (its change time refined) and how much worse the data say it fits:
+    its place (its change time or knots refined) and how much worse the data say it fits:
     ``delta_chi2``, the rise of the whitened innovations' sum of squares (twice the
     log-likelihood ratio), on the final run. Small (a few units) means the data hardly
-    tell the two apart."""
+    tell the two apart. Returns (that per term index, and for the rivals that fit better
+    once refined (``delta_chi2 < 0``: the exchange test's rivals are ranked before their
+    refinement) {term index: (rival, its refined shape, the coefficients of the others'
+    corrections and its own)})."""
     cs = [c for c, _ in known]
     XtX, Xtw, wtw, _ = signatures(*args, *_pack(cs + library), sigs, w, fit)
     rss_keep, rivals = _best_rivals(known, library, XtX, Xtw, wtw)
-    out = {}
+    out, better = {}, {}
     for i, (_, cj) in rivals.items():
-        tau = cj.tau
+        shape = _shape(cj)
         r, b = _refine_rival(known, i, cj, args, sigs, w, fit, grid_s)
         e = _describe(cj, float(b[-1]), 0.0, 0.0)
         out[i] = {"equation": e.equation, "kind": e.kind, "term": e.term, "coefficient": e.coefficient,
                   "unit": e.unit, "t_change": e.t_change, "delta_chi2": float(r - rss_keep)}
-        cj.tau = tau
-    return out
+        if r < rss_keep:
+            better[i] = (cj, _shape(cj), b)
+        _set_shape(cj, shape, sigs)
+    return out, better
 
 
 def _swap(known, library, XtX, Xtw, wtw, args, sigs, w, fit, grid_s, refused):

@@ -18,13 +18,14 @@ from typing import Callable, Sequence
 import numpy as np
 
 from .._errors import ScenarioError
+from ..models._augmented import bspline3
 from ..models._discretize import check_dt
 from ..models._hypotheses import Hypothesis
 
 __all__ = ["Actuator", "Change", "SimResult", "Term", "simulate", "measurement_resolution"]
 
 MAX_SUBSTEP = 0.005
-TERM_KINDS = ("step", "ramp", "poly", "scale", "lag")
+TERM_KINDS = ("step", "ramp", "poly", "spline", "scale", "lag")
 
 
 @dataclass(frozen=True)
@@ -60,7 +61,9 @@ class Term:
 
     kinds: ``step`` (coefficient from t_on on), ``ramp`` (coefficient * (t - t_on) from
     t_on on), ``poly`` (coefficient * prod(((v - center[v]) / scale[v]) ** powers[v]) over
-    states and inputs by name, from t_on on), ``scale`` (output equations only: the
+    states and inputs by name, from t_on on), ``spline`` (state equations: coefficient
+    times the cubic B-spline basis function of ``variable`` on its five ``knots``, from
+    t_on on), ``scale`` (output equations only: the
     measured value is multiplied by 1 + coefficient from t_on on), ``lag`` (output
     equations of lagged sensors only: the sensor's time constant is the model's
     ``sensor_tau`` + coefficient seconds from t_on on)."""
@@ -73,6 +76,8 @@ class Term:
     center: dict = field(default_factory=dict)
     scale: dict = field(default_factory=dict)
     label: str = ""
+    variable: str = ""  # spline
+    knots: tuple = ()  # spline
 
     def __post_init__(self) -> None:
         if self.kind not in TERM_KINDS:
@@ -95,6 +100,8 @@ class Term:
             return f"{self.equation}"
         if self.kind == "lag":
             return f"lag({self.equation})"
+        if self.kind == "spline":
+            return f"bspline3({self.variable}; {self.knots[0]:g}, {self.knots[-1]:g})"
         return "*".join(f"{v}^{k}" if k != 1 else v for v, k in self.powers.items())
 
 
@@ -136,6 +143,9 @@ def _term_value(term: Term, t: float, x: np.ndarray, u: np.ndarray, names: dict[
             col = x[:, j] if where == "x" else u[:, j]
             val = val * ((col - term.center.get(v, 0.0)) / term.scale.get(v, 1.0)) ** k
         return val
+    if term.kind == "spline":
+        where, j = names[term.variable]
+        return term.coefficient * bspline3(term.knots)[0](x[:, j] if where == "x" else u[:, j])
     return 0.0
 
 
@@ -180,6 +190,9 @@ def simulate(
         for v in term.powers:
             if v not in names:
                 raise ScenarioError(f"term {term.equation!r}: unknown variable {v!r}")
+        if term.kind == "spline" and (not term.is_state or term.variable not in names or len(term.knots) != 5):
+            raise ScenarioError(f"term {term.equation!r}: a spline is a state-equation term of a state or input "
+                                f"'variable' with five 'knots'")
     state_terms = [(names[t_.target][1], t_) for t_ in terms if t_.is_state]
     out_terms = [(out_names.index(t_.target), t_) for t_ in terms if not t_.is_state and t_.kind != "lag"]
     # a lag term: the sensor's time constant is sensor_tau + coefficient from t_on on
