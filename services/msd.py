@@ -69,6 +69,11 @@ def run_msd(path, out_dir, *, alpha: float = 1e-6, criterion: str = "f", grid_s:
     for e in rep["effects"]:
         lines.append(f"- **{e['label']}**: `{e['term']}` in `{e['equation']}`, coefficient {e['coefficient']:.4g} "
                      f"{e['unit']} (95 % {e['ci95'][0]:.4g} .. {e['ci95'][1]:.4g}), F = {e['f_ratio']:.1f}")
+        oe = e.get("output_error")
+        if oe:
+            lines.append(f"  - output-error fit (open-loop simulation): {oe['coefficient']:.4g} {e['unit']} "
+                         f"(95 % {oe['ci95'][0]:.4g} .. {oe['ci95'][1]:.4g})"
+                         + (f" from {oe['t_change']:.2f} s" if oe.get("t_change") is not None else ""))
         la = e.get("look_alike")
         if la:
             lines.append(f"  - closest look-alike: `{la['term']}` in `{la['equation']}` ({la['coefficient']:.4g} "

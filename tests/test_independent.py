@@ -50,3 +50,31 @@ def test_each_independent_change_is_declared_once_with_the_right_hypothesis(tmp_
     d = rep["detections"][0]
     t_on = change[3]
     assert 0.0 <= d["t_detect"] - t_on < 1.5 and abs(d["t_onset"] - t_on) < 0.5, d
+
+
+@pytest.mark.parametrize("effects, seed, want", [
+    # a spool step that an LPT efficiency step plus two sensor steps mimicked (see analyze)
+    ([("step", 0, 60.0, 91.7)], 4, ("d(N1)/dt", "step", 60.0, 91.7)),
+    ([("health_ramp", "hpc_eta", -0.02, 63.7)], 2, ("health:hpc_eta", "ramp", -0.02, 63.7)),
+    ([("lag", "T3", 1.0)], 2, ("T3", "lag", 0.3, None)),  # the model's sensor: 0.7 s
+])
+def test_msd_names_an_effect_hidden_in_an_independent_recording(tmp_path, effects, seed, want):
+    """`kfbank msd` on an independent stand's recording (its own integrator, valve, noise
+    and writer) with one effect the reference engine does not have: that effect alone,
+    its equation and kind, the truth inside its interval, the change time, the gap smaller."""
+    import json
+
+    from conftest import run_cli
+
+    us, ys = stand_run(200.0, DT, seed=seed, effects=effects)
+    path = tmp_path / "effect.mcap"
+    write_mcap(path, us, ys, DT)
+    r = run_cli("msd", str(path), "--out", str(tmp_path / "out"), timeout=1200)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert [(e["equation"], e["kind"]) for e in rep["effects"]] == [want[:2]], rep["effects"]
+    e = rep["effects"][0]
+    assert e["ci95"][0] <= want[2] <= e["ci95"][1], e
+    if want[3] is not None:
+        assert abs(e["t_change"] - want[3]) < 1.0, e
+    assert any(g["after"] < 0.8 * g["before"] for g in rep["gap"].values()), rep["gap"]

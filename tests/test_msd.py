@@ -49,6 +49,9 @@ def test_a_step_in_a_spool_equation_off_any_knot_grid():
     assert (e.equation, e.kind) == ("d(N2)/dt", "step")
     assert e.t_change == pytest.approx(47.31, abs=0.05)
     assert e.ci95[0] <= -150.0 <= e.ci95[1]
+    # the output-error fit through the open-loop simulation agrees, with its own interval
+    oe = e.output_error
+    assert oe["ci95"][0] <= -150.0 <= oe["ci95"][1] and abs(oe["t_change"] - 47.31) < 0.1, oe
     assert rep.gap["N2"]["after"] < 0.7 * rep.gap["N2"]["before"]
     assert rep.gap["N2"]["after"] < 1.15 * 7.3  # down to the sensor noise
     assert rep.validation["whiteness_p"] > 0.01

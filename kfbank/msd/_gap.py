@@ -28,7 +28,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy import stats
-from scipy.optimize import minimize_scalar
+from scipy.optimize import least_squares, minimize_scalar
 
 from .._errors import HypothesisError
 from ..bank import Bank
@@ -60,6 +60,7 @@ class Effect:
     monomials: tuple = ()  # poly: that polynomial as ((((var, power), ...), coefficient), ...)
     look_alike: dict | None = None  # the single candidate that would best take its place
     spline: tuple = ()  # spline: (variable, its five knots in that variable's units)
+    output_error: dict | None = None  # the output-error fit's coefficient, interval, change time
 
     def to_dict(self) -> dict:
         d = {"equation": self.equation, "kind": self.kind, "term": self.term, "label": self.label,
@@ -73,6 +74,8 @@ class Effect:
             d["variable"], d["knots"] = self.spline[0], list(self.spline[1])
         if self.look_alike is not None:
             d["look_alike"] = self.look_alike
+        if self.output_error is not None:
+            d["output_error"] = self.output_error
         return d
 
 
@@ -558,10 +561,10 @@ def _simulate(model, t, u, y, dt, known=None):
     for k in range(len(t)):
         if k:
             uh = (0.5 * (u[k - 1] + u[k]))[None]
-            xn = model.predict(x, uh, p0, dt)
-            if known is not None:
-                xn = xn + known.increment(k, x, uh)
-            x = xn
+            if known is not None and known.active[k]:  # the model's step with the terms in it
+                x = known.forced_step(k, x, uh)
+            else:
+                x = model.predict(x, uh, p0, dt)
         out[k] = model.h(x, u[k][None], p0)[0] + (0.0 if known is None else known.dy[k])
     return out
 
@@ -638,14 +641,18 @@ class _Known:
         with the input uh (1, nu) held."""
         if not self.active[k]:
             return 0.0
-        f, h = self.model.f, self.dt
+        # one RK4 step over the interval each
+        return (self.forced_step(k, x, uh) - rk4_predict(self.model.f, x, uh, self.p0, self.dt, self.dt))[0]
+
+    def forced_step(self, k, x, uh):
+        """One RK4 step of the model with the terms over the interval before sample k."""
+        f = self.model.f
 
         def forced(xx, uu, p):
             r = f(xx, uu, p)
             return r + self._rate(k, xx, uu, r)
 
-        # one RK4 step over the interval each
-        return (rk4_predict(forced, x, uh, self.p0, h, h) - rk4_predict(f, x, uh, self.p0, h, h))[0]
+        return rk4_predict(forced, x, uh, self.p0, self.dt, self.dt)
 
 
 HOLDOUT_BLOCK_S = 5.0  # criterion "pse-holdout": every HOLDOUT_EVERY-th block of the fit segment is
@@ -659,7 +666,30 @@ def _holdout_mask(t, dt):
 def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, criterion: str = "f",
             fit_fraction: float = 0.7, max_terms: int = 6, rounds: int = 3, max_swaps: int = 3, max_polish: int = 6,
             startup_s: float = STARTUP_S) -> GapReport:
-    """Find the terms the model is missing (see the module docstring). The first
+    """Find the terms the model is missing (see ``_analyze`` and the module docstring).
+
+    Several found terms can together mimic one (an LPT efficiency step with steps in T5
+    and Fn fitted an independent stand's d(N1)/dt step as well as that step alone: sums
+    of squares 71271.5 and 71274.8), and the exchanges, judged on linearized fits, do not
+    see it when the effect is large. So when more than one term is found, the analysis
+    runs again without the largest term's kind in its equation, and the result with the
+    smaller sum of squares plus the criterion's F per term (both fitted exactly through
+    the filter) is reported."""
+    kw = dict(dt=dt, grid_s=grid_s, alpha=alpha, criterion=criterion, fit_fraction=fit_fraction,
+              max_terms=max_terms, rounds=rounds, max_swaps=max_swaps, max_polish=max_polish, startup_s=startup_s)
+    rep, score, largest = _analyze(model, t, u, y, **kw)
+    if len(rep.effects) > 1 and largest is not None:
+        alt, alt_score, _ = _analyze(model, t, u, y, exclude=frozenset([largest]), **kw)
+        if alt_score < score:
+            return replace(alt, selection={**alt.selection, "alternative_to": [e.term for e in rep.effects]})
+    return rep
+
+
+def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_terms, rounds, max_swaps,
+             max_polish, startup_s, exclude=frozenset()):
+    """The gap workflow once; ``exclude``: (equation, kind) pairs left out of the library.
+    Returns (the report, the final sum of squares over the fit segment plus ``f_crit`` per
+    term, the (equation, kind) of the largest non-polynomial found term or None). The first
     ``startup_s`` seconds are not fitted: the filter starts from the first readings, which
     already carry any effect present from the start, and the signatures (which start from
     no effect) do not describe that transient. Each round runs the
@@ -692,6 +722,7 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, cr
         bank, bidx, A, G, H, K, W, w, xs, valid = _run_filter(model, t, u, y, dt, kx)
         if library is None:  # round 0: the plain filter; its innovations are the gap before
             library, sigs = _candidates(model, bank, t, u, y, xs, grid_s)
+            library = [c for c in library if (c.equation, c.kind) not in exclude]
             w_before = w
             disagreement = _disagreement(model, t, u, xs, w, valid)
         else:
@@ -753,7 +784,7 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, cr
     polish = max_polish
     exact_done = False
     swap_budget = max_swaps
-    trial = None  # (found terms before an exchange, their filter's RSS, the exchange, polish steps left)
+    trial = None  # (found terms before an exchange, their filter's RSS + f_crit per term, the exchange, polish steps left)
     refused: set = set()
     while known:
         kx = _Known(model, known, t, dt, y)
@@ -769,11 +800,11 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, cr
         cov = s2 * np.linalg.inv(X2)
         coefs = np.array([th for _, th in known]) + corr
         if trial is not None:  # an exchange is kept only if the filter fits better with it
-            prev_known, prev_rss, key, tries = trial
-            if ww2 < prev_rss:
+            prev_known, prev_score, key, tries = trial
+            if ww2 + f_crit * len(cs) < prev_score:
                 trial = None
             elif tries > 0:  # its coefficients once more first (they were linearized)
-                trial = (prev_known, prev_rss, key, tries - 1)
+                trial = (prev_known, prev_score, key, tries - 1)
                 known = [(c, float(coefs[i])) for i, c in enumerate(cs)]
                 continue
             else:
@@ -800,7 +831,7 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, cr
                 sw = _swap(known, library, XtXs, Xtws, wtws, args, sigs, w, fit, grid_s, refused)
                 if sw is not None:
                     swap_budget -= 1
-                    trial = (known, ww2 - float(corr @ Xw2), sw[1], 1)
+                    trial = (known, ww2 - float(corr @ Xw2) + f_crit * len(known), sw[1], 1)
                     known = sw[0]
                     polish = max(polish, 2)
                     continue
@@ -814,7 +845,7 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, cr
             known.pop(worst)
             exact_done = False
             continue
-        looks, better = _look_alikes(known, library, args, sigs, w, fit, grid_s)
+        looks, better, poly_swaps = _look_alikes(known, library, args, sigs, w, fit, grid_s)
         better = {i: v for i, v in better.items() if (id(cs[i]), id(v[0])) not in refused}
         if better and swap_budget > 0:  # a rival that fits better once refined: the exchange, on trial
             i = min(better, key=lambda j: looks[j]["delta_chi2"])
@@ -822,20 +853,28 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, cr
             _set_shape(cj, shape, sigs)
             others = [kc for k, kc in enumerate(known) if k != i]
             swap_budget -= 1
-            trial = (known, float(np.sum(w[fit] ** 2)), (id(cs[i]), id(cj)), 1)
+            trial = (known, float(np.sum(w[fit] ** 2)) + f_crit * len(known), (id(cs[i]), id(cj)), 1)
             known = [(c, th_c + float(b[k])) for k, (c, th_c) in enumerate(others)] + [(cj, float(b[-1]))]
             exact_done = False
             polish = max(polish, 2)
             continue
-        polys: dict[str, list[int]] = {}
-        for i, c in enumerate(cs):
-            if c.kind == "poly":
-                polys.setdefault(c.equation, []).append(i)
-            else:
-                e = _describe(c, float(coefs[i]), math.sqrt(cov[i, i]), float(fs[i]))
-                effects.append(replace(e, look_alike=looks.get(i)))
-        for eq, idx in polys.items():
-            effects.extend(_poly_effects([cs[i] for i in idx], coefs[idx], cov[np.ix_(idx, idx)]))
+        # a polynomial family that fits better, its number of terms counted (f_crit each):
+        # the exchange, on trial (on an operating line N1 and N2 move together, and round
+        # 0's choice between N1*Wf and N2*Wf is made on the nominal linearization)
+        pswaps = {eq: v for eq, v in poly_swaps.items() if (eq, v[1]) not in refused
+                  and v[0] + f_crit * (len(v[1]) - len(v[2])) < 0.0}
+        if pswaps and swap_budget > 0:
+            eq = min(pswaps, key=lambda q: pswaps[q][0] + f_crit * (len(pswaps[q][1]) - len(pswaps[q][2])))
+            _, fam, I, b = pswaps[eq]
+            others = [kc for k, kc in enumerate(known) if k not in I]
+            swap_budget -= 1
+            trial = (known, float(np.sum(w[fit] ** 2)) + f_crit * len(known), (eq, fam), 1)
+            known = ([(c, th_c + float(b[k])) for k, (c, th_c) in enumerate(others)]
+                     + [(library[j], float(b[len(others) + q])) for q, j in enumerate(fam)])
+            exact_done = False
+            polish = max(polish, 2)
+            continue
+        effects = _effects(cs, coefs, cov, looks)
         w_after = w
         break
     if not known:
@@ -857,7 +896,19 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, cr
     # output error: the model simulated open loop with the measured inputs, before and
     # after the found terms are added, on the validation segment
     oe_before = _simulate(model, t, u, y, dt)
-    oe_after = oe_before if not known else _simulate(model, t, u, y, dt, _Known(model, known, t, dt, y))
+    oe_after = oe_before
+    if known:  # the output-error maximum-likelihood fit of the found terms, beside the filter's
+        cs = [c for c, _ in known]
+        pem = [_shape(c) for c in cs]
+        sd_y = np.sqrt(np.diag(np.atleast_2d(model.measurement_noise())))
+        oe = _oe_fit(model, cs, coefs, t, u, y, dt, fit, sd_y, np.sqrt(np.diag(cov)))
+        if oe is not None:
+            coefs_oe, cov_oe, oe_after = oe
+            oe_effects = _effects(cs, coefs_oe, cov_oe, {})
+            effects = [replace(e, output_error={"coefficient": o.coefficient, "ci95": list(o.ci95),
+                                                "t_change": o.t_change}) for e, o in zip(effects, oe_effects)]
+        for c, shape in zip(cs, pem):
+            _set_shape(c, shape, sigs)
     if val.any():
         for j, o in enumerate(outs):
             ok = val & np.isfinite(y[:, j])
@@ -866,7 +917,98 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, cr
     series = {"t": t, "before": w_before, "after": w_after, "channels": outs,
               "sd": 1.0 / np.array([W[bidx, j, j] for j in range(m)]).T}
     selection = {"criterion": criterion, "alpha": alpha if criterion == "f" else None, "entry_f": f_crit}
-    return GapReport(tuple(effects), gap, validation, path, len(library), series, disagreement, selection)
+    score = float(np.sum(w_after[fit] ** 2)) + (f_crit or 0.0) * len(known)
+    largest = None
+    singles = [e for e in effects if e.kind != "poly"]
+    if singles:
+        e = max(singles, key=lambda e: e.f_ratio)
+        largest = (e.equation, {"health": "health", "ramp": "health_ramp"}.get(e.kind, e.kind)
+                   if e.equation.startswith("health:") else e.kind)
+    return GapReport(tuple(effects), gap, validation, path, len(library), series, disagreement, selection), score, largest
+
+
+def _effects(cs, coefs, cov, looks) -> list[Effect]:
+    """The found terms as reported: one effect per term, polynomials as their highest-order
+    raw monomials (``_poly_effects``), each with its look-alike."""
+    fs = coefs ** 2 / np.diag(cov)
+    out: list[Effect] = []
+    polys: dict[str, list[int]] = {}
+    for i, c in enumerate(cs):
+        if c.kind == "poly":
+            polys.setdefault(c.equation, []).append(i)
+        else:
+            e = _describe(c, float(coefs[i]), math.sqrt(cov[i, i]), float(fs[i]))
+            out.append(replace(e, look_alike=looks.get(i)))
+    for eq, idx in polys.items():
+        la = next((looks[i] for i in idx if i in looks), None)
+        out.extend(replace(e, look_alike=la) for e in _poly_effects([cs[i] for i in idx], coefs[idx],
+                                                                     cov[np.ix_(idx, idx)]))
+    return out
+
+
+OE_HAC_S = 10.0  # s of lags in the output-error fit's covariance (its residual is coloured)
+OE_MAX_NFEV = 4  # simulations of the residual in the output-error fit (besides the Jacobian's)
+
+
+def _oe_fit(model, cs, theta, t, u, y, dt, fit, sd, se):
+    """Output-error maximum likelihood of the found terms: their coefficients and the
+    change times of the state-equation steps and ramps minimizing the sum of squares of
+    (measured - simulated) / sensor sigma over the fit segment, the model run open loop
+    with the measured inputs and the terms entered exactly (scipy ``least_squares``
+    through ``_simulate``, from the filter's fit; the Jacobian by forward differences of
+    one standard error, two samples for a change time). The residual of a simulation
+    carries the process noise's slow wander, so the covariance is the sandwich with
+    Bartlett-weighted lags up to OE_HAC_S (Newey-West), not the white-noise one. Returns
+    (coefficients, covariance, simulated outputs at them) with the candidates' change
+    times at the output-error fit's, or None when the fit fails."""
+    timed = [i for i, c in enumerate(cs) if c.shape == RAMP or (c.shape == STEP and not np.any(c.hvec))]
+    p = len(theta)
+    rows = np.flatnonzero(fit)
+    ok = np.isfinite(y[rows])
+    last = {}
+
+    def sim(par):
+        for k, i in enumerate(timed):
+            cs[i].tau = float(par[p + k])
+        return _simulate(model, t, u, y, dt, _Known(model, list(zip(cs, par[:p])), t, dt, y))
+
+    def resid(par):
+        yh = sim(par)
+        r = np.where(ok, (y[rows] - yh[rows]) / sd, 0.0).ravel()
+        last["x"], last["yh"], last["r"] = par.copy(), yh, r
+        return r
+
+    se = np.where(np.isfinite(se) & (se > 0), se, np.maximum(1e-6 * np.abs(theta), 1e-12))
+    h = np.concatenate([se, np.full(len(timed), 2.0 * dt)])
+
+    def jac(par):
+        r0 = last["r"] if np.array_equal(last.get("x"), par) else resid(par)
+        J = np.empty((r0.size, len(par)))
+        for i in range(len(par)):
+            pp = par.copy()
+            pp[i] += h[i]
+            J[:, i] = (resid(pp) - r0) / h[i]
+        return J
+
+    x0 = np.concatenate([np.asarray(theta, float), [cs[i].tau for i in timed]])
+    try:
+        res = least_squares(resid, x0, jac=jac, x_scale=h, method="trf", max_nfev=OE_MAX_NFEV)
+    except (np.linalg.LinAlgError, ValueError, FloatingPointError):
+        return None
+    if not np.all(np.isfinite(res.x)):
+        return None
+    J, r = res.jac, resid(res.x)
+    # the sandwich: scores per sample, their autocovariances to OE_HAC_S with Bartlett weights
+    m = y.shape[1]
+    G = np.einsum("kjp,kj->kp", J.reshape(len(rows), m, -1), r.reshape(len(rows), m))
+    omega = G.T @ G
+    for lag in range(1, int(round(OE_HAC_S / dt)) + 1):
+        wgt = 1.0 - lag / (OE_HAC_S / dt + 1.0)
+        g = G[lag:].T @ G[:-lag]
+        omega += wgt * (g + g.T)
+    bread = np.linalg.pinv(J.T @ J)
+    cov = bread @ omega @ bread
+    return res.x[:p], cov[:p, :p], last["yh"]
 
 
 def _exact_fit(model, cs, theta, t, u, y, dt, fit, w, se, *, sigs=None, iters: int = 2):
@@ -1052,18 +1194,23 @@ def _refine_tau(c: _Cand, rss, grid_s: float, sigs=None) -> None:
 
 
 def _look_alikes(known, library, args, sigs, w, fit, grid_s):
-    """For each found term (not a polynomial), the single candidate that would best take
-    its place (its change time or knots refined) and how much worse the data say it fits:
+    """For each found term, the single candidate that would best take its place (its
+    change time or knots refined; for a polynomial, the best other polynomial family,
+    ``_poly_look_alikes``) and how much worse the data say it fits:
     ``delta_chi2``, the rise of the whitened innovations' sum of squares (twice the
     log-likelihood ratio), on the final run. Small (a few units) means the data hardly
     tell the two apart. Returns (that per term index, and for the rivals that fit better
     once refined (``delta_chi2 < 0``: the exchange test's rivals are ranked before their
     refinement) {term index: (rival, its refined shape, the coefficients of the others'
-    corrections and its own)})."""
+    corrections and its own)}, and the polynomial exchanges of ``_poly_look_alikes``)."""
     cs = [c for c, _ in known]
     XtX, Xtw, wtw, _ = signatures(*args, *_pack(cs + library), sigs, w, fit)
     rss_keep, rivals = _best_rivals(known, library, XtX, Xtw, wtw)
     out, better = {}, {}
+    polys, poly_swaps = _poly_look_alikes(known, library, XtX, Xtw, wtw)
+    for i, (c, _) in enumerate(known):
+        if c.kind == "poly" and c.equation in polys:
+            out[i] = polys[c.equation]
     for i, (_, cj) in rivals.items():
         shape = _shape(cj)
         r, b = _refine_rival(known, i, cj, args, sigs, w, fit, grid_s)
@@ -1073,7 +1220,52 @@ def _look_alikes(known, library, args, sigs, w, fit, grid_s):
         if r < rss_keep:
             better[i] = (cj, _shape(cj), b)
         _set_shape(cj, shape, sigs)
-    return out, better
+    return out, better, poly_swaps
+
+
+def _poly_look_alikes(known, library, XtX, Xtw, wtw):
+    """For each equation's found polynomial, the other polynomial family of the library in
+    that equation (a term with its lower orders, ``_poly_families``) that would best take
+    its place on the final run, and ``delta_chi2``, how much worse it fits: removing the
+    found polynomial (coefficients theta_I) is, to first order, w + R_I theta_I; the rival
+    family is fitted to that with the other found terms. ``XtX``, ``Xtw``: cross products
+    over the found terms followed by the library. An N1^3 and an N2^2 move together on an
+    operating line: a few units of chi-square say the data hardly tell them apart.
+    Returns ({equation: look-alike}, {equation: (delta_chi2, the rival family as library
+    indices, the found polynomial's term indices, the others' corrections and the
+    rival's coefficients)})."""
+    nk = len(known)
+    theta = np.array([th for _, th in known])
+    rss_keep = wtw - float(np.linalg.solve(XtX[:nk, :nk], Xtw[:nk]) @ Xtw[:nk])
+    fams = [tuple(nk + j for j in f) for f in _poly_families(library, 0)]
+    out, swaps = {}, {}
+    for eq in sorted({c.equation for c, _ in known if c.kind == "poly"}):
+        I = [i for i, (c, _) in enumerate(known) if c.kind == "poly" and c.equation == eq]
+        found = {tuple(sorted(known[i][0].poly)) for i in I}
+        S = [k for k in range(nk) if k not in I]
+        y_c = Xtw + XtX[:, I] @ theta[I]
+        y_y = wtw + 2.0 * float(theta[I] @ Xtw[I]) + float(theta[I] @ XtX[np.ix_(I, I)] @ theta[I])
+        best = None
+        for fam in fams:
+            if library[fam[0] - nk].equation != eq or found <= {tuple(sorted(library[j - nk].poly)) for j in fam}:
+                continue  # another equation's, or the found polynomial itself or one containing it
+            idx = S + list(fam)
+            try:
+                b = np.linalg.solve(XtX[np.ix_(idx, idx)], y_c[idx])
+            except np.linalg.LinAlgError:
+                continue
+            r = y_y - float(b @ y_c[idx])
+            if best is None or r < best[0]:
+                best = (r, fam, b)
+        if best is not None:
+            r, fam, b = best
+            swaps[eq] = (float(r - rss_keep), tuple(j - nk for j in fam), I, b)
+            cs = [library[j - nk] for j in fam]
+            top = _poly_effects(cs, b[len(S):], np.zeros((len(cs), len(cs))))
+            out[eq] = {"equation": eq, "kind": "poly", "term": " + ".join(e.term for e in top),
+                       "coefficient": top[0].coefficient, "unit": top[0].unit, "t_change": None,
+                       "expression": top[0].expression, "delta_chi2": float(r - rss_keep)}
+    return out, swaps
 
 
 def _swap(known, library, XtX, Xtw, wtw, args, sigs, w, fit, grid_s, refused):
