@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .bank._kernels import cg_rows, hold_into, next_band_into
+from .bank._kernels import cg_rows, hold_into, next_band_into, z_row
 from .detect._kernels import ACTIVE, NONE, P_BASE, SCALE, UNEXPL, V, advance
 from .models._compiled import h_into, op_into, predict_into, scratch_for
 
@@ -37,9 +37,10 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
               x, band, u_prev, params, dt, mean_hold, width, hyst,
               slot_of, b_lo, K, W, logdet, sd, pidx, pms,
               di, df, g, onset, post, G, e, e_on, sz, prm,
-              ctr, resync, max_gap,
+              ctr, resync, max_gap, dyn,
               keep, r_ll, r_nis, r_z, r_g, r_post, r_f, r_act, status, ev, need):
-    """Samples k0 .. len(seqs) - 1. Returns (k, code): DONE (k = len), MISS at sample k
+    """Samples k0 .. len(seqs) - 1; dyn (M,): the rows' dynamics classes (rows of a
+    class advance alike from the same state and input). Returns (k, code): DONE (k = len), MISS at sample k
     (need = [pattern, band of every filter]), EVENT after sample k - 1 (ev filled),
     RESTART at sample k. State arrays are updated in place; ev (4,) = the detector's
     event [from, onset, llr] and the declared code."""
@@ -52,11 +53,13 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
     Ub = np.empty((M, nu))
     Uh = np.empty((M, nu))
     xs = np.empty((M, n))
+    xb = xs.view(np.int64)  # its bits
     xp = np.empty((M, n))
     yhat = np.empty((M, m))
     sig = np.empty(M)
     xn = np.empty((M, n))
     ll = np.empty(M)
+    lle = np.empty(M)
     nis = np.empty(M)
     wf = np.empty((M, m))
     z = np.empty((M, m))
@@ -66,6 +69,12 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
     nu_s = np.empty(m)
     scratch = scratch_for(tb)
     base = int(prm[P_BASE])
+    xu = np.empty((M, n))  # the distinct rows of a prediction (see below)
+    xpu = np.empty((M, n))
+    pu = np.empty_like(params)
+    uq = np.empty(M, np.int64)
+    pos = np.empty(M, np.int64)
+    npar = params.shape[1]
     for k in range(k0, N):
         s = seqs[k]
         last = ctr[C_LAST]
@@ -95,14 +104,43 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
             predict_into(tb, xs, Uh, params, dt, xp, scratch)
             xs[:, :] = xp
         hold_into(u_prev, uk, mean_hold, Uh)
-        predict_into(tb, xs, Uh, params, dt, xp, scratch)
+        # a row resynced to the model in force (the same state bits) with the same dynamics
+        # predicts the same bits: advance the distinct rows only, copy the rest
+        c = di[ACTIVE]
+        nq = 0
+        for q in range(M):
+            same = q != c and dyn[q] == dyn[c]
+            if same:
+                for i in range(n):
+                    if xb[q, i] != xb[c, i]:
+                        same = False
+                        break
+            if same:
+                pos[q] = -1
+            else:
+                pos[q] = nq
+                uq[nq] = q
+                nq += 1
+        if nq == M:
+            predict_into(tb, xs, Uh, params, dt, xp, scratch)
+        else:
+            for j in range(nq):  # (index loops: a row slice costs a view here)
+                for i in range(n):
+                    xu[j, i] = xs[uq[j], i]
+                for i in range(npar):
+                    pu[j, i] = params[uq[j], i]
+            predict_into(tb, xu[:nq], Uh[:nq], pu[:nq], dt, xpu[:nq], scratch)
+            pc = pos[c]
+            for q in range(M):
+                r = pos[q] if pos[q] >= 0 else pc
+                for i in range(n):
+                    xp[q, i] = xpu[r, i]
         ms = pms[pat]
         if present == 0:  # nothing measured: the prediction stands
             xn[:, :] = xp
             ll[:] = 0.0
             nis[:] = 0.0
             ld[:] = 0.0
-            z[:, :] = np.nan
             nb[:] = band
         else:
             hold_into(uk, uk, False, Ub)
@@ -123,7 +161,7 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
                 need[0] = pat
                 need[1:] = nb
                 return k, MISS
-            cg_rows(xp, yhat, Y[k], pidx, pat, ms, slots, K, W, logdet, sd, xn, ll, nis, wf, z, ld, nu_s)
+            cg_rows(xp, yhat, Y[k], pidx, pat, ms, slots, K, W, logdet, sd, xn, ll, nis, wf, z, ld, nu_s, False)
         # commit the bank
         x[:, :] = xn
         band[:] = nb
@@ -133,7 +171,7 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
             ctr[_GAPN] += gap
         if present < m:
             ctr[_DROP] += 1
-        code = advance(di, df, g, onset, post, G, e, e_on, sz, ll, wf, ms, ld, ts[k], prm, ev)
+        code = advance(di, df, g, onset, post, G, e, e_on, sz, ll, wf, ms, ld, ts[k], prm, ev, lle)
         c = di[ACTIVE]
         if resync:  # restart every alternative whose CUSUM restarted from the model in force
             for q in range(M):  # (not the base model while another is in force: it sizes that one)
@@ -147,7 +185,10 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
             r_nis[k, :] = nis
             r_g[k, :] = g
             r_post[k, :] = post
-            r_z[k, :] = z[c]
+            if present == 0:
+                r_z[k, :] = np.nan
+            else:
+                z_row(c, slots[c], yhat, Y[k], pidx, pat, ms, sd, r_z[k])
             r_f[k, 0] = df[SCALE]
             r_f[k, 1] = df[V]
             r_act[k, 0] = c

@@ -104,6 +104,9 @@ class Pipeline:
         self.fused = can_fuse if fused is None else bool(fused)
         self._tb = model.compiled(self.config.dt) if self.fused else None
         self._table = GainTable(self.bank) if self.fused else None
+        classes = getattr(model, "dynamics_classes", None)
+        self._dyn = (np.asarray(classes(self.bank.params), np.int64) if classes is not None
+                     else np.arange(self.bank.M, dtype=np.int64))
         self._prm = self.detector.params()
         self._bs: BankState | None = None
         self._det: tuple | None = None  # the detector state, packed (detect._kernels)
@@ -253,7 +256,7 @@ class Pipeline:
             self._tb, self.bank._scheduled, blk.seq, blk.t, blk.U, blk.Y, k,
             bs.x, bs.band, bs.u, self.bank.params, self.bank.dt, self.bank._mean_hold, cfg.band_width, cfg.hysteresis,
             tab.slot_of, tab.b_lo, tab.K, tab.W, tab.logdet, tab.sd, tab.pidx, tab.pms,
-            *self._det, self._prm, self._ctr, self.config.resync, MAX_GAP,
+            *self._det, self._prm, self._ctr, self.config.resync, MAX_GAP, self._dyn,
             keep, blk.ll, blk.nis, blk.z, blk.g, blk.post, blk.f, blk.act, blk.status, self._ev, self._need)
         if code == F.MISS:  # solve the missing gains, redo the sample
             tab.ensure(self._need[1:], int(self._need[0]))

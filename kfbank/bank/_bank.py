@@ -172,6 +172,14 @@ class Bank:
 
     def _linearization(self, band: int):
         """(Ad, Bd, H, Dm, Q, R) of every hypothesis at the centre of ``band``."""
+        first, back, lin = self._compact_linearization(band)
+        return tuple(a[back] for a in lin)
+
+    def _compact_linearization(self, band: int):
+        """(first, back, (Ad, Bd, H, Dm, Q, R) of the distinct linearizations): the
+        hypotheses mostly share theirs (a sensor bias or a health change moves the model,
+        not its slopes), so each distinct one is discretized, solved and inverted once;
+        back (M,) maps every hypothesis to its own."""
         hit = self._band_lin.get(band)
         if hit is None:
             sigma = (band + 0.5) * self.config.band_width
@@ -181,29 +189,35 @@ class Bank:
             Fx, Fu, Hx, Hu = self.model.jacobians(X, U, self.params)
             if getattr(self.model, "transition_jacobians", None) is not None:
                 Ad, Bd = self._transition(X, U)
-            else:  # hypotheses of the same linearization share one matrix exponential
-                first, back = _distinct_rows(Fx, Fu)
+                first, back = _distinct_rows(Ad, Bd, Hx, Hu)
+                Ad, Bd = Ad[first], Bd[first]
+            else:
+                first, back = _distinct_rows(Fx, Fu, Hx, Hu)
                 Ad, Bd = zoh(Fx[first], Fu[first], self.dt)
-                Ad, Bd = Ad[back], Bd[back]
+            Hx, Hu = Hx[first], Hu[first]
             Q = self.Qd + Bd @ self.Ru @ np.swapaxes(Bd, 1, 2)
             Rr = self.R + Hu @ self.Ru @ np.swapaxes(Hu, 1, 2)
-            hit = (Ad, Bd, Hx, Hu, symmetrize(Q), symmetrize(Rr))
+            hit = (first, back, (Ad, Bd, Hx, Hu, symmetrize(Q), symmetrize(Rr)))
             self._band_lin[band] = hit
         return hit
 
     def band_covariance(self, band: int) -> np.ndarray:
         """Steady-state prior covariance (M, n, n) of each hypothesis' filter in ``band``
         (DARE), solved once per distinct linearization."""
+        return self._compact_covariance(band)[self._compact_linearization(band)[1]]
+
+    def _compact_covariance(self, band: int) -> np.ndarray:
+        """The DARE solutions of the distinct linearizations of ``band``."""
         P = self._band_P.get(band)
         if P is None:
-            Ad, _, H, _, Q, Rr = self._linearization(band)
-            P = np.empty((self.M, self.n, self.n))
-            first, back = _distinct_rows(Ad, H, Q, Rr)  # identical linearizations share one solve
-            for j in first:
+            first, _, (Ad, _, H, _, Q, Rr) = self._compact_linearization(band)
+            P = np.empty((len(first), self.n, self.n))
+            for j in range(len(first)):
                 try:
-                    P[back == back[j]] = _dare(Ad[j], H[j], Q[j], Rr[j])
+                    P[j] = _dare(Ad[j], H[j], Q[j], Rr[j])
                 except (ValueError, np.linalg.LinAlgError) as exc:
-                    raise NumericalError(f"no steady-state gain for {self.names[j]!r} in band {band}: {exc}") from None
+                    raise NumericalError(f"no steady-state gain for {self.names[first[j]]!r} in band {band}: "
+                                         f"{exc}") from None
             self._band_P[band] = P
         return P
 
@@ -212,18 +226,20 @@ class Bank:
         g = self._gains.get(key)
         if g is None:
             idx = np.flatnonzero(mask)
-            P = np.empty((self.M, self.n, self.n))
-            H = np.empty((self.M, idx.size, self.n))
-            Rr = np.empty((self.M, idx.size, idx.size))
-            for b in np.unique(bands):  # once per cache entry
-                sel = bands == b
-                Pb = self.band_covariance(int(b))
-                _, _, Hb, _, _, Rb = self._linearization(int(b))
-                P[sel] = Pb[sel]
-                H[sel] = Hb[sel][:, idx]
-                Rr[sel] = Rb[sel][:, idx][:, :, idx]
-            first, back = _distinct_rows(P, H, Rr)  # computed once per distinct filter
-            P, H, Rr = P[first], H[first], Rr[first]
+            ub = np.unique(bands)
+            # the distinct filters: (band, distinct linearization of that band)
+            Ps, Hs, Rs = [], [], []
+            back = np.empty(self.M, np.int64)
+            for b in ub:  # once per cache entry
+                sel = np.flatnonzero(bands == b)
+                first, bk, (_, _, Hb, _, _, Rb) = self._compact_linearization(int(b))
+                Pb = self._compact_covariance(int(b))
+                used = np.unique(bk[sel])
+                back[sel] = sum(len(a) for a in Ps) + np.searchsorted(used, bk[sel])
+                Ps.append(Pb[used])
+                Hs.append(Hb[used][:, idx])
+                Rs.append(Rb[used][:, idx][:, :, idx])
+            P, H, Rr = (np.concatenate(a) if len(a) > 1 else a[0] for a in (Ps, Hs, Rs))
             S = symmetrize(H @ P @ np.swapaxes(H, 1, 2) + Rr)
             L = chol(S, "innovation covariance S")
             K = np.swapaxes(chol_solve(L, H @ P), 1, 2)  # P H^T S^-1

@@ -75,22 +75,24 @@ def _cg_update(x_pred, yhat, y, idx, K, W, logdet, sd, x_out, ll, nis, w_out, z_
     M = x_pred.shape[0]
     Kt, Wt, sdt = K.reshape((1,) + K.shape), W.reshape((1,) + W.shape), sd.reshape((1,) + sd.shape)
     cg_rows(x_pred, yhat, y, idx.reshape((1, ms)), 0, ms, np.zeros(M, np.int64), Kt, Wt, logdet.reshape((1, M)), sdt,
-            x_out, ll, nis, w_out, z_full, np.empty(M), np.empty(ms))
+            x_out, ll, nis, w_out, z_full, np.empty(M), np.empty(ms), True)
 
 
 @njit(cache=True, error_model="numpy")
-def cg_rows(x_pred, yhat, y, pidx, pat, ms, slots, K, W, logdet, sd, x_out, ll, nis, w_out, z_full, ld, nu):
+def cg_rows(x_pred, yhat, y, pidx, pat, ms, slots, K, W, logdet, sd, x_out, ll, nis, w_out, z_full, ld, nu, want_z):
     """The constant-gain update of every filter m with the gains of its table slot
-    slots[m] (see ``cg_row``); ld (M,) receives each filter's log det S. (A function of its
-    own, not inlined into the pipeline loop: LLVM optimizes it 1.6x better so.)"""
+    slots[m] (see ``cg_row``); ld (M,) receives each filter's log det S; z_full only if
+    want_z (the pipeline loop normalizes the in-force filter's alone, ``z_row``). (A
+    function of its own, not inlined into the pipeline loop: LLVM optimizes it 1.6x
+    better so.)"""
     for m in range(x_pred.shape[0]):
         sl = slots[m]
         ld[m] = logdet[sl, m]
-        cg_row(m, sl, x_pred, yhat, y, pidx, pat, ms, K, W, ld[m], sd, x_out, ll, nis, w_out, z_full, nu)
+        cg_row(m, sl, x_pred, yhat, y, pidx, pat, ms, K, W, ld[m], sd, x_out, ll, nis, w_out, z_full, nu, want_z)
 
 
 @njit(inline="always", error_model="numpy")
-def cg_row(m, sl, x_pred, yhat, y, pidx, pat, ms, K, W, ldm, sd, x_out, ll, nis, w_out, z_full, nu):
+def cg_row(m, sl, x_pred, yhat, y, pidx, pat, ms, K, W, ldm, sd, x_out, ll, nis, w_out, z_full, nu, want_z):
     """Filter m with the gains of table slot sl: K[sl, m] (n, >= ms), whitening
     W[sl, m] (>= ms, >= ms), log det S ldm and sqrt(diag S) sd[sl, m], over the ms channels
     idx = pidx[pat, :ms]: nu = y[idx] - yhat[m, idx]; w = W nu; ll = log N(nu; 0, S);
@@ -113,7 +115,16 @@ def cg_row(m, sl, x_pred, yhat, y, pidx, pat, ms, K, W, ldm, sd, x_out, ll, nis,
         for a in range(ms):
             acc += K[sl, m, i, a] * nu[a]
         x_out[m, i] = acc
-    for j in range(z_full.shape[1]):
-        z_full[m, j] = np.nan
+    if want_z:
+        z_row(m, sl, yhat, y, pidx, pat, ms, sd, z_full[m])
+
+
+@njit(inline="always", error_model="numpy")
+def z_row(m, sl, yhat, y, pidx, pat, ms, sd, z):
+    """z (m_all,) = filter m's innovations over sqrt(diag S) on the channels used (table
+    slot sl, see ``cg_row``), NaN elsewhere."""
+    for j in range(z.shape[0]):
+        z[j] = np.nan
     for a in range(ms):
-        z_full[m, pidx[pat, a]] = nu[a] / sd[sl, m, a]
+        j = pidx[pat, a]
+        z[j] = (y[j] - yhat[m, j]) / sd[sl, m, a]

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 from numba import njit
 
 from .._linalg import logpdf_white_row
@@ -35,12 +36,13 @@ ALT_PRIOR = 1.0  # samples at a = 1 in an alternative's size estimate
 @njit(cache=True, error_model="numpy")
 def detector_advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, logdet, t, prm, ev):
     """One sample (see ``advance``); w (M, ms)."""
-    return advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, w.shape[1], logdet, t, prm, ev)
+    return advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, w.shape[1], logdet, t, prm, ev, np.empty_like(ll))
 
 
 @njit(inline="always", error_model="numpy")
-def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, ms, logdet, t, prm, ev):
-    """One sample: ll (M,) log-likelihoods, w[:, :ms] whitened innovations, logdet (M,). Returns the declared index j, ``NONE`` or ``UNEXPLAINED``; on a
+def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, ms, logdet, t, prm, ev, lle):
+    """One sample: ll (M,) log-likelihoods, w[:, :ms] whitened innovations, logdet (M,);
+    lle (M,) work space. Returns the declared index j, ``NONE`` or ``UNEXPLAINED``; on a
     declaration ``ev`` = [from (index or UNEXPLAINED), onset time, llr] and the state is
     restarted (the declared model in force, re-armed, settling)."""
     M = ll.shape[0]
@@ -114,7 +116,7 @@ def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, ms, logdet, t, prm, e
     # increment a likelihood ratio, so the threshold and its false-alarm rate stay (Lorden
     # and Pollak). Not with another model in force: there v + a d mixes that change with
     # j's (a = 1/2 of the opposite bias of the same sensor is the base model).
-    lle = ll.copy()
+    lle[:] = ll
     lle[c] = ref
     if ms > 0 and c == b:
         lo, hi, lam_s, prior = prm[P_SCALE_LO], prm[P_SCALE_HI], prm[P_FORGET], ALT_PRIOR

@@ -16,7 +16,7 @@ from numba import njit
 from .._errors import HypothesisError, ModelError
 from ._discretize import zoh
 from ._hypotheses import Hypothesis
-from ._protocol import Channel, check_shape
+from ._protocol import Channel, check_shape, dynamics_classes
 
 __all__ = ["LinearModel"]
 
@@ -177,6 +177,11 @@ class LinearModel:
         off = {"input_bias": 0, "state_offset": self._nu, "sensor_bias": self._nu + self._n}[hyp.kind]
         p[off + names[hyp.kind].index(hyp.target)] = hyp.size
         return p
+
+    def dynamics_classes(self, p: np.ndarray) -> np.ndarray:
+        """Rows whose prediction is the same (see ``_protocol``): input biases and state
+        offsets enter it, output biases do not."""
+        return dynamics_classes(p, slice(0, self._nu + self._n))
 
     def digest(self) -> str:
         h = hashlib.sha256()

@@ -20,6 +20,10 @@ Conventions (one shape per quantity):
   transition the filters use); ``rk4_predict`` serves models without a closed form.
 - ``initial_state(u, y)`` -> (n,) a starting state from the first sample.
 - optional ``scheduled = False``: the model has no operating-point schedule (one band).
+- optional ``dynamics_classes(p)`` -> (M,) int: rows of one class have the same
+  prediction from the same state and input (their parameters differ only in what the
+  outputs see); the compiled pipeline loop predicts such rows once (``dynamics_classes``
+  builds it from the parameter columns the prediction reads).
 """
 from __future__ import annotations
 
@@ -33,7 +37,7 @@ from .._errors import DimensionError
 if TYPE_CHECKING:
     from ._hypotheses import Hypothesis
 
-__all__ = ["Channel", "Model", "check_shape", "rk4_predict"]
+__all__ = ["Channel", "Model", "check_shape", "dynamics_classes", "rk4_predict"]
 
 
 @dataclass(frozen=True)
@@ -104,3 +108,10 @@ def check_shape(name: str, a: np.ndarray, shape: tuple[int | None, ...]) -> np.n
         want = "(" + ", ".join("any" if s is None else str(s) for s in shape) + ")"
         raise DimensionError(f"{name}: expected shape {want}, got {arr.shape}")
     return arr
+
+
+def dynamics_classes(p: np.ndarray, columns: slice) -> np.ndarray:
+    """(M,) class of each row of ``p`` (M, n_p): rows with equal ``p[:, columns]`` (the
+    parameters a model's prediction reads) share a class."""
+    _, inv = np.unique(np.asarray(p, float)[:, columns], axis=0, return_inverse=True)
+    return inv.reshape(-1).astype(np.int64)

@@ -29,7 +29,7 @@ from .._errors import ConfigError, HypothesisError
 from ._hypotheses import Hypothesis
 from . import _tf_kernels as _k
 from ._compiled import TurbofanTables
-from ._protocol import Channel, check_shape
+from ._protocol import Channel, check_shape, dynamics_classes
 
 __all__ = [
     "NOISE_PROFILES",
@@ -349,6 +349,12 @@ class Turbofan:
         else:  # pragma: no cover - Hypothesis validates kinds
             raise HypothesisError(f"hypothesis {hyp.name!r}: kind {hyp.kind!r} not supported by {self.name}")
         return p
+
+    def dynamics_classes(self, p: np.ndarray) -> np.ndarray:
+        """Rows whose prediction is the same (see ``_protocol``): the prediction reads the
+        fuel-flow bias, the spool offsets and the true-output offsets (the temperature
+        sensors' states lag the true temperatures), not the sensor biases."""
+        return dynamics_classes(p, slice(0, 11))
 
     def health_direction(self, scaler: str) -> tuple[np.ndarray, np.ndarray]:
         """(L (2,), M (8,)) per +1 % of ``scaler``, used as given at every power level."""
