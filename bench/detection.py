@@ -13,6 +13,13 @@ it. Figures:
   (the hypotheses share K and S, the matched filter's innovations are white), and the
   optimal delay d* is the first d with I_0 + ... + I_(d-1) >= ln(gamma), gamma = 3600 /
   (rate * dt) (Lorden). Reported beside it: the same with the bank's threshold h.
+- beside it, the mean delay over the optimum of detection *and isolation* (Lai 2000,
+  Nikiforov 1995): the first d at which ln(gamma) of evidence has built up against the
+  nominal model and the bank's isolation margin h_iso = ln(100 (M - 2)) (about 1 %
+  misisolation) against every other hypothesis (each pair's increments as above, with
+  g, b the difference of the two changes: the other filter, restarted at the onset,
+  predicts its own change). A declaration names the change, so it waits for this; the
+  target stays the issue's detection optimum.
 - correct isolation in percent (the declared hypothesis is the fault).
 - false alarms per hour on simulated nominal running (10 h in full mode).
 
@@ -37,8 +44,10 @@ DT = 0.015
 RATE = 0.1
 
 
-def kl_increments(pipe: Pipeline, hyp_index: int, sigma: float, n: int = 400) -> np.ndarray:
-    """I_k (nats per sample) after the onset of hypothesis ``hyp_index`` at ``sigma``."""
+def kl_increments(pipe: Pipeline, hyp_index: int, sigma: float, n: int = 400, against: int | None = None) -> np.ndarray:
+    """I_k (nats per sample) after the onset of hypothesis ``hyp_index`` at ``sigma``: the
+    evidence per sample against the nominal model, or against hypothesis ``against`` (its
+    filter, restarted at the onset, sees the difference of the two changes)."""
     bank = pipe.bank
     band = int(bank.band_of(np.array([sigma]))[0])
     Ad, _, H, _, _, _ = bank._linearization(band)
@@ -48,10 +57,11 @@ def kl_increments(pipe: Pipeline, hyp_index: int, sigma: float, n: int = 400) ->
     K = P @ H0.T @ np.linalg.solve(S, np.eye(len(S)))
     x0, u0 = bank.model.schedule_point(sigma)
     X, U = x0[None], u0[None]
-    p0, pj = np.zeros((1, bank.params.shape[1])), bank.params[hyp_index][None]
+    p0 = np.zeros((1, bank.params.shape[1])) if against is None else bank.params[against][None]
+    pj = bank.params[hyp_index][None]
     fp = (bank.model.f(X, U, pj) - bank.model.f(X, U, p0))[0]
     b = (bank.model.h(X, U, pj) - bank.model.h(X, U, p0))[0]
-    Fx, _, _, _ = bank.model.jacobians(X, U, p0)
+    Fx, _, _, _ = bank.model.jacobians(X, U, np.zeros_like(p0))
     _, Gd = zoh(Fx[0], np.eye(len(x0)), DT)
     g = Gd @ fp
     Sinv = np.linalg.solve(S, np.eye(len(S)))
@@ -94,7 +104,8 @@ def main():
     ref = Pipeline(engine, hyps)
     gamma = 3600.0 / (RATE * DT)
     h = threshold_for_rate(RATE, DT, len(hyps))
-    ratios, ratios_h, isolated, missed = [], [], 0, 0
+    h_iso = ref.detector.h_iso
+    ratios, ratios_h, ratios_iso, isolated, missed = [], [], [], 0, 0
     confused = []
     family: dict[str, list[float]] = {}
     worst = []
@@ -105,6 +116,10 @@ def main():
             inc = kl_increments(ref, j, sigma)
             d_opt = first_crossing(inc, math.log(gamma))
             d_h = first_crossing(inc, h)
+            # detection and isolation (Lai 2000; Nikiforov 1995): ln(gamma) of evidence
+            # against the nominal model, and the bank's isolation margin against every other
+            d_iso = max([d_opt] + [first_crossing(kl_increments(ref, j, sigma, against=i2), h_iso)
+                                   for i2 in faults if i2 != j])
             for k_on, t_on in enumerate(onsets):
                 T = t_on + 3.0
                 K = int(round(T / DT)) + 1
@@ -125,12 +140,15 @@ def main():
                 if math.isfinite(d_opt):
                     ratios.append(delay / d_opt)
                     ratios_h.append(delay / d_h)
+                    if math.isfinite(d_iso):
+                        ratios_iso.append(delay / d_iso)
                     worst.append((delay / d_opt, hyps[j].name, wf))
                     family.setdefault(hyps[j].kind, []).append(delay / d_opt)
     n_runs = len(levels) * len(faults) * len(onsets)
     iso_pct = 100.0 * isolated / n_runs
     mean_ratio = float(np.mean(ratios)) if ratios else math.inf
     mean_ratio_h = float(np.mean(ratios_h)) if ratios_h else math.inf
+    mean_ratio_iso = float(np.mean(ratios_iso)) if ratios_iso else math.inf
 
     # false alarms on nominal running: batched truth runs of 10 min, each replayed
     minutes = 10.0
@@ -154,6 +172,8 @@ def main():
     print(f"  {'figure':<44} {'kfbank':>22}   {'optimum / target':<26} verdict")
     row("mean delay / optimal delay ln(gamma)/I", f"{mean_ratio:8.2f}", "target <= 1.1", verdict(mean_ratio, 1.1, False))
     row("mean delay / delay at the bank threshold h", f"{mean_ratio_h:8.2f}", f"h = {h:.1f} nats", "")
+    row("mean delay / detection-and-isolation optimum", f"{mean_ratio_iso:8.2f}",
+        f"h_iso = {h_iso:.1f} nats, {len(ratios_iso)} runs", "")
     row("correct isolation", f"{iso_pct:8.1f} %", "target >= 99 %", verdict(iso_pct, 99.0))
     row("missed changes", f"{missed:8d} of {n_runs}", "", "")
     row(f"false alarms on {hours:.1f} h nominal", f"{fa:8d} ({fa_rate:.2f}/h)", f"set rate {RATE}/h",
@@ -167,6 +187,7 @@ def main():
         print(f"    isolated wrong: {true} declared as {declared} at Wf {wf}")
     print(f"  ({time.time() - t0:.0f} s)")
     emit("detection", {"delay_over_optimal": mean_ratio, "delay_over_threshold_optimal": mean_ratio_h,
+                       "delay_over_isolation_optimal": mean_ratio_iso,
                        "isolation_pct": iso_pct, "missed": missed, "runs": n_runs,
                        "false_alarms": fa, "nominal_hours": hours, "false_alarms_per_hour": fa_rate,
                        "set_rate_per_hour": RATE, "quick": a.quick,

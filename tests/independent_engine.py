@@ -85,6 +85,7 @@ def stand_run(T, dt, seed, change=None, effects=()):
     ("ramp", spool, slope, t_on) add to d(N1)/dt (spool 0) or d(N2)/dt (spool 1) in rpm/s;
     ("poly", spool, fn) adds fn(N1, N2, Wf) there; ("health_ramp", name, percent per s,
     t_on); ("scale", output, factor, t_on) multiplies the reading by 1 + factor;
+    ("drift", output, slope, t_on) adds slope * (t - t_on) to the reading (its units per s);
     ("lag", output, tau) gives a temperature sensor the time constant tau (s).
     Returns (Wf measured (K,), y (K, 8))."""
     rng = np.random.default_rng(seed)
@@ -143,6 +144,8 @@ def stand_run(T, dt, seed, change=None, effects=()):
         for e in effects:
             if e[0] == "scale" and t[k] >= e[3]:
                 y[OUT.index(e[1])] *= 1.0 + e[2]
+            elif e[0] == "drift" and t[k] >= e[3]:
+                y[OUT.index(e[1])] += e[2] * (t[k] - e[3])
         ys[k] = y + rng.normal(0.0, sig)
         us[k] = valve + rng.normal(0.0, 0.0029) + (size if kind == "flowmeter" and t[k] >= t_on else 0.0)
         for _ in range(n):

@@ -71,6 +71,15 @@ def test_a_sensor_scale_error():
     assert rep.gap["T5"]["after"] < 0.5 * rep.gap["T5"]["before"]
 
 
+def test_a_drifting_sensor():
+    rep = _run([Term("Fn", "ramp", -1.0, 71.9)])
+    assert [(e.equation, e.kind) for e in rep.effects] == [("Fn", "ramp")]
+    e = rep.effects[0]
+    assert e.ci95[0] <= -1.0 <= e.ci95[1]
+    assert abs(e.t_change - 71.9) < 1.5 and e.unit == "lbf/s" and "drifting" in e.label
+    assert rep.gap["Fn"]["after"] < 0.6 * rep.gap["Fn"]["before"]
+
+
 def test_no_effect_names_nothing():
     rep = _run([], seed=11, duration=150.0)
     assert rep.effects == ()

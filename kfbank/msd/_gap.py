@@ -232,8 +232,9 @@ def _candidates(model, bank, t, u, y, xs, grid_s):
     for j, o in enumerate(outs):
         e = np.zeros(m)
         e[j] = 1.0
-        for tau in taus:
+        for tau in taus:  # a sensor that jumps, or drifts
             cands.append(_Cand(o, "step", STEP, zero_n, e, tau, unit=units_y[o]))
+            cands.append(_Cand(o, "ramp", RAMP, zero_n, e, tau, unit=f"{units_y[o]}/s"))
         signals.append(np.where(np.isfinite(y[:, j]), y[:, j], 0.0))
         cands.append(_Cand(o, "scale", SIGNAL, zero_n, e, sig=len(signals) - 1, term=f"scale({o})", unit="1"))
         if f"{o}_sensed" in states and hasattr(model, "sensor_tau"):
@@ -273,8 +274,13 @@ def _describe(c: _Cand, coef: float, se: float, f: float) -> Effect:
     ci = (coef - 1.96 * se, coef + 1.96 * se)
     if c.kind in ("step", "ramp"):
         term = f"{c.kind}(t-{c.tau:.2f})"
-        what = "a step" if c.kind == "step" else "a ramp"
-        label = f"{what} of {coef:.4g} {c.unit} in {c.equation} from {c.tau:.2f} s"
+        if c.equation.startswith("d("):
+            what = "a step" if c.kind == "step" else "a ramp"
+            label = f"{what} of {coef:.4g} {c.unit} in {c.equation} from {c.tau:.2f} s"
+        elif c.kind == "step":
+            label = f"{c.equation} sensor reads {coef:+.4g} {c.unit} off from {c.tau:.2f} s"
+        else:
+            label = f"{c.equation} sensor drifting at {coef:+.4g} {c.unit} from {c.tau:.2f} s"
         return Effect(c.equation, c.kind, term, label, coef, c.unit, ci, f, round(c.tau, 3))
     if c.kind in ("health", "health_ramp"):
         sc = c.equation.split(":", 1)[1]
@@ -306,6 +312,7 @@ def _describe(c: _Cand, coef: float, se: float, f: float) -> Effect:
 
 
 SPLINE_SEGMENTS = 6  # knot intervals of the B-spline candidates over each variable's range
+KNOT_OFFSETS = np.array([-1.0, -0.5, 0.0, 0.5, 1.0])  # a spline's five knots: centre + half-width times these
 STARTUP_S = 6.0  # s, the filter's start-up transient, not fitted (see analyze)
 MAX_POLY_POOL = 30  # exhaustive search of one equation's polynomial family up to this size
 POLISH_TOL = 0.05  # stop correcting the coefficients when each moves less than this many standard errors
@@ -681,7 +688,8 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, cr
     if len(rep.effects) > 1 and largest is not None:
         alt, alt_score, _ = _analyze(model, t, u, y, exclude=frozenset([largest]), **kw)
         if alt_score < score:
-            return replace(alt, selection={**alt.selection, "alternative_to": [e.term for e in rep.effects]})
+            return replace(alt, selection={**alt.selection,
+                                           "alternative_to": [f"{e.equation}: {e.term}" for e in rep.effects]})
     return rep
 
 
@@ -722,11 +730,14 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
         bank, bidx, A, G, H, K, W, w, xs, valid = _run_filter(model, t, u, y, dt, kx)
         if library is None:  # round 0: the plain filter; its innovations are the gap before
             library, sigs = _candidates(model, bank, t, u, y, xs, grid_s)
+            # left out of the selection, still rivals: the report says what the found terms
+            # were told apart from
+            excluded = [c for c in library if (c.equation, c.kind) in exclude]
             library = [c for c in library if (c.equation, c.kind) not in exclude]
             w_before = w
             disagreement = _disagreement(model, t, u, xs, w, valid)
         else:
-            _refresh_signals(model, library, sigs, xs, u)
+            _refresh_signals(model, library + excluded, sigs, xs, u)
         fit, val = _segments(valid, k_fit, k_start)
         args = (t, dt, bidx, A, G, H, K, W)
         cands = [c for c, _ in known] + library
@@ -845,8 +856,9 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
             known.pop(worst)
             exact_done = False
             continue
-        looks, better, poly_swaps = _look_alikes(known, library, args, sigs, w, fit, grid_s)
-        better = {i: v for i, v in better.items() if (id(cs[i]), id(v[0])) not in refused}
+        looks, better, poly_swaps = _look_alikes(known, library + excluded, args, sigs, w, fit, grid_s)
+        better = {i: v for i, v in better.items()
+                  if (id(cs[i]), id(v[0])) not in refused and (v[0].equation, v[0].kind) not in exclude}
         if better and swap_budget > 0:  # a rival that fits better once refined: the exchange, on trial
             i = min(better, key=lambda j: looks[j]["delta_chi2"])
             cj, shape, b = better[i]
@@ -946,13 +958,37 @@ def _effects(cs, coefs, cov, looks) -> list[Effect]:
     return out
 
 
+def _timed(cs) -> list[int]:
+    """The found terms whose change time the fits refine: the ramps (an offset or a rate
+    continuous in the time) and the state-equation steps (a rate integrated over a
+    sample); an output step's offset jumps at a sample and its sum of squares is a
+    staircase in the time."""
+    return [i for i, c in enumerate(cs) if c.shape == RAMP or (c.shape == STEP and not np.any(c.hvec))]
+
+
+def _fd_steps(theta, se) -> np.ndarray:
+    """Forward-difference steps of the coefficients: one standard error each (a tiny
+    fraction of the coefficient where the error is unknown)."""
+    return np.where(np.isfinite(se) & (se > 0), se, np.maximum(1e-6 * np.abs(theta), 1e-12))
+
+
+def _fd_jacobian(f, par, f0, h) -> np.ndarray:
+    """(len(f0), len(par)): the forward differences (f(par + h_i e_i) - f0) / h_i."""
+    J = np.empty((f0.size, len(par)))
+    for i in range(len(par)):
+        pp = par.copy()
+        pp[i] += h[i]
+        J[:, i] = (f(pp) - f0) / h[i]
+    return J
+
+
 OE_HAC_S = 10.0  # s of lags in the output-error fit's covariance (its residual is coloured)
 OE_MAX_NFEV = 4  # simulations of the residual in the output-error fit (besides the Jacobian's)
 
 
 def _oe_fit(model, cs, theta, t, u, y, dt, fit, sd, se):
     """Output-error maximum likelihood of the found terms: their coefficients and the
-    change times of the state-equation steps and ramps minimizing the sum of squares of
+    change times (``_timed``) minimizing the sum of squares of
     (measured - simulated) / sensor sigma over the fit segment, the model run open loop
     with the measured inputs and the terms entered exactly (scipy ``least_squares``
     through ``_simulate``, from the filter's fit; the Jacobian by forward differences of
@@ -961,7 +997,7 @@ def _oe_fit(model, cs, theta, t, u, y, dt, fit, sd, se):
     Bartlett-weighted lags up to OE_HAC_S (Newey-West), not the white-noise one. Returns
     (coefficients, covariance, simulated outputs at them) with the candidates' change
     times at the output-error fit's, or None when the fit fails."""
-    timed = [i for i, c in enumerate(cs) if c.shape == RAMP or (c.shape == STEP and not np.any(c.hvec))]
+    timed = _timed(cs)
     p = len(theta)
     rows = np.flatnonzero(fit)
     ok = np.isfinite(y[rows])
@@ -978,17 +1014,12 @@ def _oe_fit(model, cs, theta, t, u, y, dt, fit, sd, se):
         last["x"], last["yh"], last["r"] = par.copy(), yh, r
         return r
 
-    se = np.where(np.isfinite(se) & (se > 0), se, np.maximum(1e-6 * np.abs(theta), 1e-12))
+    se = _fd_steps(theta, se)
     h = np.concatenate([se, np.full(len(timed), 2.0 * dt)])
 
     def jac(par):
         r0 = last["r"] if np.array_equal(last.get("x"), par) else resid(par)
-        J = np.empty((r0.size, len(par)))
-        for i in range(len(par)):
-            pp = par.copy()
-            pp[i] += h[i]
-            J[:, i] = (resid(pp) - r0) / h[i]
-        return J
+        return _fd_jacobian(resid, par, r0, h)
 
     x0 = np.concatenate([np.asarray(theta, float), [cs[i].tau for i in timed]])
     try:
@@ -1012,29 +1043,26 @@ def _oe_fit(model, cs, theta, t, u, y, dt, fit, sd, se):
 
 
 def _exact_fit(model, cs, theta, t, u, y, dt, fit, w, se, *, sigs=None, iters: int = 2):
-    """The coefficients of the found terms, the change times of the state-equation steps
-    and of the ramps, and the centre and width of each spline's knots, by Gauss-Newton
+    """The coefficients of the found terms, their change times (``_timed``), and the centre and width of each spline's knots, by Gauss-Newton
     through the filter itself (the terms entered exactly): the innovations' sensitivity to
     each parameter by a forward difference (one filter run each; a step of one standard
     error, of two samples for a change time, of 2 % of a spline's half-width for its
     knots), the step kept only where it lowers the sum of squares. The signatures' cross
     products leave out what a found term does to the dynamics it is in, and hold the
     change times and knots fixed; the intervals (the coefficients' block of the joint
-    covariance) include their uncertainty. (An output step's time is not refined here: its
-    offset jumps at a sample, and the sum of squares is a staircase in it.) Returns
+    covariance) include their uncertainty. Returns
     (coefficients, their covariance, the innovations at them); the candidates' change times
     and knots (and their rows of ``sigs``) are updated."""
-    timed = [i for i, c in enumerate(cs) if c.shape == RAMP or (c.shape == STEP and not np.any(c.hvec))]
+    timed = _timed(cs)
     splines = [i for i, c in enumerate(cs) if c.kind == "spline"]
     p = len(theta)
-    offs = np.array([-1.0, -0.5, 0.0, 0.5, 1.0])
 
     def place(par):
         for k, i in enumerate(timed):
             cs[i].tau = float(par[p + k])
         for k, i in enumerate(splines):
             centre, half = par[p + len(timed) + 2 * k: p + len(timed) + 2 * k + 2]
-            cs[i].spline = (cs[i].spline[0], tuple(float(v) for v in centre + abs(half) * offs))
+            cs[i].spline = (cs[i].spline[0], tuple(float(v) for v in centre + abs(half) * KNOT_OFFSETS))
 
     def run(par):
         place(par)
@@ -1042,16 +1070,12 @@ def _exact_fit(model, cs, theta, t, u, y, dt, fit, w, se, *, sigs=None, iters: i
 
     knots = [v for i in splines for v in (cs[i].spline[1][2], cs[i].spline[1][4] - cs[i].spline[1][2])]
     par = np.concatenate([np.asarray(theta, float), [cs[i].tau for i in timed], knots])
-    se = np.where(np.isfinite(se) & (se > 0), se, np.maximum(1e-6 * np.abs(theta), 1e-12))
+    se = _fd_steps(theta, se)
     h = np.concatenate([se, np.full(len(timed), 2.0 * dt), 0.02 * np.repeat(np.abs(knots[1::2]), 2)])
     wf = w[fit].ravel()
     JtJ = None
     for _ in range(iters):
-        J = np.empty((wf.size, len(par)))
-        for i in range(len(par)):
-            pp = par.copy()
-            pp[i] += h[i]
-            J[:, i] = (run(pp)[fit].ravel() - wf) / h[i]
+        J = _fd_jacobian(lambda pp: run(pp)[fit].ravel(), par, wf, h)
         JtJ = J.T @ J
         try:
             step = -np.linalg.solve(JtJ, J.T @ wf)
@@ -1149,10 +1173,9 @@ def _refine_knots(c: _Cand, rss, sigs) -> None:
     of ``rss()``; the five knots stay equally spaced)."""
     kn = np.array(c.spline[1])
     centre, half = float(kn[2]), float(kn[4] - kn[2])
-    offs = np.array([-1.0, -0.5, 0.0, 0.5, 1.0])
 
     def at(cc, hh):
-        _set_knots(c, cc + hh * offs, sigs)
+        _set_knots(c, cc + hh * KNOT_OFFSETS, sigs)
         if not np.any(sigs[c.sig] > 1e-3):  # no sample under it: nothing to fit
             return math.inf
         try:
