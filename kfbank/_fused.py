@@ -40,8 +40,9 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
               ctr, resync, max_gap, dyn,
               keep, r_ll, r_nis, r_z, r_g, r_post, r_f, r_act, status, ev, need):
     """Samples k0 .. len(seqs) - 1; dyn (M,): the rows' dynamics classes (rows of a
-    class advance alike from the same state and input). Returns (k, code): DONE (k = len), MISS at sample k
-    (need = [pattern, band of every filter]), EVENT after sample k - 1 (ev filled),
+    class advance alike from the same state and input). Returns (k, code): DONE
+    (k = len), MISS at sample k (need = [pattern, band of every filter]), EVENT after
+    sample k - 1 (ev filled),
     RESTART at sample k. State arrays are updated in place; ev (4,) = the detector's
     event [from, onset, llr] and the declared code."""
     N = seqs.shape[0]

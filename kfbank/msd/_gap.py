@@ -1043,8 +1043,9 @@ def _oe_fit(model, cs, theta, t, u, y, dt, fit, sd, se):
 
 
 def _exact_fit(model, cs, theta, t, u, y, dt, fit, w, se, *, sigs=None, iters: int = 2):
-    """The coefficients of the found terms, their change times (``_timed``), and the centre and width of each spline's knots, by Gauss-Newton
-    through the filter itself (the terms entered exactly): the innovations' sensitivity to
+    """The coefficients of the found terms, their change times (``_timed``), and the
+    centre and width of each spline's knots, by Gauss-Newton through the filter itself
+    (the terms entered exactly): the innovations' sensitivity to
     each parameter by a forward difference (one filter run each; a step of one standard
     error, of two samples for a change time, of 2 % of a spline's half-width for its
     knots), the step kept only where it lowers the sum of squares. The signatures' cross
