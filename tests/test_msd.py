@@ -357,6 +357,79 @@ def test_coloured_noise_is_prewhitened_before_selection():
     assert ar0.size == 0 and X0 is X
 
 
+def test_prewhitened_signatures_are_those_of_the_prewhitened_series():
+    """signatures with an AR per channel (computed block by block, the AR's memory carried
+    across blocks) equal the cross products of the whole signature and innovation series
+    filtered channel by channel, rows next to an invalid one left out."""
+    from kfbank.msd._sensitivity import RAMP, SIGNAL, STEP, _block, prewhiten, prewhitened_mask, signatures
+
+    rng = np.random.default_rng(0)
+    N, n, m, p, dt = 1000, 3, 4, 6, 0.01
+    t = np.arange(N) * dt
+    band = np.zeros(N, np.int64)
+    A, G = 0.9 * np.eye(n)[None], 0.01 * np.eye(n)[None]
+    H, K = rng.normal(size=(1, m, n)), 0.1 * rng.normal(size=(1, n, m))
+    W = np.tril(rng.normal(size=(1, m, m))) + 3 * np.eye(m)
+    fvec, hvec = rng.normal(size=(p, n)), rng.normal(size=(p, m))
+    kind = np.array([STEP, RAMP, SIGNAL] * 2)
+    tau, sig_idx, signals = rng.uniform(1, 9, size=p), np.array([0, 0, 0, 1, 1, 1]), rng.normal(size=(2, N))
+    w = rng.normal(size=(N, m))
+    valid = np.ones(N, bool)
+    valid[:3] = valid[500] = False
+    ar = np.zeros((m, 3))
+    ar[1], ar[3, 0] = [0.5, 0.2, 0.1], 0.9
+    XtX, Xtw, wtw, n_obs = signatures(t, dt, band, A, G, H, K, W, ar, fvec, hvec, kind, tau, sig_idx, signals, w,
+                                      valid, block=70)
+    out = np.empty((p, N * m))
+    _block(0, N, t, dt, band, A, G, H, K, W, fvec, hvec, kind, tau, sig_idx, signals, np.zeros((p, n)), out)
+    S = np.stack([prewhiten(r.reshape(N, m), ar) for r in out])
+    keep = prewhitened_mask(valid, ar)
+    assert keep.sum() == N - 4 - 3 - 3  # the invalid rows and the three after each
+    Z, wz = S[:, keep, :].reshape(p, -1), prewhiten(w, ar)[keep].reshape(-1)
+    np.testing.assert_allclose(XtX, Z @ Z.T, rtol=1e-12, atol=1e-12 * np.abs(XtX).max())
+    np.testing.assert_allclose(Xtw, Z @ wz, rtol=1e-12, atol=1e-12 * np.abs(Xtw).max())
+    assert wtw == pytest.approx(float(wz @ wz), rel=1e-12) and n_obs == keep.sum() * m
+
+
+def _wandering_t5(terms, seed, duration):
+    """A simulator run whose T5 thermocouple noise also wanders: AR(0.95), as large as its
+    white noise."""
+    from scipy.signal import lfilter
+
+    sc = dataclasses.replace(get_scenario("hidden-power-extraction"), terms=tuple(terms), changes=(),
+                             duration=duration)
+    r = run_scenario(sc, seed=seed)
+    model = Turbofan()
+    j = [c.name for c in model.outputs].index("T5")
+    y = r.y[0].copy()
+    wander = lfilter([1.0], [1.0, -0.95], np.random.default_rng(1000 + seed).normal(size=len(y)))
+    y[:, j] += wander * np.sqrt(model.measurement_noise()[j, j]) / np.std(wander)
+    return analyze(model, r.t, r.u[0], y, dt=0.015)
+
+
+def test_coloured_sensor_noise_is_prewhitened_in_the_gap_analysis():
+    """No missing effect, T5's noise wandering: the white analysis takes the wander for
+    steps and ramps in T5 (four, F 45 to 84); the AR of what its first terms leave says
+    the channel is coloured, and the analysis by GLS names nothing."""
+    rep = _wandering_t5([], 11, 150.0)
+    assert rep.effects == (), rep.effects
+    assert list(rep.selection["prewhitened"]) == ["T5"] and sum(rep.selection["prewhitened"]["T5"]) > 0.5
+    # white data are not prewhitened
+    assert "prewhitened" not in _run([], seed=11, duration=150.0).selection
+
+
+def test_a_step_under_coloured_sensor_noise():
+    """The hidden N2 step with T5's noise wandering: by GLS the step alone (the white
+    analysis found it with five T5 steps and ramps), the truth in its interval, the gap
+    down to the noise."""
+    rep = _wandering_t5([Term("d(N2)/dt", "step", -150.0, 47.31)], 3, 200.0)
+    assert [(e.equation, e.kind) for e in rep.effects] == [("d(N2)/dt", "step")], rep.effects
+    e = rep.effects[0]
+    assert e.ci95[0] <= -150.0 <= e.ci95[1] and abs(e.t_change - 47.31) < 0.05
+    assert "T5" in rep.selection["prewhitened"]
+    assert rep.gap["N2"]["after"] < 1.15 * 7.3
+
+
 def test_a_sensor_lag_mismatch():
     """The T5 sensor's time constant is 1.0 s where the model has 0.7 s."""
     rep = _run([Term("T5", "lag", 0.3, 0.0)])

@@ -36,8 +36,9 @@ from ..models._augmented import bspline3
 from ..models._discretize import zoh
 from ..models._hypotheses import Hypothesis
 from ..models._protocol import rk4_predict
-from ._regress import CRITERIA, _partialled, best_subset, entry_penalty, stepwise
-from ._sensitivity import RAMP, SIGNAL, STEP, forcing_series, signatures, signatures_split
+from ._regress import CRITERIA, _partialled, ar_fit, best_subset, entry_penalty, stepwise
+from ._sensitivity import (RAMP, SIGNAL, STEP, forcing_series, prewhiten, prewhitened_mask, signatures,
+                           signatures_split)
 
 __all__ = ["Effect", "GapReport", "analyze", "effect_hypotheses"]
 
@@ -684,17 +685,69 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, cr
     the filter) is reported."""
     kw = dict(dt=dt, grid_s=grid_s, alpha=alpha, criterion=criterion, fit_fraction=fit_fraction,
               max_terms=max_terms, rounds=rounds, max_swaps=max_swaps, max_polish=max_polish, startup_s=startup_s)
-    rep, score, largest = _analyze(model, t, u, y, **kw)
+    rep, colour = _analyze_best(model, t, u, y, None, kw)
+    ar = _material_colour(colour)
+    if ar is None and rep is not None:
+        return rep
+    # coloured noise: the F tests of the white run count every sample as news, and a slow
+    # wander passes for steps and ramps; again, by GLS (every channel's innovations and
+    # signatures filtered by the AR of what the white run left)
+    rep, _ = _analyze_best(model, t, u, y, ar, kw)
+    outs = [c.name for c in model.outputs]
+    pw = {outs[j]: [float(v) for v in ar[j] if v != 0.0] for j in range(len(outs)) if np.any(ar[j])}
+    return replace(rep, selection={**rep.selection, "prewhitened": pw})
+
+
+COLOUR_MAX_ORDER = 5  # AR order of a channel's innovations, chosen by BIC up to this
+COLOUR_SETTLE = 3  # corrections of the found terms' coefficients before their innovations' colour is judged
+COLOUR_FACTOR = 2.0  # prewhiten a channel whose AR multiplies the variance of a slow term's estimate by more
+
+
+def _colour_factors(colour) -> np.ndarray:
+    """Each channel's 1 / a(1)^2 for its AR polynomial a(L) = 1 - sum a_l L^l: how much
+    its noise multiplies the variance of a slowly varying term's estimate (the long-run
+    variance of the noise over its white one; 1 for white noise)."""
+    return np.array([1.0 / max(1.0 - float(np.sum(a)), 1e-6) ** 2 for a in colour])
+
+
+def _material_colour(colour) -> np.ndarray | None:
+    """(m, P) AR coefficients of the channels whose colour matters (``_colour_factors``
+    above COLOUR_FACTOR), zeros for the others, or None: the white analysis stands."""
+    P = max((a.size for a in colour), default=0)
+    ar = np.zeros((len(colour), max(P, 1)))
+    for j, (a, f) in enumerate(zip(colour, _colour_factors(colour))):
+        if a.size and f > COLOUR_FACTOR:
+            ar[j, :a.size] = a
+    return ar if np.any(ar) else None
+
+
+def _colour(w, fit, ar, m) -> list[np.ndarray]:
+    """The AR of each channel of the (prewhitened) innovations over the fit rows."""
+    fit_p = prewhitened_mask(fit, ar)
+    wp = prewhiten(w, ar)
+    return [ar_fit(wp[fit_p, j], COLOUR_MAX_ORDER) for j in range(m)]
+
+
+def _analyze_best(model, t, u, y, ar, kw):
+    """``_analyze``, and again without the largest term's kind when several are found
+    (see ``analyze``). Returns (the report, the AR of each channel's remaining
+    innovations); without ``ar`` the report is None when the innovations the first found
+    terms left are coloured (``_analyze`` stops there: more terms would fit the colour)."""
+    rep, score, largest, colour = _analyze(model, t, u, y, ar=ar, **kw)
+    if rep is None:
+        return None, colour
     if len(rep.effects) > 1 and largest is not None:
-        alt, alt_score, _ = _analyze(model, t, u, y, exclude=frozenset([largest]), **kw)
+        alt, alt_score, _, alt_colour = _analyze(model, t, u, y, exclude=frozenset([largest]), ar=ar, **kw)
+        if alt is None:
+            return None, alt_colour
         if alt_score < score:
             return replace(alt, selection={**alt.selection,
-                                           "alternative_to": [f"{e.equation}: {e.term}" for e in rep.effects]})
-    return rep
+                                           "alternative_to": [f"{e.equation}: {e.term}" for e in rep.effects]}), alt_colour
+    return rep, colour
 
 
 def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_terms, rounds, max_swaps,
-             max_polish, startup_s, exclude=frozenset()):
+             max_polish, startup_s, exclude=frozenset(), ar=None):
     """The gap workflow once; ``exclude``: (equation, kind) pairs left out of the library.
     Returns (the report, the final sum of squares over the fit segment plus ``f_crit`` per
     term, the (equation, kind) of the largest non-polynomial found term or None). The first
@@ -739,7 +792,29 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
         else:
             _refresh_signals(model, library + excluded, sigs, xs, u)
         fit, val = _segments(valid, k_fit, k_start)
-        args = (t, dt, bidx, A, G, H, K, W)
+        if known and ar is None:  # what the first terms left: coloured? then GLS, not more terms
+            colour = _colour(w, fit, None, m)
+            factor = _colour_factors(colour)
+            for _settle in range(COLOUR_SETTLE):
+                if _material_colour(colour) is None:
+                    break
+                # the found terms' coefficients were linearized: a few percent of a large
+                # effect left over is slow, not coloured noise; correct them first
+                cs = [c for c, _ in known]
+                X2, Xw2, _, _ = signatures(t, dt, bidx, A, G, H, K, W, None, *_pack(cs), sigs, w, fit)
+                corr = np.linalg.solve(X2, Xw2)
+                known = [(c, th + float(corr[i])) for i, (c, th) in enumerate(known)]
+                bank, bidx, A, G, H, K, W, w, xs, valid = _run_filter(model, t, u, y, dt,
+                                                                      _Known(model, known, t, dt, y))
+                _refresh_signals(model, library + excluded, sigs, xs, u)
+                fit, val = _segments(valid, k_fit, k_start)
+                colour = _colour(w, fit, None, m)
+                factor, before = _colour_factors(colour), factor
+                if np.all((factor <= COLOUR_FACTOR) | (factor > 0.9 * before)):
+                    break  # what is left does not move with the coefficients: colour
+            if _material_colour(colour) is not None:
+                return None, math.inf, None, colour
+        args = (t, dt, bidx, A, G, H, K, W, ar)
         cands = [c for c, _ in known] + library
         sel_kw = dict(alpha=alpha, max_terms=max_terms, include=tuple(range(len(known))), criterion=criterion,
                       groups=_poly_families(cands, len(known)), required_by=_required_by(cands))
@@ -802,7 +877,7 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
         bank, bidx, A, G, H, K, W, w, xs, valid = _run_filter(model, t, u, y, dt, kx)
         _refresh_signals(model, library, sigs, xs, u)
         fit, val = _segments(valid, k_fit, k_start)
-        args = (t, dt, bidx, A, G, H, K, W)
+        args = (t, dt, bidx, A, G, H, K, W, ar)
         cs = [c for c, _ in known]
         X2, Xw2, ww2, n2 = signatures(*args, *_pack(cs), sigs, w, fit)
         corr = np.linalg.solve(X2, Xw2)
@@ -847,7 +922,7 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
                     polish = max(polish, 2)
                     continue
             coefs, cov, w = _exact_fit(model, cs, np.array([th for _, th in known]), t, u, y, dt, fit, w,
-                                       np.sqrt(np.diag(cov)), sigs=sigs)
+                                       np.sqrt(np.diag(cov)), sigs=sigs, ar=ar)
             exact_done = True
             known = [(c, float(coefs[i])) for i, c in enumerate(cs)]
         fs = coefs ** 2 / np.diag(cov)  # each term's whole coefficient against its standard error
@@ -865,7 +940,7 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
             _set_shape(cj, shape, sigs)
             others = [kc for k, kc in enumerate(known) if k != i]
             swap_budget -= 1
-            trial = (known, float(np.sum(w[fit] ** 2)) + f_crit * len(known), (id(cs[i]), id(cj)), 1)
+            trial = (known, _rss(w, fit, ar) + f_crit * len(known), (id(cs[i]), id(cj)), 1)
             known = [(c, th_c + float(b[k])) for k, (c, th_c) in enumerate(others)] + [(cj, float(b[-1]))]
             exact_done = False
             polish = max(polish, 2)
@@ -880,7 +955,7 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
             _, fam, I, b = pswaps[eq]
             others = [kc for k, kc in enumerate(known) if k not in I]
             swap_budget -= 1
-            trial = (known, float(np.sum(w[fit] ** 2)) + f_crit * len(known), (eq, fam), 1)
+            trial = (known, _rss(w, fit, ar) + f_crit * len(known), (eq, fam), 1)
             known = ([(c, th_c + float(b[k])) for k, (c, th_c) in enumerate(others)]
                      + [(library[j], float(b[len(others) + q])) for q, j in enumerate(fam)])
             exact_done = False
@@ -929,14 +1004,16 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
     series = {"t": t, "before": w_before, "after": w_after, "channels": outs,
               "sd": 1.0 / np.array([W[bidx, j, j] for j in range(m)]).T}
     selection = {"criterion": criterion, "alpha": alpha if criterion == "f" else None, "entry_f": f_crit}
-    score = float(np.sum(w_after[fit] ** 2)) + (f_crit or 0.0) * len(known)
+    score = _rss(w_after, fit, ar) + (f_crit or 0.0) * len(known)
+    colour = _colour(w_after, fit, ar, m)  # ``analyze`` prewhitens where it matters
     largest = None
     singles = [e for e in effects if e.kind != "poly"]
     if singles:
         e = max(singles, key=lambda e: e.f_ratio)
         largest = (e.equation, {"health": "health", "ramp": "health_ramp"}.get(e.kind, e.kind)
                    if e.equation.startswith("health:") else e.kind)
-    return GapReport(tuple(effects), gap, validation, path, len(library), series, disagreement, selection), score, largest
+    return (GapReport(tuple(effects), gap, validation, path, len(library), series, disagreement, selection), score,
+            largest, colour)
 
 
 def _effects(cs, coefs, cov, looks) -> list[Effect]:
@@ -956,6 +1033,11 @@ def _effects(cs, coefs, cov, looks) -> list[Effect]:
         out.extend(replace(e, look_alike=la) for e in _poly_effects([cs[i] for i in idx], coefs[idx],
                                                                      cov[np.ix_(idx, idx)]))
     return out
+
+
+def _rss(w, fit, ar) -> float:
+    """Sum of squares of the (prewhitened, with ``ar``) whitened innovations over the fit rows."""
+    return float(np.sum(prewhiten(w, ar)[prewhitened_mask(fit, ar)] ** 2))
 
 
 def _timed(cs) -> list[int]:
@@ -1042,10 +1124,10 @@ def _oe_fit(model, cs, theta, t, u, y, dt, fit, sd, se):
     return res.x[:p], cov[:p, :p], last["yh"]
 
 
-def _exact_fit(model, cs, theta, t, u, y, dt, fit, w, se, *, sigs=None, iters: int = 2):
+def _exact_fit(model, cs, theta, t, u, y, dt, fit, w, se, *, sigs=None, iters: int = 2, ar=None):
     """The coefficients of the found terms, their change times (``_timed``), and the
     centre and width of each spline's knots, by Gauss-Newton through the filter itself
-    (the terms entered exactly): the innovations' sensitivity to
+    (the terms entered exactly; ``ar``: its innovations prewhitened): the innovations' sensitivity to
     each parameter by a forward difference (one filter run each; a step of one standard
     error, of two samples for a change time, of 2 % of a spline's half-width for its
     knots), the step kept only where it lowers the sum of squares. The signatures' cross
@@ -1073,20 +1155,26 @@ def _exact_fit(model, cs, theta, t, u, y, dt, fit, w, se, *, sigs=None, iters: i
     par = np.concatenate([np.asarray(theta, float), [cs[i].tau for i in timed], knots])
     se = _fd_steps(theta, se)
     h = np.concatenate([se, np.full(len(timed), 2.0 * dt), 0.02 * np.repeat(np.abs(knots[1::2]), 2)])
-    wf = w[fit].ravel()
+    fit_p = prewhitened_mask(fit, ar)
+
+    def resid(ww):
+        return prewhiten(ww, ar)[fit_p].ravel()
+
+    wf = resid(w)
     JtJ = None
     for _ in range(iters):
-        J = _fd_jacobian(lambda pp: run(pp)[fit].ravel(), par, wf, h)
+        J = _fd_jacobian(lambda pp: resid(run(pp)), par, wf, h)
         JtJ = J.T @ J
         try:
             step = -np.linalg.solve(JtJ, J.T @ wf)
         except np.linalg.LinAlgError:  # a parameter the fit segment does not see
             break
         w_new = run(par + step)
-        if float(w_new[fit].ravel() @ w_new[fit].ravel()) >= float(wf @ wf):
+        wf_new = resid(w_new)
+        if float(wf_new @ wf_new) >= float(wf @ wf):
             place(par)  # the change times and knots back where they were
             break
-        par, w, wf = par + step, w_new, w_new[fit].ravel()
+        par, w, wf = par + step, w_new, wf_new
         if np.max(np.abs(step) / h) < 0.1:
             break
     place(par)

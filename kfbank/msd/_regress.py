@@ -261,6 +261,24 @@ def best_subset(XtX: np.ndarray, Xty: np.ndarray, yty: float, n_obs: int, pool, 
     return best[1], best[0], visited
 
 
+def ar_fit(e: np.ndarray, max_order: int = 10) -> np.ndarray:
+    """The AR(p) of a residual series e: coefficients a_1..a_p (e_t = sum a_i e_(t-i) +
+    white) by least squares, p chosen by BIC up to ``max_order`` (0 coefficients: white)."""
+    e = np.asarray(e, float)
+    N = e.size
+    best_bic, best = N * math.log(max(float(e @ e), 1e-300) / N), np.zeros(0)
+    for q in range(1, max_order + 1):
+        E = np.column_stack([e[q - i - 1:N - i - 1] for i in range(q)])
+        a, *_ = np.linalg.lstsq(E, e[q:], rcond=None)
+        r = e[q:] - E @ a
+        bic = (N - q) * math.log(max(float(r @ r), 1e-300) / (N - q)) + q * math.log(N - q)
+        # compare on a common footing: scale the criterion of the shorter series
+        bic_n = bic * N / (N - q)
+        if bic_n < best_bic:
+            best_bic, best = bic_n, a
+    return best
+
+
 def ar_prewhiten(X: np.ndarray, y: np.ndarray, *, max_order: int = 10) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Feasible GLS for coloured noise (Cochrane-Orcutt with an AR(p) of the noise):
     residuals of the least-squares fit on every candidate, an AR(p) fitted to them by
@@ -279,16 +297,7 @@ def ar_prewhiten(X: np.ndarray, y: np.ndarray, *, max_order: int = 10) -> tuple[
     except np.linalg.LinAlgError:
         beta, *_ = np.linalg.lstsq(X, y, rcond=None)
     e = y - X @ beta
-    best_bic, best = N * math.log(float(e @ e) / N), np.zeros(0)
-    for q in range(1, max_order + 1):
-        E = np.column_stack([e[q - i - 1:N - i - 1] for i in range(q)])
-        a, *_ = np.linalg.lstsq(E, e[q:], rcond=None)
-        r = e[q:] - E @ a
-        bic = (N - q) * math.log(float(r @ r) / (N - q)) + q * math.log(N - q)
-        # compare on a common footing: scale the criterion of the shorter series
-        bic_n = bic * N / (N - q)
-        if bic_n < best_bic:
-            best_bic, best = bic_n, a
+    best = ar_fit(e, max_order)
     q = best.size
     if q == 0:
         return X, y, best

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["signatures", "signatures_split"]
+__all__ = ["prewhiten", "prewhitened_mask", "signatures", "signatures_split"]
 
 STEP, RAMP, SIGNAL = 0, 1, 2
 
@@ -83,16 +83,41 @@ def _block(k0, k1, t, dt, band, A, G, H, K, W, fvec, hvec, kind, tau, sig_idx, s
                 e[c, j] = acc
 
 
-def signatures(t, dt, band, A, G, H, K, W, fvec, hvec, kind, tau, sig_idx, signals, w, valid, *,
+def prewhiten(w: np.ndarray, ar: np.ndarray | None) -> np.ndarray:
+    """(N, m): each channel j of ``w`` filtered by its AR polynomial,
+    w_j(k) - sum_l ar[j, l - 1] w_j(k - l) (zero before the first sample): the GLS
+    transform of a channel whose noise is that AR process. ``ar`` (m, P) or None (w as is)."""
+    if ar is None:
+        return w
+    out = np.array(w, float, copy=True)
+    for lag in range(1, ar.shape[1] + 1):
+        out[lag:] -= ar[:, lag - 1][None, :] * w[:-lag]
+    return out
+
+
+def prewhitened_mask(mask: np.ndarray, ar: np.ndarray | None) -> np.ndarray:
+    """The rows of ``mask`` whose prewhitened value uses rows of ``mask`` only."""
+    if ar is None:
+        return mask
+    out = np.array(mask, bool, copy=True)
+    for lag in range(1, ar.shape[1] + 1):
+        out[lag:] &= mask[:-lag]
+        out[:lag] = False
+    return out
+
+
+def signatures(t, dt, band, A, G, H, K, W, ar, fvec, hvec, kind, tau, sig_idx, signals, w, valid, *,
                block: int = 400):
     """Cross products of the whitened signatures with themselves and with the whitened
     innovations ``w`` (N, m): (XtX (p, p), Xtw (p,), wtw, n_obs). Rows where ``valid`` is
-    False (the first sample, dropouts) are left out of the sums (the recursion runs on)."""
-    return signatures_split(t, dt, band, A, G, H, K, W, fvec, hvec, kind, tau, sig_idx, signals, w, [valid],
+    False (the first sample, dropouts) are left out of the sums (the recursion runs on).
+    ``ar`` (m, P) or None: signatures and innovations prewhitened channel by channel
+    (``prewhiten``) before the sums, for innovations whose noise is coloured."""
+    return signatures_split(t, dt, band, A, G, H, K, W, ar, fvec, hvec, kind, tau, sig_idx, signals, w, [valid],
                             block=block)[0]
 
 
-def signatures_split(t, dt, band, A, G, H, K, W, fvec, hvec, kind, tau, sig_idx, signals, w, masks, *,
+def signatures_split(t, dt, band, A, G, H, K, W, ar, fvec, hvec, kind, tau, sig_idx, signals, w, masks, *,
                      block: int = 400):
     """``signatures`` summed over each of several row masks from one run of the
     recursion: a list of (XtX, Xtw, wtw, n_obs), one per mask."""
@@ -101,16 +126,30 @@ def signatures_split(t, dt, band, A, G, H, K, W, fvec, hvec, kind, tau, sig_idx,
     m = H.shape[1]
     e = np.zeros((p, n))
     sums = [[np.zeros((p, p)), np.zeros(p), 0.0, 0] for _ in masks]
+    P = 0 if ar is None else ar.shape[1]
+    wp = prewhiten(w, ar)
+    masks = [prewhitened_mask(mk, ar) for mk in masks]
+    prev = np.zeros((p, P * m))  # the last P rows of raw signatures before the block
+    coloured = [] if ar is None else [j for j in range(m) if np.any(ar[j])]
     for k0 in range(0, N, block):
         k1 = min(N, k0 + block)
         out = np.empty((p, (k1 - k0) * m))
         _block(k0, k1, t, dt, band, A, G, H, K, W, fvec, hvec, kind, tau, sig_idx, signals, e, out)
+        if P:
+            L = k1 - k0
+            full = np.concatenate([prev, out], axis=1)
+            raw_tail = full[:, L * m:]
+            for j in coloured:  # strided views of channel j's columns
+                for lag in range(1, P + 1):
+                    if ar[j, lag - 1] != 0.0:
+                        out[:, j::m] -= ar[j, lag - 1] * full[:, (P - lag) * m + j:(P - lag + L) * m:m]
+            prev = raw_tail.copy()
         for acc, mask in zip(sums, masks):
             keep = np.repeat(mask[k0:k1], m)
             if not keep.any():
                 continue
             Z = out[:, keep]
-            wz = w[k0:k1].reshape(-1)[keep]
+            wz = wp[k0:k1].reshape(-1)[keep]
             acc[0] += Z @ Z.T
             acc[1] += Z @ wz
             acc[2] += float(wz @ wz)
