@@ -63,7 +63,7 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
     lle = np.empty(M)
     nis = np.empty(M)
     wf = np.empty((M, m))
-    z = np.empty((M, m))
+    z = np.empty((1, m))  # cg_rows' z_full: not written (want_z False; z_row normalizes the in-force row)
     ld = np.empty(M)
     slots = np.empty(M, np.int64)
     nb = np.empty(M, np.int64)

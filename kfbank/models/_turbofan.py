@@ -18,9 +18,10 @@ outputs (temperatures before their sensor lag) and sensor biases.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from importlib import resources
 
 import numpy as np
@@ -115,6 +116,21 @@ def _sls_tables(data: dict) -> _Tables:
     )
 
 
+@functools.lru_cache(maxsize=None)
+def _packaged() -> tuple[str, _Tables, dict]:
+    """(digest of both files, the sea-level-static tables, the health file), read and
+    parsed once per process (a replay builds its model afresh; parsing took 7 ms of it).
+    The tables' arrays are read-only: every engine shares them."""
+    data, raw = _read_data("ttectra_linear_models.json")
+    hdata, hraw = _read_data("health_influence.json")
+    tables = _sls_tables(data)
+    for f in fields(tables):
+        v = getattr(tables, f.name)
+        if isinstance(v, np.ndarray):
+            v.flags.writeable = False
+    return hashlib.sha256(raw + hraw).hexdigest(), tables, hdata
+
+
 class Turbofan:
     """The reference engine behind the model protocol (see the module docstring).
 
@@ -129,10 +145,7 @@ class Turbofan:
         if noise not in NOISE_PROFILES:
             raise ConfigError(f"noise profile must be one of {', '.join(NOISE_PROFILES)}, got {noise!r}")
         self.noise = noise
-        data, raw = _read_data("ttectra_linear_models.json")
-        hdata, hraw = _read_data("health_influence.json")
-        self._raw_digest = hashlib.sha256(raw + hraw).hexdigest()
-        self.tables = _sls_tables(data)
+        self._raw_digest, self.tables, hdata = _packaged()
         t = self.tables
         # all scheduled quantities flattened into one row per knot, so interpolation is a
         # single gather: value(s) = flat[i] + w * dflat[i], w in [0, 1]
