@@ -97,6 +97,14 @@ def run_msd(path, out_dir, *, alpha: float = 1e-6, criterion: str = "f", grid_s:
     sel = rep["selection"]
     lines += ["", f"Selection: criterion `{sel['criterion']}`" + (f" at level {sel['alpha']:g}" if sel["alpha"] else "")
               + f" (partial F to enter and to stay: {sel['entry_f']:.3g}); {rep['candidates']} candidate terms."]
+    if sel.get("alternative_to"):
+        lines.append("A first analysis found " + ", ".join(f"`{a}`" for a in sel["alternative_to"])
+                     + "; without the largest of them the terms above explained the data as well with fewer.")
+    for ch, a in (sel.get("prewhitened") or {}).items():
+        factor = 1.0 / max(1.0 - sum(a), 1e-6) ** 2
+        lines.append(f"Coloured sensor noise on {ch}: AR({len(a)}), {factor:.3g} times the white noise's variance "
+                     f"at low frequency; the analysis is by GLS (its innovations and every candidate filtered by "
+                     f"that AR).")
     v = rep["validation"]
     lines += ["", f"Validation segment {v['t_start']} .. {v['t_end']} s (not used for fitting); "
                   f"whiteness of the residual (Ljung-Box p): {v['whiteness_p']:.3f}."]

@@ -86,7 +86,10 @@ def stand_run(T, dt, seed, change=None, effects=()):
     ("poly", spool, fn) adds fn(N1, N2, Wf) there; ("health_ramp", name, percent per s,
     t_on); ("scale", output, factor, t_on) multiplies the reading by 1 + factor;
     ("drift", output, slope, t_on) adds slope * (t - t_on) to the reading (its units per s);
-    ("lag", output, tau) gives a temperature sensor the time constant tau (s).
+    ("lag", output, tau) gives a temperature sensor the time constant tau (s);
+    ("wander", output, phi, ratio) adds coloured noise to the reading: AR(1) with
+    coefficient phi, its standard deviation ratio times the sensor's white noise (its own
+    random stream: the other effects' noise is as without it).
     Returns (Wf measured (K,), y (K, 8))."""
     rng = np.random.default_rng(seed)
     eng = IndependentEngine()
@@ -154,6 +157,15 @@ def stand_run(T, dt, seed, change=None, effects=()):
             k1 = deriv(z, w0)
             z = z + h * deriv(z + 0.5 * h * k1, 0.5 * (w0 + valve))
         z[:2] += rng.normal(0.0, [np.sqrt(16.0 * dt), np.sqrt(64.0 * dt)])
+    for e in effects:
+        if e[0] == "wander":
+            phi, ratio = e[2], e[3]
+            r = np.random.default_rng([seed, OUT.index(e[1])]).normal(0.0, 1.0, K)
+            w = np.empty(K)
+            w[0] = r[0] / np.sqrt(1.0 - phi ** 2)  # started stationary
+            for k in range(1, K):
+                w[k] = phi * w[k - 1] + r[k]
+            ys[:, OUT.index(e[1])] += w * ratio * SIGMA[e[1]] * np.sqrt(1.0 - phi ** 2)
     return us, ys
 
 

@@ -2,7 +2,8 @@
 its own throttle, fuel valve, integrator, noise and MCAP writer; no kfbank code): replay
 raises no false alarm on nominal running and declares each change, of sizes and at times
 off the catalogue, once, with the right hypothesis (a bias of another size counts as that
-sensor and sign)."""
+sensor and sign); `kfbank msd` names an effect hidden in its recordings, also when a
+sensor's noise wanders, and nothing where there is nothing."""
 import numpy as np
 import pytest
 
@@ -79,3 +80,34 @@ def test_msd_names_an_effect_hidden_in_an_independent_recording(tmp_path, effect
     if want[3] is not None:
         assert abs(e["t_change"] - want[3]) < 1.0, e
     assert any(g["after"] < 0.8 * g["before"] for g in rep["gap"].values()), rep["gap"]
+
+
+@pytest.mark.parametrize("effects, ratio, want", [
+    # the white analysis (before GLS) named an HPT flow ramp and two Ps3 steps here
+    ([], 2.0, None),
+    ([("step", 1, -120.0, 63.3)], 1.0, ("d(N2)/dt", "step", -120.0, 63.3)),
+])
+def test_msd_on_an_independent_recording_whose_ps3_noise_wanders(tmp_path, effects, ratio, want):
+    """The independent stand's Ps3 reading also wanders: AR(0.95) noise ``ratio`` times as
+    large as its white noise. `kfbank msd` analyses Ps3 by GLS and names nothing where
+    there is nothing, the hidden N2 step alone where it is."""
+    import json
+
+    from conftest import run_cli
+
+    us, ys = stand_run(200.0, DT, seed=5, effects=effects + [("wander", "Ps3", 0.95, ratio)])
+    path = tmp_path / "wander.mcap"
+    write_mcap(path, us, ys, DT)
+    r = run_cli("msd", str(path), "--out", str(tmp_path / "out"), timeout=1200)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    pw = rep["selection"]["prewhitened"]
+    assert "Ps3" in pw and sum(pw["Ps3"]) > 0.5, pw
+    assert "Coloured sensor noise on Ps3" in (tmp_path / "out" / "report.md").read_text()
+    if want is None:
+        assert rep["effects"] == [], rep["effects"]
+        return
+    assert [(e["equation"], e["kind"]) for e in rep["effects"]] == [want[:2]], rep["effects"]
+    e = rep["effects"][0]
+    assert e["ci95"][0] <= want[2] <= e["ci95"][1] and abs(e["t_change"] - want[3]) < 0.5, e
+    assert rep["gap"]["N2"]["after"] < 0.8 * rep["gap"]["N2"]["before"], rep["gap"]
