@@ -741,8 +741,8 @@ def _analyze_best(model, t, u, y, ar, kw):
         if alt is None:
             return None, alt_colour
         if alt_score < score:
-            return replace(alt, selection={**alt.selection,
-                                           "alternative_to": [f"{e.equation}: {e.term}" for e in rep.effects]}), alt_colour
+            found = [f"{e.equation}: {e.term}" for e in rep.effects]
+            return replace(alt, selection={**alt.selection, "alternative_to": found}), alt_colour
     return rep, colour
 
 
