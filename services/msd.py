@@ -68,7 +68,9 @@ def run_msd(path, out_dir, *, alpha: float = 1e-6, criterion: str = "f", grid_s:
         lines.append("No effect found: the model explains the data within noise.")
     for e in rep["effects"]:
         lines.append(f"- **{e['label']}**: `{e['term']}` in `{e['equation']}`, coefficient {e['coefficient']:.4g} "
-                     f"{e['unit']} (95 % {e['ci95'][0]:.4g} .. {e['ci95'][1]:.4g}), F = {e['f_ratio']:.1f}")
+                     f"{e['unit']} (95 % {e['ci95'][0]:.4g} .. {e['ci95'][1]:.4g}), F = {e['f_ratio']:.1f}"
+                     + (f"; change time 95 % {e['t_change_ci95'][0]:.2f} .. {e['t_change_ci95'][1]:.2f} s"
+                        if e.get("t_change_ci95") else ""))
         oe = e.get("output_error")
         if oe:
             lines.append(f"  - output-error fit (open-loop simulation): {oe['coefficient']:.4g} {e['unit']} "

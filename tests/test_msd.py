@@ -48,6 +48,8 @@ def test_a_step_in_a_spool_equation_off_any_knot_grid():
     e = rep.effects[0]
     assert (e.equation, e.kind) == ("d(N2)/dt", "step")
     assert e.t_change == pytest.approx(47.31, abs=0.05)
+    lo, hi = e.t_change_ci95  # from the joint fit of the size and the change time through the filter
+    assert lo <= 47.31 <= hi and hi - lo < 0.2, e.t_change_ci95
     assert e.ci95[0] <= -150.0 <= e.ci95[1]
     # the output-error fit through the open-loop simulation agrees, with its own interval
     oe = e.output_error

@@ -62,6 +62,7 @@ class Effect:
     look_alike: dict | None = None  # the single candidate that would best take its place
     spline: tuple = ()  # spline: (variable, its five knots in that variable's units)
     output_error: dict | None = None  # the output-error fit's coefficient, interval, change time
+    t_change_ci95: tuple | None = None  # the change time's 95 % interval, where the fit through the filter moved it
 
     def to_dict(self) -> dict:
         d = {"equation": self.equation, "kind": self.kind, "term": self.term, "label": self.label,
@@ -77,6 +78,8 @@ class Effect:
             d["look_alike"] = self.look_alike
         if self.output_error is not None:
             d["output_error"] = self.output_error
+        if self.t_change_ci95 is not None:
+            d["t_change_ci95"] = list(self.t_change_ci95)
         return d
 
 
@@ -111,6 +114,7 @@ class _Cand:
     label: str = ""
     poly: tuple = ()  # poly: ((variable, Legendre degree), ...)
     tau_model: float = 0.0  # lag: the model's sensor time constant (s)
+    tau_se: float | None = None  # a change time's standard error from the fit through the filter (``_exact_fit``)
     norm: dict = field(default_factory=dict)  # poly: variable -> (centre, half-range, unit)
     spline: tuple = ()  # spline: (variable, its five knots)
     values: dict = field(default_factory=dict, repr=False)  # spline: the variables on the latest filter run
@@ -282,14 +286,16 @@ def _describe(c: _Cand, coef: float, se: float, f: float) -> Effect:
             label = f"{c.equation} sensor reads {coef:+.4g} {c.unit} off from {c.tau:.2f} s"
         else:
             label = f"{c.equation} sensor drifting at {coef:+.4g} {c.unit} from {c.tau:.2f} s"
-        return Effect(c.equation, c.kind, term, label, coef, c.unit, ci, f, round(c.tau, 3))
+        return Effect(c.equation, c.kind, term, label, coef, c.unit, ci, f, round(c.tau, 3),
+                      t_change_ci95=_tau_interval(c))
     if c.kind in ("health", "health_ramp"):
         sc = c.equation.split(":", 1)[1]
         kind = "health" if c.kind == "health" else "ramp"
         term = f"{'step' if c.kind == 'health' else 'ramp'}(t-{c.tau:.2f})*health({sc})"
         label = (f"{sc.replace('_', ' ')} changed by {coef:.3g} % at {c.tau:.2f} s" if c.kind == "health"
                  else f"{sc.replace('_', ' ')} degrading at {coef:.3g} %/s from {c.tau:.2f} s")
-        return Effect(c.equation, kind, term, label, coef, c.unit, ci, f, round(c.tau, 3))
+        return Effect(c.equation, kind, term, label, coef, c.unit, ci, f, round(c.tau, 3),
+                      t_change_ci95=_tau_interval(c))
     if c.kind == "lag":  # kappa (1/s) -> the change of the time constant (s), monotone
         tau = c.tau_model
         dtau = [1.0 / (1.0 / tau + k) - tau if 1.0 / tau + k > 0 else math.inf for k in (coef, *ci)]
@@ -1182,7 +1188,18 @@ def _exact_fit(model, cs, theta, t, u, y, dt, fit, w, se, *, sigs=None, iters: i
         for i in splines:
             _set_knots(cs[i], cs[i].spline[1], sigs)
     s2 = float(wf @ wf) / max(wf.size - len(par), 1)
-    return par[:p], s2 * np.linalg.pinv(JtJ)[:p, :p], w
+    cov = s2 * np.linalg.pinv(JtJ)
+    for k, i in enumerate(timed):
+        v = float(cov[p + k, p + k])
+        cs[i].tau_se = math.sqrt(v) if np.isfinite(v) and v > 0.0 else None
+    return par[:p], cov[:p, :p], w
+
+
+def _tau_interval(c) -> tuple[float, float] | None:
+    """A change time's 95 % interval (normal, from ``_exact_fit``'s joint covariance), or None."""
+    if c.tau_se is None:
+        return None
+    return (round(c.tau - 1.96 * c.tau_se, 3), round(c.tau + 1.96 * c.tau_se, 3))
 
 
 def _best_rivals(known, library, XtX, Xtw, wtw, refused=frozenset()):
