@@ -688,7 +688,10 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, cr
     see it when the effect is large. So when more than one term is found, the analysis
     runs again without the largest term's kind in its equation, and the result with the
     smaller sum of squares plus the criterion's F per term (both fitted exactly through
-    the filter) is reported."""
+    the filter) is reported. Where a channel's innovations stay coloured once the first
+    found terms are entered and corrected (a sensor whose noise wanders:
+    ``_material_colour``), all of it runs again by GLS, and ``selection["prewhitened"]``
+    gives each filtered channel's AR coefficients."""
     kw = dict(dt=dt, grid_s=grid_s, alpha=alpha, criterion=criterion, fit_fraction=fit_fraction,
               max_terms=max_terms, rounds=rounds, max_swaps=max_swaps, max_polish=max_polish, startup_s=startup_s)
     rep, colour = _analyze_best(model, t, u, y, None, kw)
@@ -700,7 +703,7 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, cr
     # signatures filtered by the AR of what the white run left)
     rep, _ = _analyze_best(model, t, u, y, ar, kw)
     outs = [c.name for c in model.outputs]
-    pw = {outs[j]: [float(v) for v in ar[j] if v != 0.0] for j in range(len(outs)) if np.any(ar[j])}
+    pw = {outs[j]: [float(v) for v in colour[j]] for j in range(len(outs)) if np.any(ar[j])}
     return replace(rep, selection={**rep.selection, "prewhitened": pw})
 
 
@@ -755,8 +758,12 @@ def _analyze_best(model, t, u, y, ar, kw):
 def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_terms, rounds, max_swaps,
              max_polish, startup_s, exclude=frozenset(), ar=None):
     """The gap workflow once; ``exclude``: (equation, kind) pairs left out of the library.
-    Returns (the report, the final sum of squares over the fit segment plus ``f_crit`` per
-    term, the (equation, kind) of the largest non-polynomial found term or None). The first
+    ``ar`` (m, P) or None: the analysis by GLS, every channel's innovations and signatures
+    filtered by its AR (``signatures``). Returns (the report, the final sum of squares over
+    the fit segment plus ``f_crit`` per term, the (equation, kind) of the largest
+    non-polynomial found term or None, the AR of each channel of what is left
+    (``_colour``)); without ``ar``, (None, inf, None, that AR) as soon as the first found
+    terms leave coloured innovations (see the colour check below). The first
     ``startup_s`` seconds are not fitted: the filter starts from the first readings, which
     already carry any effect present from the start, and the signatures (which start from
     no effect) do not describe that transient. Each round runs the
