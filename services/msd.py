@@ -10,7 +10,7 @@ import numpy as np
 from kfbank import KfbankError, Turbofan
 from kfbank._samples import RejectedPayload, decode_sample
 from kfbank.models import hypotheses_to_data, load_model
-from kfbank.msd import analyze, effect_hypotheses
+from kfbank.msd import analyze, colour_factor, effect_hypotheses
 
 from .recording import iter_messages
 
@@ -103,8 +103,7 @@ def run_msd(path, out_dir, *, alpha: float = 1e-6, criterion: str = "f", grid_s:
         lines.append("A first analysis found " + ", ".join(f"`{a}`" for a in sel["alternative_to"])
                      + "; without the largest of them the terms above explained the data as well with fewer.")
     for ch, a in (sel.get("prewhitened") or {}).items():
-        factor = 1.0 / max(1.0 - sum(a), 1e-6) ** 2
-        lines.append(f"Coloured sensor noise on {ch}: AR({len(a)}), {factor:.3g} times the white noise's variance "
+        lines.append(f"Coloured sensor noise on {ch}: AR({len(a)}), {colour_factor(a):.3g} times the white noise's variance "
                      f"at low frequency; the analysis is by GLS (its innovations and every candidate filtered by "
                      f"that AR).")
     v = rep["validation"]

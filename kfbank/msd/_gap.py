@@ -40,7 +40,7 @@ from ._regress import CRITERIA, _partialled, ar_fit, best_subset, entry_penalty,
 from ._sensitivity import (RAMP, SIGNAL, STEP, forcing_series, prewhiten, prewhitened_mask, signatures,
                            signatures_split)
 
-__all__ = ["Effect", "GapReport", "analyze", "effect_hypotheses"]
+__all__ = ["Effect", "GapReport", "analyze", "colour_factor", "effect_hypotheses"]
 
 HEALTH = ("fan_eta", "fan_flow", "booster_eta", "booster_flow", "hpc_eta", "hpc_flow", "hpt_eta",
           "hpt_flow", "lpt_eta", "lpt_flow")
@@ -712,11 +712,16 @@ COLOUR_SETTLE = 3  # corrections of the found terms' coefficients before their i
 COLOUR_FACTOR = 2.0  # prewhiten a channel whose AR multiplies the variance of a slow term's estimate by more
 
 
+def colour_factor(a) -> float:
+    """1 / a(1)^2 for the AR polynomial a(L) = 1 - sum a_l L^l of coefficients ``a``: how
+    much such noise multiplies the variance of a slowly varying term's estimate (the
+    long-run variance of the noise over its white one; 1 for white noise)."""
+    return 1.0 / max(1.0 - float(np.sum(a)), 1e-6) ** 2
+
+
 def _colour_factors(colour) -> np.ndarray:
-    """Each channel's 1 / a(1)^2 for its AR polynomial a(L) = 1 - sum a_l L^l: how much
-    its noise multiplies the variance of a slowly varying term's estimate (the long-run
-    variance of the noise over its white one; 1 for white noise)."""
-    return np.array([1.0 / max(1.0 - float(np.sum(a)), 1e-6) ** 2 for a in colour])
+    """``colour_factor`` of each channel's AR."""
+    return np.array([colour_factor(a) for a in colour])
 
 
 def _material_colour(colour) -> np.ndarray | None:
