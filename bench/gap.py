@@ -33,6 +33,8 @@ CASES = {
                                scale={"N1": 1000.0}),), (), ("d(N1)/dt", "poly", "N1^3"), -10.0 / 1000.0 ** 3, "N1"),
     "T3 scale error +1.5 %": ((Term("T3", "scale", 0.015, 0.0),), (), ("T3", "scale", None), 0.015, "T3"),
     "T25 sensor lag +0.4 s": ((Term("T25", "lag", 0.4, 0.0),), (), ("T25", "lag", None), 0.4, "T25"),
+    "P25 sensor lag 0.15 s (none in the model)": ((Term("P25", "lag", 0.15, 0.0),), (), ("P25", "lag", None), 0.15,
+                                                  "P25"),
 }
 QUICK = ("step +40 rpm/s in d(N1)/dt at 83.7 s", "Fn sensor bias +200 lbf at 90.2 s")
 

@@ -86,7 +86,8 @@ def stand_run(T, dt, seed, change=None, effects=()):
     ("poly", spool, fn) adds fn(N1, N2, Wf) there; ("health_ramp", name, percent per s,
     t_on); ("scale", output, factor, t_on) multiplies the reading by 1 + factor;
     ("drift", output, slope, t_on) adds slope * (t - t_on) to the reading (its units per s);
-    ("lag", output, tau) gives a temperature sensor the time constant tau (s);
+    ("lag", output, tau) gives a temperature sensor the time constant tau (s), any other
+    sensor a first-order lag of tau (s) on its reading;
     ("wander", output, phi, ratio) adds coloured noise to the reading: AR(1) with
     coefficient phi, its standard deviation ratio times the sensor's white noise (its own
     random stream: the other effects' noise is as without it).
@@ -105,9 +106,12 @@ def stand_run(T, dt, seed, change=None, effects=()):
     L, Mh = _health(target) if kind == "health" else (np.zeros(2), np.zeros(8))
     ramp_dirs = {e[1]: _health(e[1]) for e in effects if e[0] == "health_ramp"}
     taus = np.array([0.7, 0.7, 0.7])  # T25, T3, T5 sensors
+    out_lags = {}  # output index -> tau: sensors without a lag in ENGINE.md given one
     for e in effects:
-        if e[0] == "lag":
+        if e[0] == "lag" and e[1] in ("T25", "T3", "T5"):
             taus[["T25", "T3", "T5"].index(e[1])] = e[2]
+        elif e[0] == "lag":
+            out_lags[OUT.index(e[1])] = e[2]
     z = np.array([2400.0, 9500.0, 500.0, 700.0, 1000.0])
     for _ in range(4000):  # settle at the first fuel flow
         z = z + 0.005 * eng.deriv(z, cmd[0])
@@ -142,6 +146,10 @@ def stand_run(T, dt, seed, change=None, effects=()):
 
         y = eng.outputs(z, valve) + Mh * dh
         y[3], y[5], y[6] = z[2], z[3], z[4]
+        if k == 0:
+            lagged = {j: y[j] for j in out_lags}
+        for j in out_lags:
+            y[j] = lagged[j]
         if kind == "sensor" and t[k] >= t_on:
             y[OUT.index(target)] += size
         for e in effects:
@@ -155,7 +163,14 @@ def stand_run(T, dt, seed, change=None, effects=()):
             w0 = valve
             valve += h * max(-2.25, min(2.25, (cmd[k] - valve) / 0.1))
             k1 = deriv(z, w0)
+            y0 = eng.outputs(z, w0) + Mh * dh if out_lags else None
             z = z + h * deriv(z + 0.5 * h * k1, 0.5 * (w0 + valve))
+            if out_lags:  # the lagged readings, exact for an output linear over the substep
+                y1 = eng.outputs(z, valve) + Mh * dh
+                for j, tau in out_lags.items():
+                    a = np.exp(-h / tau)
+                    c = tau * (1.0 - a) / h
+                    lagged[j] = a * lagged[j] + (1.0 - c) * y1[j] + (c - a) * y0[j]
         z[:2] += rng.normal(0.0, [np.sqrt(16.0 * dt), np.sqrt(64.0 * dt)])
     for e in effects:
         if e[0] == "wander":

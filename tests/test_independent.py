@@ -59,6 +59,7 @@ def test_each_independent_change_is_declared_once_with_the_right_hypothesis(tmp_
     ([("health_ramp", "hpc_eta", -0.02, 63.7)], 2, ("health:hpc_eta", "ramp", -0.02, 63.7)),
     ([("lag", "T3", 1.0)], 2, ("T3", "lag", 0.3, None)),  # the model's sensor: 0.7 s
     ([("drift", "Fn", 1.3, 58.4)], 3, ("Fn", "ramp", 1.3, 58.4)),  # a thrust load cell drifting
+    ([("lag", "Ps3", 0.2)], 3, ("Ps3", "lag", 0.2, None)),  # a pressure line: no lag in the model
 ])
 def test_msd_names_an_effect_hidden_in_an_independent_recording(tmp_path, effects, seed, want):
     """`kfbank msd` on an independent stand's recording (its own integrator, valve, noise

@@ -441,6 +441,32 @@ def test_a_sensor_lag_mismatch():
     assert rep.gap["T5"]["after"] < 0.7 * rep.gap["T5"]["before"]
 
 
+def test_a_lag_of_a_sensor_the_model_reads_without_one():
+    """Ps3 (a pressure line; the model reads it without a lag) lags with 0.2 s: named as
+    lag(Ps3) with its time constant in seconds, alone, the gap shrinks; the model file
+    with it explains the recording (msd on it finds nothing)."""
+    from kfbank.models import model_from_data
+
+    sc = dataclasses.replace(get_scenario("hidden-power-extraction"), terms=(Term("Ps3", "lag", 0.2, 0.0),),
+                             changes=(), duration=200.0)
+    r = run_scenario(sc, seed=3)
+    rep = analyze(Turbofan(), r.t, r.u[0], r.y[0], dt=0.015)
+    assert [(e.equation, e.kind, e.term) for e in rep.effects] == [("Ps3", "lag", "lag(Ps3)")], rep.effects
+    e = rep.effects[0]
+    # 0.1978 (0.1965 .. 0.1991) here: the regressor is the rate of the reading along the
+    # filter's predicted states, whose estimation noise (errors in variables) and transients
+    # a few tenths of a percent smaller than the simulator's cost 1 % that the interval
+    # (the measurement noise only) does not hold; on the independent stand's recording the
+    # truth is inside it (test_independent.py)
+    assert e.unit == "s" and abs(e.coefficient - 0.2) < 0.004, e
+    assert rep.gap["Ps3"]["after"] < 0.6 * rep.gap["Ps3"]["before"]
+    assert rep.gap["Ps3"]["output_error_after"] < 0.4 * rep.gap["Ps3"]["output_error_before"]
+    assert rep.validation["whiteness_p"] > 0.01
+    aug = model_from_data({"base": Turbofan().name, "terms": [
+        {"equation": "Ps3", "kind": "lag", "term": "lag(Ps3)", "coefficient": e.coefficient}]})
+    assert analyze(aug, r.t, r.u[0], r.y[0], dt=0.015).effects == ()
+
+
 def test_the_model_file_loads_as_a_model_with_its_terms():
     """model.json is data: the base plus structural terms (polynomial, spline, lag, scale); the
     augmented model's Jacobians are its own derivatives; bad files are refused by name."""
@@ -499,7 +525,8 @@ def test_the_model_file_loads_as_a_model_with_its_terms():
     bad = [({"base": "other"}, "unknown base model"), ({"base": base.name, "base_digest": "x"}, "digest"),
            ({**data, "terms": [{"equation": "d(N2)/dt", "kind": "poly", "coefficient": 1.0,
                                 "monomials": [{"powers": {"Q": 1}, "coefficient": 1.0}]}]}, "unknown variable 'Q'"),
-           ({**data, "terms": [{"equation": "N1", "kind": "lag", "coefficient": 0.1}]}, "lagged sensor"),
+           ({**data, "terms": [{"equation": "N1", "kind": "lag", "coefficient": -0.1}]}, "must be positive"),
+           ({**data, "terms": [{"equation": "d(N1)/dt", "kind": "lag", "coefficient": 0.1}]}, "must be an output"),
            ({**data, "terms": [{"equation": "d(N1)/dt", "kind": "spline", "coefficient": 1.0, "variable": "N2",
                                 "knots": [1, 3, 2, 4, 5]}]}, "five increasing numbers"),
            ({**data, "terms": [{"equation": "d(N1)/dt", "kind": "spline", "coefficient": 1.0, "variable": "Q",
@@ -513,6 +540,48 @@ def test_the_model_file_loads_as_a_model_with_its_terms():
         p_ = ROOT / "pyproject.toml"
         load_model(p_)
     assert json.loads(json.dumps(m.describe()))["terms"][0]["term"] == "N2^2"
+
+
+def test_a_lag_of_a_sensor_the_base_reads_without_one_is_a_state_of_the_model_file():
+    """A lag term on Ps3 (no lag in the base) gives the model a state Ps3_sensed that
+    follows the true Ps3 with the time constant; the reading is that state plus the
+    sensor's bias; Jacobians: the state's row is the base's Ps3 row over tau, the reading's
+    row picks the state; the rest of the model is the base's."""
+    from kfbank.models import model_from_data
+
+    base = Turbofan()
+    tau = 0.2
+    m = model_from_data({"base": base.name, "terms": [{"equation": "Ps3", "kind": "lag", "coefficient": tau}]})
+    assert [c.name for c in m.states] == [c.name for c in base.states] + ["Ps3_sensed"]
+    assert m.process_noise(0.015).shape == (6, 6) and m.process_noise(0.015)[5].sum() == 0.0
+    x0 = m.equilibrium(1.6)
+    np.testing.assert_allclose(x0[:5], base.equilibrium(1.6))
+    p = np.zeros((3, 19))
+    p[:, 11 + 4] = 2.0  # a Ps3 sensor bias of 2 psia
+    np.testing.assert_allclose(x0[5], base.true_outputs(x0[None, :5], np.array([[1.6]]), p[:1] * 0)[0, 4])
+    rng = np.random.default_rng(1)
+    x = np.tile(x0, (3, 1)) + rng.normal(0, [30, 60, 5, 5, 5, 3], (3, 6))
+    u = np.full((3, 1), 1.6) + rng.normal(0, 0.05, (3, 1))
+    f, fb = m.f(x, u, p), base.f(x[:, :5], u, p)
+    np.testing.assert_array_equal(f[:, :5], fb)
+    np.testing.assert_allclose(f[:, 5], (base.true_outputs(x[:, :5], u, p)[:, 4] - x[:, 5]) / tau, rtol=1e-12)
+    y, yb = m.h(x, u, p), base.h(x[:, :5], u, p)
+    np.testing.assert_array_equal(np.delete(y, 4, 1), np.delete(yb, 4, 1))
+    np.testing.assert_allclose(y[:, 4], x[:, 5] + 2.0, rtol=1e-12)
+    Fx, Fu, Hx, Hu = m.jacobians(x, u, p)
+    bFx, bFu, bHx, bHu = base.jacobians(x[:, :5], u, p)
+    np.testing.assert_array_equal(Fx[:, :5, :5], bFx)
+    np.testing.assert_allclose(Fx[:, 5, :5], bHx[:, 4] / tau)
+    np.testing.assert_allclose(Fx[:, 5, 5], -1.0 / tau)
+    np.testing.assert_allclose(Fu[:, 5], bHu[:, 4] / tau)
+    assert np.all(Hx[:, 4] == np.eye(6)[5]) and np.all(Hu[:, 4] == 0.0)
+    # the filter of the augmented model runs (its gain schedule solves with the new state)
+    from kfbank.bank import Bank
+    from kfbank.models import Hypothesis
+    bank = Bank(m, (Hypothesis("nominal", "nominal"),), 0.015)
+    st = bank.init(np.array([1.6]), base.h(x0[None, :5], np.array([[1.6]]), p[:1] * 0)[0])
+    st, out = bank.step(st, np.array([1.6]), base.h(x0[None, :5], np.array([[1.6]]), p[:1] * 0)[0])
+    assert np.all(np.isfinite(out.ll)) and abs(out.nis[0]) < 1.0
 
 
 def test_the_augmented_model_closes_the_loop_as_a_model(tmp_path):

@@ -22,7 +22,11 @@ the engine's structure added,
 - ``spline`` in a state equation: ``coefficient`` times the cubic B-spline basis function
   of one state or input ``variable`` on its five ``knots`` (raw units, increasing; zero
   outside them, 2/3 of the coefficient at the middle knot when they are equally spaced);
-- ``lag`` of a lagged sensor: its time constant is the base's plus ``coefficient`` s;
+- ``lag`` of a lagged sensor: its time constant is the base's plus ``coefficient`` s; of a
+  sensor the base has without a lag (a pressure line, a speed pickup's filter): the
+  model gains a state ``<output>_sensed`` that lags the true output with time constant
+  ``coefficient`` s (the base's is 0), and the reading is that state (plus the sensor's
+  bias);
 - ``scale`` of an output: the measured value times ``1 + coefficient``;
 
 Steps and ramps in time (a change at t = 47.31 s of that recording) and health changes
@@ -40,7 +44,7 @@ import numpy as np
 from scipy.interpolate import BSpline
 
 from .._errors import ConfigError
-from ._protocol import rk4_predict
+from ._protocol import Channel, rk4_predict
 from ._turbofan import Turbofan
 
 __all__ = ["AugmentedModel", "bspline3", "load_model", "model_from_data"]
@@ -80,6 +84,8 @@ class AugmentedModel:
         self.base = base
         self.source = source
         self.states, self.inputs, self.outputs = base.states, base.inputs, base.outputs
+        self._n0 = len(base.states)
+        self._out_lag: list[tuple[int, float]] = []  # (output index, time constant s): an added sensor state each
         self.param_names = base.param_names
         self.scheduled = getattr(base, "scheduled", True)
         self.sensor_tau = getattr(base, "sensor_tau", None)
@@ -93,6 +99,7 @@ class AugmentedModel:
         self._scale = np.ones(len(outs))
         self.terms: list[dict] = []
         seen_poly = set()
+        lag_sum: dict[int, float] = {}  # output -> the lag terms' coefficients (s), summed
         for i, t in enumerate(terms):
             where = f"{source}: term {i + 1}"
             if not isinstance(t, dict) or t.get("kind") not in STRUCTURAL + ("step", "ramp", "health"):
@@ -113,18 +120,50 @@ class AugmentedModel:
             elif t["kind"] == "spline":
                 self._add_spline(t, eq, st, ins, where)
             elif t["kind"] == "lag":
-                if eq not in outs or f"{eq}_sensed" not in st or self.sensor_tau is None:
-                    raise ConfigError(f"{where}: a lag needs a lagged sensor of the base, {eq!r} is not one")
-                tau = float(self.sensor_tau)
+                if eq not in outs:
+                    raise ConfigError(f"{where}: a lag is a sensor's, equation must be an output ({outs}), "
+                                      f"got {eq!r}")
+                # lags add up: msd on a model file finds a further change of a sensor's time constant
+                j = outs.index(eq)
+                lagged = f"{eq}_sensed" in st and self.sensor_tau is not None  # the base's lagged sensor
+                tau = (float(self.sensor_tau) if lagged else 0.0) + lag_sum.get(j, 0.0)
                 if not tau + coef > 0:
-                    raise ConfigError(f"{where}: time constant {tau} + {coef} s is not positive")
-                self._lag[st.index(f"{eq}_sensed")] = tau / (tau + float(coef))
+                    raise ConfigError(f"{where}: the time constant of {eq}, {tau:g} + {coef:g} s, must be positive")
+                lag_sum[j] = lag_sum.get(j, 0.0) + float(coef)
             else:
                 if eq not in outs:
                     raise ConfigError(f"{where}: a scale error needs an output, {eq!r} is not one of {outs}")
                 self._scale[outs.index(eq)] *= 1.0 + float(coef)
             self.terms.append(t)
         self.name = f"{base.name}+{len(self.terms)}terms"
+        # each sensor's time constant (s): the base's lagged sensors' changed by the
+        # file's lags (the state's rate scaled by tau / (tau + dtau)), the others' a state
+        # of their own (an output the base reads without a lag)
+        self.sensor_taus = {o: float(self.sensor_tau) for o in outs
+                            if f"{o}_sensed" in st and self.sensor_tau is not None}
+        for j, dtau in lag_sum.items():
+            if outs[j] in self.sensor_taus:
+                tau = self.sensor_taus[outs[j]]
+                self._lag[st.index(f"{outs[j]}_sensed")] = tau / (tau + dtau)
+                self.sensor_taus[outs[j]] = tau + dtau
+            else:
+                self._out_lag.append((j, dtau))
+                self.sensor_taus[outs[j]] = dtau
+        if self._out_lag:
+            self.states = tuple(base.states) + tuple(
+                Channel(f"{outs[j]}_sensed", base.outputs[j].unit) for j, _ in self._out_lag)
+
+    # ---- sensor states of the added lags ---------------------------------------------------
+    def _split(self, x):
+        """(the base's states, the added sensor states) of x (M, n)."""
+        return np.ascontiguousarray(x[:, :self._n0]), x[:, self._n0:]
+
+    def _extend(self, xb, u, p):
+        """xb (M, n0) with each added sensor state at its true output (at rest)."""
+        if not self._out_lag:
+            return xb
+        yt = self.base.true_outputs(xb, u, p)
+        return np.concatenate([xb, yt[:, [j for j, _ in self._out_lag]]], axis=1)
 
     def _add_poly(self, t, eq, st, ins, outs, where):
         if eq is None or not ((eq.startswith("d(") and eq.endswith(")/dt") and eq[2:-4] in st) or eq in outs):
@@ -187,7 +226,12 @@ class AugmentedModel:
     # ---- the model protocol -------------------------------------------------------------
     def f(self, x, u, p):
         x, u = np.asarray(x, float), np.asarray(u, float)
+        x, xs = self._split(x)
         out = np.array(self.base.f(x, u, p), float)
+        if self._out_lag:  # an added sensor state follows the true output
+            yt = self.base.true_outputs(x, u, p)
+            out = np.concatenate([out, np.stack([(yt[:, j] - xs[:, q]) / tau for q, (j, tau)
+                                                 in enumerate(self._out_lag)], axis=1)], axis=1)
         for row, fac_row in self._lag.items():
             out[:, row] *= fac_row
         for row, c, fac in self._poly_x:
@@ -198,14 +242,36 @@ class AugmentedModel:
 
     def h(self, x, u, p):
         x, u = np.asarray(x, float), np.asarray(u, float)
+        x, xs = self._split(x)
         out = np.array(self.base.h(x, u, p), float)
+        if self._out_lag:  # the reading of a lagged sensor: its state, plus what the sensor adds (its bias)
+            yt = self.base.true_outputs(x, u, p)
+            for q, (j, _) in enumerate(self._out_lag):
+                out[:, j] += xs[:, q] - yt[:, j]
         for row, c, fac in self._poly_y:
             out[:, row] += c * self._mono(fac, x, u)
         return out * self._scale
 
     def jacobians(self, x, u, p):
         x, u = np.asarray(x, float), np.asarray(u, float)
+        xfull = x
+        x, _ = self._split(x)
         Fx, Fu, Hx, Hu = (np.array(a, float) for a in self.base.jacobians(x, u, p))
+        if self._out_lag:
+            # the true output's slopes are the reading's (a bias is a constant); the added
+            # state s of output j: ds/dt = (y_j - s) / tau, the reading y_j -> s
+            M, n0, q = x.shape[0], self._n0, len(self._out_lag)
+            Fx = np.concatenate([np.concatenate([Fx, np.zeros((M, n0, q))], axis=2), np.zeros((M, q, n0 + q))], axis=1)
+            Fu = np.concatenate([Fu, np.zeros((M, q, Fu.shape[2]))], axis=1)
+            Hx = np.concatenate([Hx, np.zeros((M, Hx.shape[1], q))], axis=2)
+            for r, (j, tau) in enumerate(self._out_lag):
+                Fx[:, n0 + r, :n0] = Hx[:, j, :n0] / tau
+                Fx[:, n0 + r, n0 + r] = -1.0 / tau
+                Fu[:, n0 + r] = Hu[:, j] / tau
+                Hx[:, j, :] = 0.0
+                Hx[:, j, n0 + r] = 1.0
+                Hu[:, j] = 0.0
+        x = xfull
         for row, fac_row in self._lag.items():
             Fx[:, row] *= fac_row
             Fu[:, row] *= fac_row
@@ -225,7 +291,9 @@ class AugmentedModel:
         return rk4_predict(self.f, np.asarray(x, float), np.asarray(u, float), p, dt, MAX_STEP)
 
     def process_noise(self, dt):
-        return self.base.process_noise(dt)
+        Q = np.asarray(self.base.process_noise(dt), float)
+        q = len(self._out_lag)
+        return np.pad(Q, ((0, q), (0, q))) if q else Q  # a sensor's lag is exact: no noise of its own
 
     def measurement_noise(self):
         return self.base.measurement_noise()
@@ -237,19 +305,32 @@ class AugmentedModel:
         return self.base.parameters(hyp)
 
     def operating_point(self, x, u=None):
-        return self.base.operating_point(x, u)
+        return self.base.operating_point(self._split(np.atleast_2d(np.asarray(x, float)))[0], u)
 
     def schedule_point(self, sigma):
-        return self.base.schedule_point(sigma)
+        x0, u0 = self.base.schedule_point(sigma)
+        return self._extend(x0[None], u0[None], self._p0())[0], u0
 
     def initial_state(self, u, y):
-        return self.base.initial_state(u, y)
+        xb = np.asarray(self.base.initial_state(u, y), float)
+        if not self._out_lag:
+            return xb
+        x = self._extend(xb[None], np.asarray(u, float)[None], self._p0())[0]
+        for q, (j, _) in enumerate(self._out_lag):  # from its reading where there is one
+            if np.isfinite(y[j]):
+                x[self._n0 + q] = y[j]
+        return x
 
-    def equilibrium(self, *a, **kw):
-        return self.base.equilibrium(*a, **kw)
+    def equilibrium(self, wf, p=None, **kw):
+        xb = np.asarray(self.base.equilibrium(wf, p, **kw), float)
+        pp = self._p0() if p is None else np.asarray(p, float).reshape(1, -1)
+        return self._extend(xb[None], np.array([[float(wf)]]), pp)[0]
 
     def true_outputs(self, x, u, p):
-        return self.base.true_outputs(x, u, p)
+        return self.base.true_outputs(self._split(np.asarray(x, float))[0], u, p)
+
+    def _p0(self):
+        return np.zeros((1, len(self.param_names)))
 
     def default_hypotheses(self):
         return self.base.default_hypotheses()

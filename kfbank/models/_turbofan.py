@@ -161,6 +161,7 @@ class Turbofan:
                                np.ascontiguousarray(self._dflat))
         self._tables_c = TurbofanTables(float(SENSOR_TAU), *self._kernel_tables)
         self.sensor_tau = SENSOR_TAU  # s, the T25/T3/T5 sensors' first-order lag
+        self.sensor_taus = {o: SENSOR_TAU for o in ("T25", "T3", "T5")}  # each lagged sensor's (s)
         self.states = (Channel("N1", "rpm"), Channel("N2", "rpm"),
                        Channel("T25_sensed", "degR"), Channel("T3_sensed", "degR"),
                        Channel("T5_sensed", "degR"))

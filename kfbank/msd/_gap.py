@@ -29,6 +29,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy import stats
 from scipy.optimize import least_squares, minimize_scalar
+from scipy.signal import lfilter, lfilter_zi, savgol_filter
 
 from .._errors import HypothesisError
 from ..bank import Bank
@@ -162,9 +163,77 @@ def _run_filter(model, t, u, y, dt, known=None):
     return bank, bidx, A, G, H, K, W, w, xs, valid
 
 
+def _sensor_tau(model, o):
+    """The time constant (s) of lagged sensor o: the model's own per sensor where it says
+    (a model file may have changed one), else its one sensor_tau."""
+    taus = getattr(model, "sensor_taus", None)
+    return float(taus[o]) if taus and o in taus else float(model.sensor_tau)
+
+
 def _sensed_rate(model, xs, u, i):
     p0 = np.broadcast_to(model.parameters(Hypothesis("nominal", "nominal")), (len(xs), len(model.param_names)))
     return np.asarray(model.f(xs, u, np.ascontiguousarray(p0)), float)[:, i]
+
+
+RATE_WINDOW_S = 0.3  # s, the Savitzky-Golay window of the inputs' rates (output-lag candidates)
+
+
+def _output_rate(model, xs, u, j, dt):
+    """The rate of the model's reading j along the filter's states xs (N, n) and the
+    measured inputs u (N, nu): d/dt h(x, u) = h's directional derivative along
+    (f(x, u), du/dt), by a central difference; du/dt by a Savitzky-Golay differentiator
+    (quadratic over RATE_WINDOW_S; a missing input holds the last one), never by raw
+    differences of the noisy readings."""
+    N = len(xs)
+    p0 = np.ascontiguousarray(np.broadcast_to(model.parameters(Hypothesis("nominal", "nominal")),
+                                              (N, len(model.param_names))))
+    uf = _held(u)
+    win = max(5, int(round(RATE_WINDOW_S / dt)) | 1)
+    udot = savgol_filter(uf, min(win, N - (1 - N % 2)), 2, deriv=1, delta=dt, axis=0) if N > 5 else np.zeros_like(uf)
+    xs = _prior(model, xs, u, dt, p0)
+    xdot = np.asarray(model.f(xs, uf, p0), float)
+    eps = 1e-3  # s
+    hp = model.h(xs + eps * xdot, uf + eps * udot, p0)[:, j]
+    hm = model.h(xs - eps * xdot, uf - eps * udot, p0)[:, j]
+    return (hp - hm) / (2 * eps)
+
+
+def _lagged_rate(model, xs, u, j, dt, tau):
+    """The rate of reading j of a sensor with time constant ``tau`` (s) that reads the
+    model's output along the filter's states: the output passed through the lag (exact
+    for an output linear between samples), and its rate (y - y_lag) / tau. With it the
+    reading is y - tau times this rate exactly, linear in tau: the lag's coefficient is
+    re-estimated with the rate of the previous estimate until it settles. At tau = 0 (or
+    below a fifth of a sample) the rate of the output itself (``_output_rate``)."""
+    if not tau > 0.2 * dt:
+        return _output_rate(model, xs, u, j, dt)
+    N = len(xs)
+    p0 = np.ascontiguousarray(np.broadcast_to(model.parameters(Hypothesis("nominal", "nominal")),
+                                              (N, len(model.param_names))))
+    yh = np.asarray(model.h(_prior(model, xs, u, dt, p0), _held(u), p0), float)[:, j]
+    a = math.exp(-dt / tau)
+    c = tau * (1.0 - a) / dt
+    b, den = [1.0 - c, c - a], [1.0, -a]
+    yl, _ = lfilter(b, den, yh, zi=lfilter_zi(b, den) * yh[0])  # at rest at the first sample
+    return (yh - yl) / tau
+
+
+def _prior(model, xs, u, dt, p0):
+    """The filter's predictions x(k | k-1) from its estimates xs (N, n): a signal made of
+    x(k | k) would carry sample k's own noise through the gain and be correlated with the
+    innovation it is regressed on (that cost a Ps3 lag 3 % of its size)."""
+    uf = _held(u)
+    xp = xs.copy()
+    xp[1:] = model.predict(np.ascontiguousarray(xs[:-1]), 0.5 * (uf[:-1] + uf[1:]), np.ascontiguousarray(p0[1:]), dt)
+    return xp
+
+
+def _held(u):
+    """The inputs with a missing reading holding the last one (the first: the mean)."""
+    u = np.asarray(u, float)
+    ok = np.isfinite(u)
+    last = np.maximum.accumulate(np.where(ok, np.arange(len(u))[:, None], 0), axis=0)
+    return np.nan_to_num(np.take_along_axis(u, last, axis=0), nan=float(np.nanmean(u)) if ok.any() else 0.0)
 
 
 def _legendre(v, deg):
@@ -242,16 +311,24 @@ def _candidates(model, bank, t, u, y, xs, grid_s):
             cands.append(_Cand(o, "ramp", RAMP, zero_n, e, tau, unit=f"{units_y[o]}/s"))
         signals.append(np.where(np.isfinite(y[:, j]), y[:, j], 0.0))
         cands.append(_Cand(o, "scale", SIGNAL, zero_n, e, sig=len(signals) - 1, term=f"scale({o})", unit="1"))
-        if f"{o}_sensed" in states and hasattr(model, "sensor_tau"):
+        if f"{o}_sensed" not in states:
+            # a sensor the model reads without a lag that has one (a pressure line, a speed
+            # pickup's filter): the reading is y - tau dy/dt to first order in tau, so the
+            # output equation gains tau times minus the model's rate of its reading
+            signals.append(-_output_rate(model, xs, u, j, bank.dt))
+            cands.append(_Cand(o, "lag", SIGNAL, zero_n, e, sig=len(signals) - 1, term=f"lag({o})", unit="s",
+                               values={"signal": signals[-1]}))
+        elif hasattr(model, "sensor_tau"):
             # a lagged sensor whose time constant is tau + dtau: its state equation gains
             # kappa (y_true - x_s), kappa = 1/(tau + dtau) - 1/tau, exactly linear in kappa;
             # y_true - x_s = tau times the model's rate of the sensed state
             i = states.index(f"{o}_sensed")
             ei = np.zeros(n)
             ei[i] = 1.0
-            signals.append(model.sensor_tau * _sensed_rate(model, xs, u, i))
+            tau_o = _sensor_tau(model, o)
+            signals.append(tau_o * _sensed_rate(model, xs, u, i))
             cands.append(_Cand(o, "lag", SIGNAL, ei, zero_m, sig=len(signals) - 1, term=f"lag({o})", unit="1/s",
-                               tau_model=float(model.sensor_tau)))
+                               tau_model=tau_o))
     # health directions (models that have them), steps and ramps
     x0, u0 = model.schedule_point(float(np.median(model.operating_point(xs, u))))
     for sc in HEALTH:
@@ -296,6 +373,9 @@ def _describe(c: _Cand, coef: float, se: float, f: float) -> Effect:
                  else f"{sc.replace('_', ' ')} degrading at {coef:.3g} %/s from {c.tau:.2f} s")
         return Effect(c.equation, kind, term, label, coef, c.unit, ci, f, round(c.tau, 3),
                       t_change_ci95=_tau_interval(c))
+    if c.kind == "lag" and c.hvec.any():  # tau itself (s): the model has no lag on this sensor
+        return Effect(c.equation, "lag", c.term, f"{c.equation} sensor lags its reading with a time constant of "
+                      f"{coef:.3g} s (the model has none)", coef, "s", ci, f, None)
     if c.kind == "lag":  # kappa (1/s) -> the change of the time constant (s), monotone
         tau = c.tau_model
         dtau = [1.0 / (1.0 / tau + k) - tau if 1.0 / tau + k > 0 else math.inf for k in (coef, *ci)]
@@ -355,7 +435,7 @@ def _segments(valid, k_fit, k_start=0):
     return fit, val
 
 
-def _refresh_signals(model, library, sigs, xs, u) -> None:
+def _refresh_signals(model, library, sigs, xs, u, dt, known=()) -> None:
     """Polynomial, spline and lag signals evaluated on the states of the latest filter run (the
     terms found so far entered): the plain filter's states are biased by the very effect
     sought, and a polynomial of them mis-states it. Same normalization as before."""
@@ -363,8 +443,12 @@ def _refresh_signals(model, library, sigs, xs, u) -> None:
     values.update({c.name: u[:, j] for j, c in enumerate(model.inputs)})
     states = [c.name for c in model.states]
     for c in library:
-        if c.kind == "lag":
-            sigs[c.sig] = model.sensor_tau * _sensed_rate(model, xs, u, states.index(f"{c.equation}_sensed"))
+        if c.kind == "lag" and c.hvec.any():  # a lag of a sensor the model has without one, at its estimate
+            tau = next((th for kc, th in known if kc is c), 0.0)
+            sigs[c.sig] = -_lagged_rate(model, xs, u, int(np.flatnonzero(c.hvec)[0]), dt, tau)
+            c.values["signal"] = sigs[c.sig].copy()
+        elif c.kind == "lag":
+            sigs[c.sig] = c.tau_model * _sensed_rate(model, xs, u, states.index(f"{c.equation}_sensed"))
         if c.kind == "poly":
             sig = np.ones(len(u))
             for name, deg in c.poly:
@@ -629,8 +713,11 @@ class _Known:
                 where = (name in self.states, self.states.index(name) if name in self.states
                          else self.inputs.index(name), bspline3(kn)[0])
                 self.state_terms.append((theta * c.fvec, "spline", where))
+            elif c.kind == "lag" and c.hvec.any():  # minus the rate of the reading, from the latest filter run
+                self.dy += theta * c.hvec[None, :] * c.values["signal"][:, None]
             elif c.kind == "lag":
-                self.state_terms.append((theta * c.fvec, "lag", self.states.index(f"{c.equation}_sensed")))
+                self.state_terms.append((theta * c.fvec, "lag", (self.states.index(f"{c.equation}_sensed"),
+                                                                 c.tau_model)))
             else:  # pragma: no cover - every candidate kind is one of the above
                 raise ValueError(f"cannot enter a {c.kind} term")
         self.active = self.g_time.any(axis=1) | bool(self.state_terms)
@@ -639,7 +726,7 @@ class _Known:
         g = self.g_time[k].copy()
         for coef, kind, spec in self.state_terms:
             if kind == "lag":  # y_true - x_s = tau times the model's rate of the sensed state
-                sig = self.model.sensor_tau * fx[0, spec]
+                sig = spec[1] * fx[0, spec[0]]
             elif kind == "spline":
                 is_state, j, b = spec
                 sig = float(b((x if is_state else u)[0, j]))
@@ -808,7 +895,7 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
             w_before = w
             disagreement = _disagreement(model, t, u, xs, w, valid)
         else:
-            _refresh_signals(model, library + excluded, sigs, xs, u)
+            _refresh_signals(model, library + excluded, sigs, xs, u, dt, known)
         fit, val = _segments(valid, k_fit, k_start)
         if known and ar is None:  # what the first terms left: coloured? then GLS, not more terms
             colour = _colour(w, fit, None, m)
@@ -824,7 +911,7 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
                 known = [(c, th + float(corr[i])) for i, (c, th) in enumerate(known)]
                 bank, bidx, A, G, H, K, W, w, xs, valid = _run_filter(model, t, u, y, dt,
                                                                       _Known(model, known, t, dt, y))
-                _refresh_signals(model, library + excluded, sigs, xs, u)
+                _refresh_signals(model, library + excluded, sigs, xs, u, dt, known)
                 fit, val = _segments(valid, k_fit, k_start)
                 colour = _colour(w, fit, None, m)
                 factor, before = _colour_factors(colour), factor
@@ -893,7 +980,7 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
     while known:
         kx = _Known(model, known, t, dt, y)
         bank, bidx, A, G, H, K, W, w, xs, valid = _run_filter(model, t, u, y, dt, kx)
-        _refresh_signals(model, library, sigs, xs, u)
+        _refresh_signals(model, library, sigs, xs, u, dt, known)
         fit, val = _segments(valid, k_fit, k_start)
         args = (t, dt, bidx, A, G, H, K, W, ar)
         cs = [c for c, _ in known]

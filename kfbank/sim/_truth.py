@@ -66,7 +66,9 @@ class Term:
     t_on on), ``scale`` (output equations only: the
     measured value is multiplied by 1 + coefficient from t_on on), ``lag`` (output
     equations of lagged sensors only: the sensor's time constant is the model's
-    ``sensor_tau`` + coefficient seconds from t_on on)."""
+    ``sensor_tau`` + coefficient seconds from t_on on; of any other output: the reading
+    lags the model's with time constant coefficient seconds from t_on on, a first-order
+    sensor the model does not have)."""
 
     equation: str
     kind: str
@@ -185,8 +187,11 @@ def simulate(
             raise ScenarioError(f"term {term.equation!r}: no output {term.target!r} in {model.name}")
         if term.kind in ("scale", "lag") and term.is_state:
             raise ScenarioError(f"a {term.kind} term applies to an output equation")
-        if term.kind == "lag" and (f"{term.target}_sensed" not in names or not hasattr(model, "sensor_tau")):
-            raise ScenarioError(f"term {term.equation!r}: {model.name} has no sensor lag on {term.target}")
+        if term.kind == "lag" and f"{term.target}_sensed" not in names and not term.coefficient > 0:
+            raise ScenarioError(f"term {term.equation!r}: {model.name} has no sensor lag on {term.target}; "
+                                f"its time constant must be > 0 s, got {term.coefficient!r}")
+        if term.kind == "lag" and f"{term.target}_sensed" in names and not hasattr(model, "sensor_tau"):
+            raise ScenarioError(f"term {term.equation!r}: {model.name} gives no sensor_tau")
         for v in term.powers:
             if v not in names:
                 raise ScenarioError(f"term {term.equation!r}: unknown variable {v!r}")
@@ -197,7 +202,12 @@ def simulate(
     out_terms = [(out_names.index(t_.target), t_) for t_ in terms if not t_.is_state and t_.kind != "lag"]
     # a lag term: the sensor's time constant is sensor_tau + coefficient from t_on on
     lag_terms = [(names[f"{t_.target}_sensed"][1], out_names.index(t_.target), t_) for t_ in terms
-                 if t_.kind == "lag"]
+                 if t_.kind == "lag" and f"{t_.target}_sensed" in names]
+    # a lag of a sensor the model has without one: a state of the truth (after the actuator's)
+    # that follows the model's reading with time constant coefficient
+    na = n + (1 if actuator else 0)
+    new_lags = [(na + q, out_names.index(t_.target), t_) for q, t_ in
+                enumerate(t_ for t_ in terms if t_.kind == "lag" and f"{t_.target}_sensed" not in names)]
     act_idx = in_names.index(actuator.input) if actuator else None
 
     base = [(c, model.parameters(c.hypothesis)) for c in changes]
@@ -244,6 +254,10 @@ def simulate(
         if act_idx is not None:
             rate = (cmd[act_idx] - a[:, 0]) * (1.0 / actuator.tau)
             dz[:, n] = np.minimum(np.maximum(rate, -actuator.rate_limit), actuator.rate_limit)
+        if new_lags:
+            yl = model.h(x, u, p)
+            for col, j, term in new_lags:
+                dz[:, col] = (yl[:, j] - z[:, col]) / term.coefficient
         return dz
 
     # initial condition: model equilibrium at the first command
@@ -251,10 +265,18 @@ def simulate(
         if not hasattr(model, "equilibrium"):
             raise ScenarioError(f"model {model.name} has no equilibrium(); pass x0")
         x0 = model.equilibrium(float(command[0, act_idx if act_idx is not None else 0]))
-    z = np.zeros((R, n + (1 if act_idx is not None else 0)))
+    z = np.zeros((R, na + len(new_lags)))
     z[:, :n] = np.asarray(x0, float)
     if act_idx is not None:
         z[:, n] = command[0, act_idx]
+    if new_lags:  # the lagged sensors at rest
+        u0 = np.empty((R, nu))
+        u0[:] = command[0] + params(0.0)[1]
+        if act_idx is not None:
+            u0[:, act_idx] = z[:, n] + params(0.0)[1][act_idx]
+        y0 = model.h(z[:, :n], u0, params(0.0)[0])
+        for col, j, _ in new_lags:
+            z[:, col] = y0[:, j]
 
     rng = np.random.default_rng(seed)
     Qd = model.process_noise(dt)
@@ -290,6 +312,9 @@ def simulate(
             u_clean[:, act_idx] = z[:, n] + b[act_idx]
         ACT[:, k] = z[:, n] if act_idx is not None else cmd[0]
         y = model.h(x, u_clean, p)
+        for col, j, term in new_lags:
+            if tk >= term.t_on:
+                y[:, j] = z[:, col]
         for j, term in out_terms:
             if term.kind == "scale":
                 if tk >= term.t_on:
