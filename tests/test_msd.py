@@ -359,6 +359,29 @@ def test_coloured_noise_is_prewhitened_before_selection():
     assert ar0.size == 0 and X0 is X
 
 
+def test_the_noise_colour_is_fitted_within_runs_of_valid_samples_only():
+    """ar_fit with ``valid``: the AR of a series cut by gaps (dropouts, the left-out
+    start) from its valid runs only; values in the gaps never enter (here they are 1e6),
+    and a sample after a gap is not regressed on the one before it. Without gaps it is
+    the plain fit."""
+    from kfbank.msd._regress import ar_fit
+
+    rng = np.random.default_rng(7)
+    runs, e, ok = [], [], []
+    for _ in range(200):  # 200 independent AR(1) runs of 60 samples, 3 garbage samples between
+        x = np.empty(60)
+        x[0] = rng.normal() / np.sqrt(1 - 0.81)
+        for k in range(1, 60):
+            x[k] = 0.9 * x[k - 1] + rng.normal()
+        e += [*x, 1e6, -1e6, 1e6]
+        ok += [True] * 60 + [False] * 3
+    e, ok = np.array(e), np.array(ok)
+    a = ar_fit(e, 5, valid=ok)
+    assert a.size >= 1 and abs(a[0] - 0.9) < 0.02 and np.all(np.abs(a[1:]) < 0.05), a
+    plain = e[ok]  # the runs glued together (what was fitted before): a jump at every seam
+    np.testing.assert_array_equal(ar_fit(plain, 5), ar_fit(plain, 5, valid=np.ones(plain.size, bool)))
+
+
 def test_prewhitened_signatures_are_those_of_the_prewhitened_series():
     """signatures with an AR per channel (computed block by block, the AR's memory carried
     across blocks) equal the cross products of the whole signature and innovation series

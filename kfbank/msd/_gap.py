@@ -823,10 +823,11 @@ def _material_colour(colour) -> np.ndarray | None:
 
 
 def _colour(w, fit, ar, m) -> list[np.ndarray]:
-    """The AR of each channel of the (prewhitened) innovations over the fit rows."""
+    """The AR of each channel of the (prewhitened) innovations over the fit rows (only
+    rows whose predecessors are fit rows too: not across a dropout or the start)."""
     fit_p = prewhitened_mask(fit, ar)
     wp = prewhiten(w, ar)
-    return [ar_fit(wp[fit_p, j], COLOUR_MAX_ORDER) for j in range(m)]
+    return [ar_fit(wp[:, j], COLOUR_MAX_ORDER, valid=fit_p) for j in range(m)]
 
 
 def _analyze_best(model, t, u, y, ar, kw):

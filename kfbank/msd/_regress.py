@@ -261,19 +261,33 @@ def best_subset(XtX: np.ndarray, Xty: np.ndarray, yty: float, n_obs: int, pool, 
     return best[1], best[0], visited
 
 
-def ar_fit(e: np.ndarray, max_order: int = 10) -> np.ndarray:
+def ar_fit(e: np.ndarray, max_order: int = 10, valid: np.ndarray | None = None) -> np.ndarray:
     """The AR(p) of a residual series e: coefficients a_1..a_p (e_t = sum a_i e_(t-i) +
-    white) by least squares, p chosen by BIC up to ``max_order`` (0 coefficients: white)."""
+    white) by least squares, p chosen by BIC up to ``max_order`` (0 coefficients: white).
+    ``valid`` (bool, like e): the samples of the series; a row of the order-p fit needs
+    its sample and the p before it valid, so samples either side of a gap (a dropout, a
+    left-out stretch) are never taken for neighbours."""
     e = np.asarray(e, float)
     N = e.size
-    best_bic, best = N * math.log(max(float(e @ e), 1e-300) / N), np.zeros(0)
+    ok = np.ones(N, bool) if valid is None else np.asarray(valid, bool)
+    n0 = int(ok.sum())
+    if n0 == 0:
+        return np.zeros(0)
+    e0 = e[ok]
+    best_bic, best = n0 * math.log(max(float(e0 @ e0), 1e-300) / n0), np.zeros(0)
+    idx = np.arange(N)
+    run = idx - np.maximum.accumulate(np.where(ok, -1, idx))  # valid samples up to each, itself included
     for q in range(1, max_order + 1):
-        E = np.column_stack([e[q - i - 1:N - i - 1] for i in range(q)])
-        a, *_ = np.linalg.lstsq(E, e[q:], rcond=None)
-        r = e[q:] - E @ a
-        bic = (N - q) * math.log(max(float(r @ r), 1e-300) / (N - q)) + q * math.log(N - q)
+        rows = np.flatnonzero(run > q)
+        nq = rows.size
+        if nq <= q:
+            break
+        E = np.column_stack([e[rows - i - 1] for i in range(q)])
+        a, *_ = np.linalg.lstsq(E, e[rows], rcond=None)
+        r = e[rows] - E @ a
+        bic = nq * math.log(max(float(r @ r), 1e-300) / nq) + q * math.log(nq)
         # compare on a common footing: scale the criterion of the shorter series
-        bic_n = bic * N / (N - q)
+        bic_n = bic * n0 / nq
         if bic_n < best_bic:
             best_bic, best = bic_n, a
     return best
