@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from kfbank import KfbankError, Turbofan
+from kfbank import ConfigError, KfbankError, Turbofan
 from kfbank._samples import RejectedPayload, decode_sample
-from kfbank.models import hypotheses_to_data, load_model
+from kfbank.models import hypotheses_to_data, load_model, model_from_data
 from kfbank.msd import analyze, colour_factor, effect_hypotheses
 
 from .recording import iter_messages
@@ -35,6 +35,25 @@ def load_arrays(path, model):
     return t, u, y, float(np.round(np.median(dts), 9))
 
 
+def model_terms(base: str, kept: list, effects: list) -> tuple[list, list]:
+    """The terms of model.json: those of the model analysed (``kept``) and each found
+    effect (report.json's dicts) that a model file can hold, the model file's loader
+    deciding (``model_from_data``: a lag whose time constant would not be positive, a
+    reading that leads the model, cannot be). Returns (terms, the effects left out with
+    the loader's reason)."""
+    terms, refused = list(kept), []
+    for e in effects:
+        term = {k: e[k] for k in ("equation", "kind", "term", "coefficient", "unit", "t_change", "monomials",
+                                  "variable", "knots") if k in e}
+        try:
+            model_from_data({"base": base, "terms": terms + [term]}, "model.json")
+        except ConfigError as exc:
+            refused.append({"term": e["term"], "equation": e["equation"], "reason": str(exc)})
+            continue
+        terms.append(term)
+    return terms, refused
+
+
 def run_msd(path, out_dir, *, alpha: float = 1e-6, criterion: str = "f", grid_s: float = 10.0,
             model_path=None) -> dict:
     """The gap workflow on a recording, from the reference engine or from a model file
@@ -55,10 +74,8 @@ def run_msd(path, out_dir, *, alpha: float = 1e-6, criterion: str = "f", grid_s:
     # (the default hypotheses plus each found change): `kfbank replay --hypotheses` and
     # `kfbank node --hypotheses` load it as a hypothesis file
     base = getattr(model, "base", model)
-    kept = list(getattr(model, "terms", []))
-    augmented = {"base": base.name, "base_digest": base.digest(),
-                 "terms": kept + [{k: e[k] for k in ("equation", "kind", "term", "coefficient", "unit", "t_change",
-                                                     "monomials", "variable", "knots") if k in e} for e in rep["effects"]],
+    terms, rep["not_in_model"] = model_terms(base.name, list(getattr(model, "terms", [])), rep["effects"])
+    augmented = {"base": base.name, "base_digest": base.digest(), "terms": terms,
                  "hypotheses": hypotheses_to_data(model.default_hypotheses() + found)["hypotheses"]}
     rep["hypotheses_added"] = [h.name for h in found]
     (out / "report.json").write_text(json.dumps(rep, indent=1) + "\n")
@@ -81,6 +98,8 @@ def run_msd(path, out_dir, *, alpha: float = 1e-6, criterion: str = "f", grid_s:
             lines.append(f"  - closest look-alike: `{la['term']}` in `{la['equation']}` ({la['coefficient']:.4g} "
                          f"{la['unit']}), fits worse by {la['delta_chi2']:.1f} in chi-square"
                          + (" (the data hardly tell them apart)" if la["delta_chi2"] < 10 else ""))
+    for nm in rep["not_in_model"]:
+        lines += ["", f"Not written to `model.json`: `{nm['term']}` in `{nm['equation']}` ({nm['reason']})."]
     if found:
         lines += ["", "Added to the bank in `model.json` (load it with `--hypotheses`): "
                       + ", ".join(f"`{h.name}`" for h in found) + "."]

@@ -607,6 +607,32 @@ def test_a_lag_of_a_sensor_the_base_reads_without_one_is_a_state_of_the_model_fi
     assert np.all(np.isfinite(out.ll)) and abs(out.nis[0]) < 1.0
 
 
+def test_model_json_holds_the_found_terms_a_model_file_can_hold():
+    """msd's model.json: the analysed model's terms, then each found term the loader
+    accepts; a lag of Ps3 (no lag in the base) with a time constant <= 0 (the reading
+    leads the model) is left out with the loader's reason, and so is a second lag that
+    would take T5's time constant to 0; the rest is kept, and the result loads."""
+    from kfbank.models import model_from_data
+    from services.msd import model_terms
+
+    base = Turbofan().name
+    kept = [{"equation": "T5", "kind": "lag", "term": "lag(T5)", "coefficient": -0.5}]
+    effects = [{"equation": "Ps3", "kind": "lag", "term": "lag(Ps3)", "coefficient": -0.01, "unit": "s"},
+               {"equation": "T3", "kind": "scale", "term": "scale(T3)", "coefficient": 0.01, "unit": "1"},
+               {"equation": "T5", "kind": "lag", "term": "lag(T5)", "coefficient": -0.2, "unit": "s"},
+               {"equation": "P25", "kind": "lag", "term": "lag(P25)", "coefficient": 0.1, "unit": "s"},
+               {"equation": "d(N2)/dt", "kind": "step", "term": "step(t-47.31)", "coefficient": -150.0,
+                "unit": "rpm/s", "t_change": 47.31}]
+    terms, refused = model_terms(base, kept, effects)
+    assert [t["term"] for t in terms] == ["lag(T5)", "scale(T3)", "lag(P25)", "step(t-47.31)"]
+    assert [(r["term"], r["equation"]) for r in refused] == [("lag(Ps3)", "Ps3"), ("lag(T5)", "T5")]
+    assert "must be positive" in refused[0]["reason"] and "must be positive" in refused[1]["reason"]
+    m = model_from_data({"base": base, "terms": terms})
+    assert m.sensor_taus["T5"] == pytest.approx(0.2) and m.sensor_taus["P25"] == pytest.approx(0.1)
+    assert [c.name for c in m.states][-1] == "P25_sensed"
+    assert np.ndim(m.operating_point(m.equilibrium(1.2))) == 0  # one state in, one operating point out
+
+
 def test_the_augmented_model_closes_the_loop_as_a_model(tmp_path):
     """msd on a recording with a hidden polynomial term writes model.json; replayed with
     it as the model (--model), the nominal filter explains the data: where the base model

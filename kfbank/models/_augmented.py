@@ -305,7 +305,7 @@ class AugmentedModel:
         return self.base.parameters(hyp)
 
     def operating_point(self, x, u=None):
-        return self.base.operating_point(self._split(np.atleast_2d(np.asarray(x, float)))[0], u)
+        return self.base.operating_point(np.asarray(x, float)[..., :self._n0], u)
 
     def schedule_point(self, sigma):
         x0, u0 = self.base.schedule_point(sigma)

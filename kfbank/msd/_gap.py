@@ -313,8 +313,9 @@ def _candidates(model, bank, t, u, y, xs, grid_s):
         cands.append(_Cand(o, "scale", SIGNAL, zero_n, e, sig=len(signals) - 1, term=f"scale({o})", unit="1"))
         if f"{o}_sensed" not in states:
             # a sensor the model reads without a lag that has one (a pressure line, a speed
-            # pickup's filter): the reading is y - tau dy/dt to first order in tau, so the
-            # output equation gains tau times minus the model's rate of its reading
+            # pickup's filter): the reading is y - tau r, r the rate of the lagged reading;
+            # here at tau = 0 (the reading's own rate), refreshed at the estimate once found
+            # (_lagged_rate)
             signals.append(-_output_rate(model, xs, u, j, bank.dt))
             cands.append(_Cand(o, "lag", SIGNAL, zero_n, e, sig=len(signals) - 1, term=f"lag({o})", unit="s",
                                values={"signal": signals[-1]}))
