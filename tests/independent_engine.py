@@ -87,7 +87,8 @@ def stand_run(T, dt, seed, change=None, effects=()):
     t_on); ("scale", output, factor, t_on) multiplies the reading by 1 + factor;
     ("drift", output, slope, t_on) adds slope * (t - t_on) to the reading (its units per s);
     ("lag", output, tau) gives a temperature sensor the time constant tau (s), any other
-    sensor a first-order lag of tau (s) on its reading;
+    sensor a first-order lag of tau (s) on its reading; ("lag", "Wf", tau): the engine
+    burns the fuel the flowmeter reads through a first-order lag of tau (s);
     ("wander", output, phi, ratio) adds coloured noise to the reading: AR(1) with
     coefficient phi, its standard deviation ratio times the sensor's white noise (its own
     random stream: the other effects' noise is as without it).
@@ -110,12 +111,14 @@ def stand_run(T, dt, seed, change=None, effects=()):
     for e in effects:
         if e[0] == "lag" and e[1] in ("T25", "T3", "T5"):
             taus[["T25", "T3", "T5"].index(e[1])] = e[2]
-        elif e[0] == "lag":
+        elif e[0] == "lag" and e[1] != "Wf":
             out_lags[OUT.index(e[1])] = e[2]
+    in_tau = next((e[2] for e in effects if e[0] == "lag" and e[1] == "Wf"), None)
     z = np.array([2400.0, 9500.0, 500.0, 700.0, 1000.0])
     for _ in range(4000):  # settle at the first fuel flow
         z = z + 0.005 * eng.deriv(z, cmd[0])
     valve, n = cmd[0], 5
+    burn = valve  # the fuel the engine burns: the valve's, or lagged behind it (in_tau)
     h = dt / n
     us, ys = np.empty(K), np.empty((K, 8))
     sig = np.array([SIGMA[o] for o in OUT])
@@ -144,7 +147,7 @@ def stand_run(T, dt, seed, change=None, effects=()):
                 d[e[1]] += e[2](zz[0], zz[1], wf)
             return d
 
-        y = eng.outputs(z, valve) + Mh * dh
+        y = eng.outputs(z, burn) + Mh * dh
         y[3], y[5], y[6] = z[2], z[3], z[4]
         if k == 0:
             lagged = {j: y[j] for j in out_lags}
@@ -160,13 +163,19 @@ def stand_run(T, dt, seed, change=None, effects=()):
         ys[k] = y + rng.normal(0.0, sig)
         us[k] = valve + rng.normal(0.0, 0.0029) + (size if kind == "flowmeter" and t[k] >= t_on else 0.0)
         for _ in range(n):
-            w0 = valve
+            v0, w0 = valve, burn
             valve += h * max(-2.25, min(2.25, (cmd[k] - valve) / 0.1))
+            if in_tau:  # the lag of the burned fuel, exact for the valve linear over the substep
+                a = np.exp(-h / in_tau)
+                c = in_tau * (1.0 - a) / h
+                burn = a * burn + (1.0 - c) * valve + (c - a) * v0
+            else:
+                burn = valve
             k1 = deriv(z, w0)
             y0 = eng.outputs(z, w0) + Mh * dh if out_lags else None
-            z = z + h * deriv(z + 0.5 * h * k1, 0.5 * (w0 + valve))
+            z = z + h * deriv(z + 0.5 * h * k1, 0.5 * (w0 + burn))
             if out_lags:  # the lagged readings, exact for an output linear over the substep
-                y1 = eng.outputs(z, valve) + Mh * dh
+                y1 = eng.outputs(z, burn) + Mh * dh
                 for j, tau in out_lags.items():
                     a = np.exp(-h / tau)
                     c = tau * (1.0 - a) / h

@@ -490,6 +490,32 @@ def test_a_lag_of_a_sensor_the_model_reads_without_one():
     assert analyze(aug, r.t, r.u[0], r.y[0], dt=0.015).effects == ()
 
 
+def test_a_time_constant_the_spool_equations_lack():
+    """The engine burns the measured Wf through a lag of 0.1 s (fuel reaching the burner
+    after the flowmeter): named as lag(Wf), alone, its time constant in seconds, the gaps
+    of the speeds and T5 shrink; the model file with it (a state Wf_lagged) explains the
+    recording (msd on it finds nothing)."""
+    from kfbank.models import model_from_data
+
+    sc = dataclasses.replace(get_scenario("hidden-power-extraction"), terms=(Term("Wf", "lag", 0.1, 0.0),),
+                             changes=(), duration=200.0)
+    r = run_scenario(sc, seed=3)
+    rep = analyze(Turbofan(), r.t, r.u[0], r.y[0], dt=0.015)
+    assert [(e.equation, e.kind, e.term) for e in rep.effects] == [("Wf", "lag", "lag(Wf)")], rep.effects
+    e = rep.effects[0]
+    # 0.0986 (0.0975 .. 0.0997) on this seed, 0.1003 (0.0992 .. 0.1015) on seed 5 (scratch):
+    # the truth just outside the interval here, as with the sensor lag above
+    assert e.unit == "s" and abs(e.coefficient - 0.1) < 0.003, e
+    assert e.look_alike["delta_chi2"] > 1000.0, e.look_alike
+    for o in ("N1", "T5", "Fn"):
+        assert rep.gap[o]["after"] < 0.9 * rep.gap[o]["before"], rep.gap
+        assert rep.gap[o]["output_error_after"] < rep.gap[o]["output_error_before"], rep.gap
+    assert rep.validation["whiteness_p"] > 0.001
+    aug = model_from_data({"base": Turbofan().name, "terms": [
+        {"equation": "Wf", "kind": "lag", "term": "lag(Wf)", "coefficient": e.coefficient}]})
+    assert analyze(aug, r.t, r.u[0], r.y[0], dt=0.015).effects == ()
+
+
 def test_the_model_file_loads_as_a_model_with_its_terms():
     """model.json is data: the base plus structural terms (polynomial, spline, lag, scale); the
     augmented model's Jacobians are its own derivatives; bad files are refused by name."""
@@ -563,6 +589,52 @@ def test_the_model_file_loads_as_a_model_with_its_terms():
         p_ = ROOT / "pyproject.toml"
         load_model(p_)
     assert json.loads(json.dumps(m.describe()))["terms"][0]["term"] == "N2^2"
+
+
+def test_a_lag_of_an_input_is_a_state_of_the_model_file():
+    """A lag term on Wf (fuel that reaches the burner tau after the flowmeter reads it)
+    gives the model a state Wf_lagged that follows the measured Wf; the engine's equations
+    (the base's, a polynomial in Wf, a lagged sensor's) take it in Wf's place: f and h are
+    those of the model without the input lag at the lagged input, the Jacobians move Wf's
+    columns to the state's; lags of one input add up."""
+    from kfbank.models import model_from_data
+
+    base = Turbofan()
+    tau = 0.15
+    others = [{"equation": "Ps3", "kind": "lag", "coefficient": 0.2},
+              {"equation": "d(N1)/dt", "kind": "poly", "term": "N1*Wf", "coefficient": 0.12,
+               "monomials": [{"powers": {"N1": 1, "Wf": 1}, "coefficient": 0.12}]}]
+    m = model_from_data({"base": base.name, "terms": others + [
+        {"equation": "Wf", "kind": "lag", "coefficient": 0.1}, {"equation": "Wf", "kind": "lag", "coefficient": 0.05}]})
+    m2 = model_from_data({"base": base.name, "terms": others})  # the same without the input's lag
+    assert [c.name for c in m.states] == [c.name for c in m2.states] + ["Wf_lagged"]
+    assert m.input_taus == {"Wf": pytest.approx(tau)}
+    assert m.process_noise(0.015).shape == (7, 7) and m.process_noise(0.015)[6].sum() == 0.0
+    x0 = m.equilibrium(1.6)
+    np.testing.assert_allclose(x0[:6], m2.equilibrium(1.6))
+    assert x0[6] == 1.6
+    rng = np.random.default_rng(2)
+    x = np.tile(x0, (3, 1)) + rng.normal(0, [30, 60, 5, 5, 5, 0.3, 0.04], (3, 7))
+    u = np.full((3, 1), 1.6) + rng.normal(0, 0.05, (3, 1))
+    v = x[:, 6:]  # the fuel the engine burns
+    p = np.zeros((3, 19))
+    f = m.f(x, u, p)
+    np.testing.assert_array_equal(f[:, :6], m2.f(x[:, :6], v, p))
+    np.testing.assert_allclose(f[:, 6], (u[:, 0] - v[:, 0]) / tau, rtol=1e-12)
+    np.testing.assert_array_equal(m.h(x, u, p), m2.h(x[:, :6], v, p))
+    np.testing.assert_array_equal(m.true_outputs(x, u, p), m2.true_outputs(x[:, :6], v, p))
+    Fx, Fu, Hx, Hu = m.jacobians(x, u, p)
+    Fx2, Fu2, Hx2, Hu2 = m2.jacobians(x[:, :6], v, p)
+    np.testing.assert_array_equal(Fx[:, :6, :6], Fx2)
+    np.testing.assert_array_equal(Fx[:, :6, 6], Fu2[:, :, 0])
+    np.testing.assert_array_equal(Hx[:, :, :6], Hx2)
+    np.testing.assert_array_equal(Hx[:, :, 6], Hu2[:, :, 0])
+    assert np.all(Fx[:, 6, :6] == 0.0) and np.allclose(Fx[:, 6, 6], -1.0 / tau)
+    assert np.all(Fu[:, :6] == 0.0) and np.allclose(Fu[:, 6, 0], 1.0 / tau) and np.all(Hu == 0.0)
+    d = np.zeros(7)
+    d[6] = 1e-4  # the lagged input's column by central differences (f and h are linear in it)
+    np.testing.assert_allclose((m.f(x + d, u, p) - m.f(x - d, u, p)) / 2e-4, Fx[:, :, 6], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose((m.h(x + d, u, p) - m.h(x - d, u, p)) / 2e-4, Hx[:, :, 6], rtol=1e-6, atol=1e-6)
 
 
 def test_a_lag_of_a_sensor_the_base_reads_without_one_is_a_state_of_the_model_file():

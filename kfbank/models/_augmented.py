@@ -26,7 +26,10 @@ the engine's structure added,
   sensor the base has without a lag (a pressure line, a speed pickup's filter): the
   model gains a state ``<output>_sensed`` that lags the true output with time constant
   ``coefficient`` s (the base's is 0), and the reading is that state (plus the sensor's
-  bias);
+  bias); of an input (``"equation": "Wf"``: fuel that reaches the burner later than the
+  flowmeter reads it, a time constant the spool equations lack): the model gains a state
+  ``<input>_lagged`` that lags the measured input with time constant ``coefficient`` s,
+  and the engine's equations take it in the input's place;
 - ``scale`` of an output: the measured value times ``1 + coefficient``;
 
 Steps and ramps in time (a change at t = 47.31 s of that recording) and health changes
@@ -86,6 +89,7 @@ class AugmentedModel:
         self.states, self.inputs, self.outputs = base.states, base.inputs, base.outputs
         self._n0 = len(base.states)
         self._out_lag: list[tuple[int, float]] = []  # (output index, time constant s): an added sensor state each
+        self._in_lag: list[tuple[int, float]] = []  # (input index, time constant s): an added input state each
         self.param_names = base.param_names
         self.scheduled = getattr(base, "scheduled", True)
         self.sensor_tau = getattr(base, "sensor_tau", None)
@@ -100,6 +104,7 @@ class AugmentedModel:
         self.terms: list[dict] = []
         seen_poly = set()
         lag_sum: dict[int, float] = {}  # output -> the lag terms' coefficients (s), summed
+        in_lag_sum: dict[int, float] = {}  # input -> likewise
         for i, t in enumerate(terms):
             where = f"{source}: term {i + 1}"
             if not isinstance(t, dict) or t.get("kind") not in STRUCTURAL + ("step", "ramp", "health"):
@@ -119,10 +124,16 @@ class AugmentedModel:
                 self._add_poly(t, eq, st, ins, outs, where)
             elif t["kind"] == "spline":
                 self._add_spline(t, eq, st, ins, where)
+            elif t["kind"] == "lag" and eq in ins:
+                j = ins.index(eq)
+                tau = in_lag_sum.get(j, 0.0)
+                if not tau + coef > 0:
+                    raise ConfigError(f"{where}: the time constant of {eq}, {tau:g} + {coef:g} s, must be positive")
+                in_lag_sum[j] = tau + float(coef)
             elif t["kind"] == "lag":
                 if eq not in outs:
-                    raise ConfigError(f"{where}: a lag is a sensor's, equation must be an output ({outs}), "
-                                      f"got {eq!r}")
+                    raise ConfigError(f"{where}: a lag is a sensor's or an input's, equation must be an output "
+                                      f"({outs}) or an input ({ins}), got {eq!r}")
                 # lags add up: msd on a model file finds a further change of a sensor's time constant
                 j = outs.index(eq)
                 lagged = f"{eq}_sensed" in st and self.sensor_tau is not None  # the base's lagged sensor
@@ -149,21 +160,36 @@ class AugmentedModel:
             else:
                 self._out_lag.append((j, dtau))
                 self.sensor_taus[outs[j]] = dtau
-        if self._out_lag:
-            self.states = tuple(base.states) + tuple(
-                Channel(f"{outs[j]}_sensed", base.outputs[j].unit) for j, _ in self._out_lag)
+        self._in_lag = sorted(in_lag_sum.items())
+        self.input_taus = {ins[j]: tau for j, tau in self._in_lag}
+        self.states = (tuple(base.states)
+                       + tuple(Channel(f"{outs[j]}_sensed", base.outputs[j].unit) for j, _ in self._out_lag)
+                       + tuple(Channel(f"{ins[j]}_lagged", base.inputs[j].unit) for j, _ in self._in_lag))
 
-    # ---- sensor states of the added lags ---------------------------------------------------
+    # ---- states of the added lags -----------------------------------------------------------
     def _split(self, x):
         """(the base's states, the added sensor states) of x (M, n)."""
-        return np.ascontiguousarray(x[:, :self._n0]), x[:, self._n0:]
+        return np.ascontiguousarray(x[:, :self._n0]), x[:, self._n0:self._n0 + len(self._out_lag)]
+
+    def _engine_input(self, x, u):
+        """The inputs as the engine takes them: each lagged input's column its state."""
+        if not self._in_lag:
+            return u
+        u = np.array(u, float)
+        k0 = self._n0 + len(self._out_lag)
+        for q, (j, _) in enumerate(self._in_lag):
+            u[:, j] = x[:, k0 + q]
+        return u
 
     def _extend(self, xb, u, p):
-        """xb (M, n0) with each added sensor state at its true output (at rest)."""
-        if not self._out_lag:
-            return xb
-        yt = self.base.true_outputs(xb, u, p)
-        return np.concatenate([xb, yt[:, [j for j, _ in self._out_lag]]], axis=1)
+        """xb (M, n0) with each added sensor state at its true output and each added input
+        state at its input (at rest)."""
+        parts = [xb]
+        if self._out_lag:
+            parts.append(self.base.true_outputs(xb, u, p)[:, [j for j, _ in self._out_lag]])
+        if self._in_lag:
+            parts.append(np.asarray(u, float)[:, [j for j, _ in self._in_lag]])
+        return np.concatenate(parts, axis=1) if len(parts) > 1 else xb
 
     def _add_poly(self, t, eq, st, ins, outs, where):
         if eq is None or not ((eq.startswith("d(") and eq.endswith(")/dt") and eq[2:-4] in st) or eq in outs):
@@ -225,7 +251,9 @@ class AugmentedModel:
 
     # ---- the model protocol -------------------------------------------------------------
     def f(self, x, u, p):
-        x, u = np.asarray(x, float), np.asarray(u, float)
+        x, u_meas = np.asarray(x, float), np.asarray(u, float)
+        xfull = x
+        u = self._engine_input(x, u_meas)
         x, xs = self._split(x)
         out = np.array(self.base.f(x, u, p), float)
         if self._out_lag:  # an added sensor state follows the true output
@@ -238,10 +266,15 @@ class AugmentedModel:
             out[:, row] += c * self._mono(fac, x, u)
         for row, c, kind, j, (b, _) in self._spline:
             out[:, row] += c * b((x if kind == "x" else u)[:, j])
+        if self._in_lag:  # an added input state follows the measured input
+            k0 = self._n0 + len(self._out_lag)
+            out = np.concatenate([out, np.stack([(u_meas[:, j] - xfull[:, k0 + q]) / tau for q, (j, tau)
+                                                 in enumerate(self._in_lag)], axis=1)], axis=1)
         return out
 
     def h(self, x, u, p):
         x, u = np.asarray(x, float), np.asarray(u, float)
+        u = self._engine_input(x, u)
         x, xs = self._split(x)
         out = np.array(self.base.h(x, u, p), float)
         if self._out_lag:  # the reading of a lagged sensor: its state, plus what the sensor adds (its bias)
@@ -254,6 +287,8 @@ class AugmentedModel:
 
     def jacobians(self, x, u, p):
         x, u = np.asarray(x, float), np.asarray(u, float)
+        u = self._engine_input(x, u)
+        x = x[:, :self._n0 + len(self._out_lag)]
         xfull = x
         x, _ = self._split(x)
         Fx, Fu, Hx, Hu = (np.array(a, float) for a in self.base.jacobians(x, u, p))
@@ -285,15 +320,29 @@ class AugmentedModel:
             gx, gu = self._mono_grad(fac, x, u)
             Hx[:, row] += c * gx
             Hu[:, row] += c * gu
-        return Fx, Fu, Hx * self._scale[:, None], Hu * self._scale[:, None]
+        Hx, Hu = Hx * self._scale[:, None], Hu * self._scale[:, None]
+        if self._in_lag:
+            # the added state v of input j: dv/dt = (u_j - v) / tau, and the engine's
+            # equations take v for u_j (their slopes in u_j become slopes in v)
+            M, k0, q = x.shape[0], Fx.shape[1], len(self._in_lag)
+            cols = [j for j, _ in self._in_lag]
+            Fx = np.concatenate([np.concatenate([Fx, Fu[:, :, cols]], axis=2), np.zeros((M, q, k0 + q))], axis=1)
+            Hx = np.concatenate([Hx, Hu[:, :, cols]], axis=2)
+            Fu = np.concatenate([Fu, np.zeros((M, q, Fu.shape[2]))], axis=1)
+            Fu[:, :k0, cols] = 0.0
+            Hu[:, :, cols] = 0.0
+            for r, (j, tau) in enumerate(self._in_lag):
+                Fx[:, k0 + r, k0 + r] = -1.0 / tau
+                Fu[:, k0 + r, j] = 1.0 / tau
+        return Fx, Fu, Hx, Hu
 
     def predict(self, x, u, p, dt):
         return rk4_predict(self.f, np.asarray(x, float), np.asarray(u, float), p, dt, MAX_STEP)
 
     def process_noise(self, dt):
         Q = np.asarray(self.base.process_noise(dt), float)
-        q = len(self._out_lag)
-        return np.pad(Q, ((0, q), (0, q))) if q else Q  # a sensor's lag is exact: no noise of its own
+        q = len(self._out_lag) + len(self._in_lag)
+        return np.pad(Q, ((0, q), (0, q))) if q else Q  # a lag is exact: no noise of its own
 
     def measurement_noise(self):
         return self.base.measurement_noise()
@@ -313,7 +362,7 @@ class AugmentedModel:
 
     def initial_state(self, u, y):
         xb = np.asarray(self.base.initial_state(u, y), float)
-        if not self._out_lag:
+        if not self._out_lag and not self._in_lag:
             return xb
         x = self._extend(xb[None], np.asarray(u, float)[None], self._p0())[0]
         for q, (j, _) in enumerate(self._out_lag):  # from its reading where there is one
@@ -327,7 +376,8 @@ class AugmentedModel:
         return self._extend(xb[None], np.array([[float(wf)]]), pp)[0]
 
     def true_outputs(self, x, u, p):
-        return self.base.true_outputs(self._split(np.asarray(x, float))[0], u, p)
+        x = np.asarray(x, float)
+        return self.base.true_outputs(self._split(x)[0], self._engine_input(x, np.asarray(u, float)), p)
 
     def _p0(self):
         return np.zeros((1, len(self.param_names)))

@@ -38,7 +38,7 @@ from ..models._discretize import zoh
 from ..models._hypotheses import Hypothesis
 from ..models._protocol import rk4_predict
 from ._regress import CRITERIA, _partialled, ar_fit, best_subset, entry_penalty, stepwise
-from ._sensitivity import (RAMP, SIGNAL, STEP, forcing_series, prewhiten, prewhitened_mask, signatures,
+from ._sensitivity import (RAMP, SIGNAL, STEP, VEC, forcing_series, prewhiten, prewhitened_mask, signatures,
                            signatures_split)
 
 __all__ = ["Effect", "GapReport", "analyze", "colour_factor", "effect_hypotheses"]
@@ -104,8 +104,8 @@ class GapReport:
 @dataclass(eq=False)  # candidates are compared by identity
 class _Cand:
     equation: str
-    kind: str  # step | ramp | poly | scale | health
-    shape: int  # STEP | RAMP | SIGNAL
+    kind: str  # step | ramp | poly | spline | scale | lag | input_lag | health | health_ramp
+    shape: int  # STEP | RAMP | SIGNAL | VEC (its rows of the signals: sig .. sig + n + m - 1)
     fvec: np.ndarray
     hvec: np.ndarray
     tau: float = 0.0
@@ -170,61 +170,99 @@ def _sensor_tau(model, o):
     return float(taus[o]) if taus and o in taus else float(model.sensor_tau)
 
 
+def _nominal_rows(model, N):
+    """The nominal parameters, one row per sample (N, n_p)."""
+    return np.ascontiguousarray(np.broadcast_to(model.parameters(Hypothesis("nominal", "nominal")),
+                                                (N, len(model.param_names))))
+
+
 def _sensed_rate(model, xs, u, i):
-    p0 = np.broadcast_to(model.parameters(Hypothesis("nominal", "nominal")), (len(xs), len(model.param_names)))
-    return np.asarray(model.f(xs, u, np.ascontiguousarray(p0)), float)[:, i]
+    return np.asarray(model.f(xs, u, _nominal_rows(model, len(xs))), float)[:, i]
 
 
-RATE_WINDOW_S = 0.3  # s, the Savitzky-Golay window of the inputs' rates (output-lag candidates)
+RATE_WINDOW_S = 0.3  # s, the Savitzky-Golay window of the inputs' rates (lag candidates at tau = 0)
 
 
-def _output_rate(model, xs, u, j, dt):
-    """The rate of the model's reading j along the filter's states xs (N, n) and the
-    measured inputs u (N, nu): d/dt h(x, u) = h's directional derivative along
-    (f(x, u), du/dt), by a central difference; du/dt by a Savitzky-Golay differentiator
-    (quadratic over RATE_WINDOW_S; a missing input holds the last one), never by raw
-    differences of the noisy readings."""
-    N = len(xs)
-    p0 = np.ascontiguousarray(np.broadcast_to(model.parameters(Hypothesis("nominal", "nominal")),
-                                              (N, len(model.param_names))))
-    uf = _held(u)
+def _savgol_rate(v, dt):
+    """d/dt of the samples v (N, ...) along axis 0 by a Savitzky-Golay differentiator
+    (quadratic over RATE_WINDOW_S), never by raw differences of noisy readings."""
+    N = len(v)
+    if N <= 5:
+        return np.zeros_like(v)
     win = max(5, int(round(RATE_WINDOW_S / dt)) | 1)
-    udot = savgol_filter(uf, min(win, N - (1 - N % 2)), 2, deriv=1, delta=dt, axis=0) if N > 5 else np.zeros_like(uf)
-    xs = _prior(model, xs, u, dt, p0)
-    xdot = np.asarray(model.f(xs, uf, p0), float)
-    eps = 1e-3  # s
-    hp = model.h(xs + eps * xdot, uf + eps * udot, p0)[:, j]
-    hm = model.h(xs - eps * xdot, uf - eps * udot, p0)[:, j]
-    return (hp - hm) / (2 * eps)
+    return savgol_filter(v, min(win, N - (1 - N % 2)), 2, deriv=1, delta=dt, axis=0)
 
 
-def _lagged_rate(model, xs, u, j, dt, tau):
-    """The rate of reading j of a sensor with time constant ``tau`` (s) that reads the
-    model's output along the filter's states: the output passed through the lag (exact
-    for an output linear between samples), and its rate (y - y_lag) / tau. With it the
-    reading is y - tau times this rate exactly, linear in tau: the lag's coefficient is
-    re-estimated with the rate of the previous estimate until it settles. At tau = 0 (or
-    below a fifth of a sample) the rate of the output itself (``_output_rate``)."""
-    if not tau > 0.2 * dt:
-        return _output_rate(model, xs, u, j, dt)
-    N = len(xs)
-    p0 = np.ascontiguousarray(np.broadcast_to(model.parameters(Hypothesis("nominal", "nominal")),
-                                              (N, len(model.param_names))))
-    yh = np.asarray(model.h(_prior(model, xs, u, dt, p0), _held(u), p0), float)[:, j]
+def _lag_rate(v, dt, tau):
+    """The rate (v - v_lag) / tau of the samples v (N,) read through a first-order lag of
+    time constant tau (s), exact for v linear between samples, the lag at rest at the
+    first sample: v_lag = v - tau times it, exactly."""
     a = math.exp(-dt / tau)
     c = tau * (1.0 - a) / dt
     b, den = [1.0 - c, c - a], [1.0, -a]
-    yl, _ = lfilter(b, den, yh, zi=lfilter_zi(b, den) * yh[0])  # at rest at the first sample
-    return (yh - yl) / tau
+    vl, _ = lfilter(b, den, v, zi=lfilter_zi(b, den) * v[0])
+    return (v - vl) / tau
 
 
-def _prior(model, xs, u, dt, p0):
+def _output_rate(model, xp, uf, j, dt):
+    """The rate of the model's reading j along the filter's predicted states xp (N, n)
+    (``_prior``) and the held inputs uf (N, nu) (``_held``): d/dt h(x, u) = h's
+    directional derivative along (f(x, u), du/dt), by a central difference; du/dt by
+    ``_savgol_rate``."""
+    p0 = _nominal_rows(model, len(xp))
+    udot = _savgol_rate(uf, dt)
+    xdot = np.asarray(model.f(xp, uf, p0), float)
+    eps = 1e-3  # s
+    hp = model.h(xp + eps * xdot, uf + eps * udot, p0)[:, j]
+    hm = model.h(xp - eps * xdot, uf - eps * udot, p0)[:, j]
+    return (hp - hm) / (2 * eps)
+
+
+def _lagged_rate(model, xp, uf, j, dt, tau):
+    """The rate of reading j of a sensor with time constant ``tau`` (s) that reads the
+    model's output along the filter's predicted states xp: the output passed through the
+    lag (``_lag_rate``). With it the reading is y - tau times this rate exactly, linear in
+    tau: the lag's coefficient is re-estimated with the rate of the previous estimate
+    until it settles. At tau = 0 (or below a fifth of a sample) the rate of the output
+    itself (``_output_rate``)."""
+    if not tau > 0.2 * dt:
+        return _output_rate(model, xp, uf, j, dt)
+    yh = np.asarray(model.h(xp, uf, _nominal_rows(model, len(xp))), float)[:, j]
+    return _lag_rate(yh, dt, tau)
+
+
+def _input_lag_rows(model, xp, uf, j, dt, tau):
+    """A time constant between input j as measured and as the engine takes it (fuel that
+    reaches the burner later than the flowmeter reads it): the engine's input is
+    u_j - tau r, r the rate of the lagged input (``_lag_rate``; at tau = 0 du/dt,
+    ``_savgol_rate``), exact and linear in tau once r is that of the current estimate.
+    Returns (rows (n + m, N), r (N,)): per second of tau, the change of each state's rate
+    (f(x, u - r e_j) - f(x, u), over the interval after each sample) and of each reading
+    (h likewise), by central differences along the filter's predicted states xp (exact for
+    a model linear in its input at a fixed operating point, the reference engine's)."""
+    N = len(xp)
+    p0 = _nominal_rows(model, N)
+    r = _lag_rate(uf[:, j], dt, tau) if tau > 0.2 * dt else _savgol_rate(uf[:, j], dt)
+    r_next = r.copy()
+    r_next[:-1] = 0.5 * (r[:-1] + r[1:])  # over (t_k, t_k+1], the interval the bank holds the mean over
+    eps = 1e-3  # s
+
+    def slope(fn, rr):
+        du = np.zeros_like(uf)
+        du[:, j] = eps * rr
+        return (np.asarray(fn(xp, uf + du, p0), float) - np.asarray(fn(xp, uf - du, p0), float)) / (2 * eps)
+
+    return -np.concatenate([slope(model.f, r_next), slope(model.h, r)], axis=1).T, r
+
+
+def _prior(model, xs, u, dt):
     """The filter's predictions x(k | k-1) from its estimates xs (N, n): a signal made of
     x(k | k) would carry sample k's own noise through the gain and be correlated with the
     innovation it is regressed on (that cost a Ps3 lag 3 % of its size)."""
     uf = _held(u)
     xp = xs.copy()
-    xp[1:] = model.predict(np.ascontiguousarray(xs[:-1]), 0.5 * (uf[:-1] + uf[1:]), np.ascontiguousarray(p0[1:]), dt)
+    xp[1:] = model.predict(np.ascontiguousarray(xs[:-1]), 0.5 * (uf[:-1] + uf[1:]),
+                           _nominal_rows(model, len(xs) - 1), dt)
     return xp
 
 
@@ -303,6 +341,7 @@ def _candidates(model, bank, t, u, y, xs, grid_s):
                 cands.append(_Cand(eq, "spline", SIGNAL, e, zero_m, sig=len(signals) - 1,
                                    term=f"bspline3({name}; {kn[0]:.6g}, {kn[-1]:.6g})",
                                    unit=f"{units_x[states[i]]}/s", spline=(name, kn), values=values))
+    xp = uf = None  # the filter's predicted states and the held inputs, for the lag candidates
     for j, o in enumerate(outs):
         e = np.zeros(m)
         e[j] = 1.0
@@ -316,7 +355,9 @@ def _candidates(model, bank, t, u, y, xs, grid_s):
             # pickup's filter): the reading is y - tau r, r the rate of the lagged reading;
             # here at tau = 0 (the reading's own rate), refreshed at the estimate once found
             # (_lagged_rate)
-            signals.append(-_output_rate(model, xs, u, j, bank.dt))
+            if xp is None:
+                xp, uf = _prior(model, xs, u, bank.dt), _held(u)
+            signals.append(-_output_rate(model, xp, uf, j, bank.dt))
             cands.append(_Cand(o, "lag", SIGNAL, zero_n, e, sig=len(signals) - 1, term=f"lag({o})", unit="s",
                                values={"signal": signals[-1]}))
         elif hasattr(model, "sensor_tau"):
@@ -330,6 +371,17 @@ def _candidates(model, bank, t, u, y, xs, grid_s):
             signals.append(tau_o * _sensed_rate(model, xs, u, i))
             cands.append(_Cand(o, "lag", SIGNAL, ei, zero_m, sig=len(signals) - 1, term=f"lag({o})", unit="1/s",
                                tau_model=tau_o))
+    # a time constant between an input as measured and as the engine takes it (the
+    # flowmeter upstream of a fuel system's volume, a missing actuator lag): its direction
+    # is the model's slope in that input, which moves with the operating point (VEC);
+    # here at tau = 0, refreshed at the estimate once found
+    if xp is None:
+        xp, uf = _prior(model, xs, u, bank.dt), _held(u)
+    for j, c in enumerate(model.inputs):
+        rows, r = _input_lag_rows(model, xp, uf, j, bank.dt, 0.0)
+        signals.extend(rows)
+        cands.append(_Cand(c.name, "input_lag", VEC, zero_n, zero_m, sig=len(signals) - len(rows),
+                           term=f"lag({c.name})", unit="s", values={"input": j, "rate": r, "dy": rows[n:].T.copy()}))
     # health directions (models that have them), steps and ramps
     x0, u0 = model.schedule_point(float(np.median(model.operating_point(xs, u))))
     for sc in HEALTH:
@@ -374,6 +426,10 @@ def _describe(c: _Cand, coef: float, se: float, f: float) -> Effect:
                  else f"{sc.replace('_', ' ')} degrading at {coef:.3g} %/s from {c.tau:.2f} s")
         return Effect(c.equation, kind, term, label, coef, c.unit, ci, f, round(c.tau, 3),
                       t_change_ci95=_tau_interval(c))
+    if c.kind == "input_lag":  # tau itself (s), between the input as measured and as the engine takes it
+        return Effect(c.equation, "lag", c.term, f"the engine takes {c.equation} lagged by a time constant of "
+                      f"{coef:.3g} s behind its reading (a time constant the model's spool equations lack)",
+                      coef, "s", ci, f, None)
     if c.kind == "lag" and c.hvec.any():  # tau itself (s): the model has no lag on this sensor
         return Effect(c.equation, "lag", c.term, f"{c.equation} sensor lags its reading with a time constant of "
                       f"{coef:.3g} s (the model has none)", coef, "s", ci, f, None)
@@ -443,10 +499,18 @@ def _refresh_signals(model, library, sigs, xs, u, dt, known=()) -> None:
     values = {c.name: xs[:, i] for i, c in enumerate(model.states)}
     values.update({c.name: u[:, j] for j, c in enumerate(model.inputs)})
     states = [c.name for c in model.states]
+    n = len(states)
+    xp = uf = None
     for c in library:
-        if c.kind == "lag" and c.hvec.any():  # a lag of a sensor the model has without one, at its estimate
-            tau = next((th for kc, th in known if kc is c), 0.0)
-            sigs[c.sig] = -_lagged_rate(model, xs, u, int(np.flatnonzero(c.hvec)[0]), dt, tau)
+        tau = next((th for kc, th in known if kc is c), 0.0)
+        if xp is None and (c.kind == "input_lag" or (c.kind == "lag" and c.hvec.any())):
+            xp, uf = _prior(model, xs, u, dt), _held(u)  # once per refresh
+        if c.kind == "input_lag":  # at its estimate
+            rows, r = _input_lag_rows(model, xp, uf, c.values["input"], dt, tau)
+            sigs[c.sig:c.sig + len(rows)] = rows
+            c.values.update(rate=r, dy=rows[n:].T.copy())
+        elif c.kind == "lag" and c.hvec.any():  # a lag of a sensor the model has without one, at its estimate
+            sigs[c.sig] = -_lagged_rate(model, xp, uf, int(np.flatnonzero(c.hvec)[0]), dt, tau)
             c.values["signal"] = sigs[c.sig].copy()
         elif c.kind == "lag":
             sigs[c.sig] = c.tau_model * _sensed_rate(model, xs, u, states.index(f"{c.equation}_sensed"))
@@ -695,6 +759,7 @@ class _Known:
         self.g_time = np.zeros((N, n))  # row k: the added rate over the interval before sample k
         self.dy = np.zeros((N, m))
         self.state_terms = []  # (theta * fvec, kind, spec)
+        self.input_shift = []  # (input index, (N,) what the engine takes less than the reading, per interval)
         self.states = [c.name for c in model.states]
         self.inputs = [c.name for c in model.inputs]
         yz = np.where(np.isfinite(y), y, 0.0)
@@ -716,12 +781,18 @@ class _Known:
                 self.state_terms.append((theta * c.fvec, "spline", where))
             elif c.kind == "lag" and c.hvec.any():  # minus the rate of the reading, from the latest filter run
                 self.dy += theta * c.hvec[None, :] * c.values["signal"][:, None]
+            elif c.kind == "input_lag":  # the engine takes u_j - theta r (r from the latest filter run)
+                r = c.values["rate"]
+                r_int = np.zeros(N)  # over the interval before sample k, held as the bank holds u: the mean
+                r_int[1:] = 0.5 * (r[:-1] + r[1:])
+                self.input_shift.append((c.values["input"], theta * r_int))
+                self.dy += theta * c.values["dy"]
             elif c.kind == "lag":
                 self.state_terms.append((theta * c.fvec, "lag", (self.states.index(f"{c.equation}_sensed"),
                                                                  c.tau_model)))
             else:  # pragma: no cover - every candidate kind is one of the above
                 raise ValueError(f"cannot enter a {c.kind} term")
-        self.active = self.g_time.any(axis=1) | bool(self.state_terms)
+        self.active = self.g_time.any(axis=1) | bool(self.state_terms) | bool(self.input_shift)
 
     def _rate(self, k, x, u, fx):
         g = self.g_time[k].copy()
@@ -749,6 +820,10 @@ class _Known:
     def forced_step(self, k, x, uh):
         """One RK4 step of the model with the terms over the interval before sample k."""
         f = self.model.f
+        if self.input_shift:
+            uh = np.array(uh, float)
+            for j, d in self.input_shift:
+                uh[:, j] -= d[k]
 
         def forced(xx, uu, p):
             r = f(xx, uu, p)
@@ -1117,8 +1192,12 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
     singles = [e for e in effects if e.kind != "poly"]
     if singles:
         e = max(singles, key=lambda e: e.f_ratio)
-        largest = (e.equation, {"health": "health", "ramp": "health_ramp"}.get(e.kind, e.kind)
-                   if e.equation.startswith("health:") else e.kind)
+        if e.equation.startswith("health:"):
+            largest = (e.equation, {"health": "health", "ramp": "health_ramp"}.get(e.kind, e.kind))
+        elif e.kind == "lag" and e.equation in [c.name for c in model.inputs]:
+            largest = (e.equation, "input_lag")
+        else:
+            largest = (e.equation, e.kind)
     return (GapReport(tuple(effects), gap, validation, path, len(library), series, disagreement, selection), score,
             largest, colour)
 

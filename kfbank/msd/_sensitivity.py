@@ -16,9 +16,12 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["prewhiten", "prewhitened_mask", "signatures", "signatures_split"]
+__all__ = ["VEC", "prewhiten", "prewhitened_mask", "signatures", "signatures_split"]
 
-STEP, RAMP, SIGNAL = 0, 1, 2
+STEP, RAMP, SIGNAL, VEC = 0, 1, 2, 3
+# VEC: a term whose direction moves with the sample (a lagged input, its effect on every
+# state and output through the model's slopes at that sample): its forcing on state l at
+# sample k is signals[sig + l, k], its offset on output i signals[sig + n + i, k]
 
 
 @njit(cache=True)
@@ -54,13 +57,25 @@ def _block(k0, k1, t, dt, band, A, G, H, K, W, fvec, hvec, kind, tau, sig_idx, s
     m = H.shape[1]
     r = np.empty(m)
     tmp = np.empty(n)
+    fv = np.empty(n)
     for k in range(k0, k1):
         bi = band[k]
         tk = t[k]
         for c in range(p):
-            a, cc = forcing(kind[c], tau[c], tk, dt, signals[sig_idx[c], k])
+            s = sig_idx[c]
+            if kind[c] == VEC:
+                for j in range(n):
+                    fv[j] = signals[s + j, k]
+                for i in range(m):
+                    r[i] = signals[s + n + i, k]
+            else:
+                a, cc = forcing(kind[c], tau[c], tk, dt, signals[s, k])
+                for j in range(n):
+                    fv[j] = fvec[c, j] * a
+                for i in range(m):
+                    r[i] = hvec[c, i] * cc
             for i in range(m):
-                acc = hvec[c, i] * cc
+                acc = r[i]
                 for j in range(n):
                     acc += H[bi, i, j] * e[c, j]
                 r[i] = acc
@@ -70,7 +85,7 @@ def _block(k0, k1, t, dt, band, A, G, H, K, W, fvec, hvec, kind, tau, sig_idx, s
                 for j in range(i + 1):
                     acc += W[bi, i, j] * r[j]
                 out[c, col + i] = acc
-            # e <- A (e - K r) + G f a
+            # e <- A (e - K r) + G fv
             for j in range(n):
                 acc = e[c, j]
                 for i in range(m):
@@ -79,7 +94,7 @@ def _block(k0, k1, t, dt, band, A, G, H, K, W, fvec, hvec, kind, tau, sig_idx, s
             for j in range(n):
                 acc = 0.0
                 for l in range(n):
-                    acc += A[bi, j, l] * tmp[l] + G[bi, j, l] * fvec[c, l] * a
+                    acc += A[bi, j, l] * tmp[l] + G[bi, j, l] * fv[l]
                 e[c, j] = acc
 
 

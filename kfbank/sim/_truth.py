@@ -68,7 +68,9 @@ class Term:
     equations of lagged sensors only: the sensor's time constant is the model's
     ``sensor_tau`` + coefficient seconds from t_on on; of any other output: the reading
     lags the model's with time constant coefficient seconds from t_on on, a first-order
-    sensor the model does not have)."""
+    sensor the model does not have; of an input (``"Wf"``): the engine takes the measured
+    input through a first-order lag of coefficient seconds from t_on on, a time constant
+    the model does not have)."""
 
     equation: str
     kind: str
@@ -131,6 +133,18 @@ class SimResult:
     y_resolution: tuple[float, ...]
 
 
+def _engine_input(u: np.ndarray, z: np.ndarray, t: float, in_lags) -> np.ndarray:
+    """The inputs (R, nu) as the engine takes them: u, with each lagged input's column its
+    lag state from the term's t_on on."""
+    on = [(col, j) for col, j, term in in_lags if t >= term.t_on]
+    if not on:
+        return u
+    u = u.copy()
+    for col, j in on:
+        u[:, j] = z[:, col]
+    return u
+
+
 def _term_value(term: Term, t: float, x: np.ndarray, u: np.ndarray, names: dict[str, tuple[str, int]]) -> np.ndarray | float:
     if t < term.t_on:
         return 0.0
@@ -183,6 +197,11 @@ def simulate(
     for term in terms:
         if term.is_state and term.target not in names:
             raise ScenarioError(f"term {term.equation!r}: no state {term.target!r} in {model.name}")
+        if term.kind == "lag" and term.target in in_names:
+            if not term.coefficient > 0:
+                raise ScenarioError(f"term {term.equation!r}: the time constant between the measured input and "
+                                    f"the engine's must be > 0 s, got {term.coefficient!r}")
+            continue
         if not term.is_state and term.target not in out_names:
             raise ScenarioError(f"term {term.equation!r}: no output {term.target!r} in {model.name}")
         if term.kind in ("scale", "lag") and term.is_state:
@@ -207,7 +226,12 @@ def simulate(
     # that follows the model's reading with time constant coefficient
     na = n + (1 if actuator else 0)
     new_lags = [(na + q, out_names.index(t_.target), t_) for q, t_ in
-                enumerate(t_ for t_ in terms if t_.kind == "lag" and f"{t_.target}_sensed" not in names)]
+                enumerate(t_ for t_ in terms if t_.kind == "lag" and t_.target in out_names
+                          and f"{t_.target}_sensed" not in names)]
+    # a lag of an input: the engine takes a state of the truth that follows the measured
+    # input with time constant coefficient (from t_on on; before, the measured input itself)
+    in_lags = [(na + len(new_lags) + q, in_names.index(t_.target), t_) for q, t_ in
+               enumerate(t_ for t_ in terms if t_.kind == "lag" and t_.target in in_names)]
     act_idx = in_names.index(actuator.input) if actuator else None
 
     base = [(c, model.parameters(c.hypothesis)) for c in changes]
@@ -242,6 +266,9 @@ def simulate(
         if act_idx is not None:
             u[:, act_idx] = a[:, 0] + b[act_idx]
         dz = np.empty_like(z)
+        for col, j, term in in_lags:
+            dz[:, col] = (u[:, j] - z[:, col]) / term.coefficient
+        u = _engine_input(u, z, t, in_lags)
         dz[:, :n] = model.f(x, u, p)
         for i, term in state_terms:
             dz[:, i] += _term_value(term, t, x, u, names)
@@ -265,15 +292,17 @@ def simulate(
         if not hasattr(model, "equilibrium"):
             raise ScenarioError(f"model {model.name} has no equilibrium(); pass x0")
         x0 = model.equilibrium(float(command[0, act_idx if act_idx is not None else 0]))
-    z = np.zeros((R, na + len(new_lags)))
+    z = np.zeros((R, na + len(new_lags) + len(in_lags)))
     z[:, :n] = np.asarray(x0, float)
     if act_idx is not None:
         z[:, n] = command[0, act_idx]
-    if new_lags:  # the lagged sensors at rest
+    if new_lags or in_lags:  # the lagged sensors and inputs at rest
         u0 = np.empty((R, nu))
         u0[:] = command[0] + params(0.0)[1]
         if act_idx is not None:
             u0[:, act_idx] = z[:, n] + params(0.0)[1][act_idx]
+        for col, j, _ in in_lags:
+            z[:, col] = u0[:, j]
         y0 = model.h(z[:, :n], u0, params(0.0)[0])
         for col, j, _ in new_lags:
             z[:, col] = y0[:, j]
@@ -311,7 +340,7 @@ def simulate(
         if act_idx is not None:
             u_clean[:, act_idx] = z[:, n] + b[act_idx]
         ACT[:, k] = z[:, n] if act_idx is not None else cmd[0]
-        y = model.h(x, u_clean, p)
+        y = model.h(x, _engine_input(u_clean, z, tk, in_lags), p)
         for col, j, term in new_lags:
             if tk >= term.t_on:
                 y[:, j] = z[:, col]
