@@ -9,6 +9,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from services._threads import limit_blas_threads  # noqa: E402
+
+# as the commands run (services/cli.py): one BLAS thread; bench/bank.py measures the
+# replay with the default pool beside it
+BLAS_LIMIT = limit_blas_threads()
+
 
 def args(description: str) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=description)

@@ -9,8 +9,9 @@ answers; (a) replay at least 2000x real time at 67 Hz.
 import numpy as np
 from filterpy.kalman import KalmanFilter, MMAEFilterBank
 from scipy.linalg import solve_discrete_are
+from threadpoolctl import threadpool_limits
 
-from _common import ROOT, args, emit, median_time, row, verdict
+from _common import BLAS_LIMIT, ROOT, args, emit, median_time, row, verdict
 
 from kfbank import Hypothesis, Turbofan
 from kfbank._pipeline import Pipeline
@@ -126,6 +127,10 @@ def main():
     t_replay = median_time(lambda: replay(rec), n_rep)
     thr = 16001 / t_replay
     rt = thr / 67.0
+    rt_pool = None
+    if BLAS_LIMIT is not None:  # the same replay with the BLAS libraries' default thread pools
+        with threadpool_limits(limits=BLAS_LIMIT.get_original_num_threads()):
+            rt_pool = 16001 / median_time(lambda: replay(rec), n_rep) / 67.0
 
     def read_decode():
         blocks = [(b.buf, b.start, b.size) for b in iter_message_blocks(rec, ["/samples"])]
@@ -139,11 +144,15 @@ def main():
     row("(a) replay: pipeline incl. gain solves", f"{t_pipe * 1e6:8.2f} us/sample", "", "")
     row("(a) offline replay throughput", f"{thr:8.0f} samples/s", "", "")
     row("(a) replay speed at 67 Hz", f"{rt:8.1f}x real time", "target >= 2000x", verdict(rt, 2000))
+    if rt_pool is not None:
+        row("(a) replay speed, BLAS default thread pools", f"{rt_pool:8.1f}x real time",
+            "kfbank's commands run 1 thread", f"ratio {rt / rt_pool:.2f}")
     emit("bank", {"synthetic_us_per_sample": t_ours * 1e6, "filterpy_us_per_sample": t_fp * 1e6,
                   "speedup_vs_filterpy": ratio, "loglik_max_abs_diff": agree,
                   "engine_stream_us_per_sample": t_stream * 1e6, "engine_replay_samples_per_s": thr,
                   "engine_replay_x_realtime_67hz": rt, "engine_replay_io_us_per_sample": t_io * 1e6,
-                  "engine_replay_pipeline_us_per_sample": t_pipe * 1e6, "quick": a.quick})
+                  "engine_replay_pipeline_us_per_sample": t_pipe * 1e6,
+                  "engine_replay_x_realtime_67hz_blas_default_threads": rt_pool, "quick": a.quick})
 
 
 if __name__ == "__main__":

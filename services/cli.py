@@ -13,6 +13,8 @@ from pathlib import Path
 from kfbank import KfbankError
 from kfbank.msd import CRITERIA
 
+from ._threads import limit_blas_threads
+
 __all__ = ["main"]
 
 
@@ -247,6 +249,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    limit_blas_threads()  # small matrices: one BLAS thread (services/_threads.py)
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

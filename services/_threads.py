@@ -1,0 +1,33 @@
+"""One BLAS thread per kfbank process.
+
+The bank's matrices are small (a few states and outputs per hypothesis, 29 hypotheses):
+a BLAS thread pool costs more to wake than it saves on them, and on a shared machine its
+spinning threads contend with everything else. Measured (`bench/bank.py` prints both in
+the same run): a 16,001-sample replay whose gain solves call ``scipy.linalg.expm`` and
+``solve_discrete_are`` took 431 ms with OpenBLAS's default pool and 132 ms with one
+thread, on 2 cores with a test suite running on the other (``expm`` of one 6 x 6 matrix:
+2.4 ms -> 20 us). The commands (``services.cli.main``) and the benchmarks call
+:func:`limit_blas_threads` first; a user who sets a thread count keeps it.
+"""
+from __future__ import annotations
+
+import os
+
+__all__ = ["THREAD_ENV", "limit_blas_threads"]
+
+THREAD_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS")
+
+
+def limit_blas_threads(limit: int = 1):
+    """Limit every loaded BLAS library to ``limit`` threads (threadpoolctl), unless the
+    environment sets a thread count (``THREAD_ENV``). numpy's and scipy's BLAS are loaded
+    first (``scipy.linalg``): a library loaded after the call would keep its pool. Returns
+    threadpoolctl's limiter (``restore_original_limits()`` undoes it), or None when the
+    environment decides."""
+    if any(os.environ.get(v) for v in THREAD_ENV):
+        return None
+    import numpy  # noqa: F401  (its BLAS)
+    import scipy.linalg  # noqa: F401  (scipy's own BLAS, which expm and the DARE use)
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=limit, user_api="blas")
