@@ -124,6 +124,25 @@ def test_bad_scenarios_and_terms():
         simulate(Turbofan(), np.ones((3, 1)), 0.015, terms=[Term("d(N3)/dt", "step", 1.0)])
     with pytest.raises(ScenarioError, match="term kind"):
         Term("N1", "wiggle", 1.0)
+    with pytest.raises(ScenarioError, match="measured input and the engine's must be > 0 s"):
+        simulate(Turbofan(), np.ones((3, 1)), 0.015, terms=[Term("Wf", "lag", 0.0)])
+    with pytest.raises(ScenarioError, match="2 lag terms on Ps3"):
+        simulate(Turbofan(), np.ones((3, 1)), 0.015, terms=[Term("Ps3", "lag", 0.1), Term("Ps3", "lag", 0.2)])
+
+
+def test_a_lag_of_the_input_delays_the_engine_not_the_flowmeter():
+    """Term("Wf", "lag", tau): the engine burns the measured fuel flow through a lag; the
+    flowmeter reads the flow at once, the speeds follow later, and settle where they would."""
+    e = Turbofan()
+    cmd = np.full((400, 1), 1.2)
+    cmd[100:] = 1.4
+    plain = simulate(e, cmd, 0.015, noise=False)
+    lag = simulate(e, cmd, 0.015, noise=False, terms=[Term("Wf", "lag", 0.2)])
+    np.testing.assert_array_equal(lag.u, plain.u)
+    np.testing.assert_array_equal(lag.y[0, :100], plain.y[0, :100])  # before the step
+    rise = lambda r: r.y[0, 110, 1] - r.y[0, 100, 1]  # noqa: E731  N2, 0.15 s after the step
+    assert 0.0 < rise(lag) < 0.6 * rise(plain)
+    assert lag.y[0, -1, 1] == pytest.approx(plain.y[0, -1, 1], abs=2.0)
 
 
 def test_scenarios_cover_each_fault_family_and_a_hidden_effect():

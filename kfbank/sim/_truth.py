@@ -217,6 +217,10 @@ def simulate(
         if term.kind == "spline" and (not term.is_state or term.variable not in names or len(term.knots) != 5):
             raise ScenarioError(f"term {term.equation!r}: a spline is a state-equation term of a state or input "
                                 f"'variable' with five 'knots'")
+    lagged = [t_.target for t_ in terms if t_.kind == "lag" and f"{t_.target}_sensed" not in names]
+    for v in sorted({v for v in lagged if lagged.count(v) > 1}):
+        raise ScenarioError(f"{lagged.count(v)} lag terms on {v}, which the model has without a lag: give it one "
+                            f"(its time constant)")
     state_terms = [(names[t_.target][1], t_) for t_ in terms if t_.is_state]
     out_terms = [(out_names.index(t_.target), t_) for t_ in terms if not t_.is_state and t_.kind != "lag"]
     # a lag term: the sensor's time constant is sensor_tau + coefficient from t_on on
