@@ -35,6 +35,8 @@ CASES = {
     "T25 sensor lag +0.4 s": ((Term("T25", "lag", 0.4, 0.0),), (), ("T25", "lag", None), 0.4, "T25"),
     "P25 sensor lag 0.15 s (none in the model)": ((Term("P25", "lag", 0.15, 0.0),), (), ("P25", "lag", None), 0.15,
                                                   "P25"),
+    "Wf lag 0.1 s (the fuel burned behind the flowmeter)": ((Term("Wf", "lag", 0.1, 0.0),), (), ("Wf", "lag", None),
+                                                             0.1, "N1"),
 }
 QUICK = ("step +40 rpm/s in d(N1)/dt at 83.7 s", "Fn sensor bias +200 lbf at 90.2 s")
 
