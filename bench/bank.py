@@ -11,7 +11,7 @@ from filterpy.kalman import KalmanFilter, MMAEFilterBank
 from scipy.linalg import solve_discrete_are
 from threadpoolctl import threadpool_limits
 
-from _common import BLAS_LIMIT, ROOT, args, emit, median_time, row, verdict
+from _common import ROOT, args, emit, limit_blas_threads, median_time, row, verdict
 
 from kfbank import Hypothesis, Turbofan
 from kfbank._pipeline import Pipeline
@@ -65,6 +65,9 @@ def filterpy_bank(model, hyps, x0):
         kf.P = Ppost.copy()
         filters.append(kf)
     return MMAEFilterBank(filters, np.full(len(hyps), 1.0 / len(hyps)), model.A.shape[0])
+
+
+BLAS_LIMIT = limit_blas_threads()  # as `kfbank replay` and `kfbank node` run
 
 
 def main():

@@ -32,7 +32,7 @@ import time
 
 import numpy as np
 
-from _common import args, emit, row, verdict
+from _common import args, emit, limit_blas_threads, row, verdict
 
 from kfbank import Turbofan
 from kfbank._pipeline import Pipeline, PipelineConfig
@@ -89,6 +89,9 @@ def run_pipeline(engine, hyps, u, y, t):
     pipe = Pipeline(engine, hyps, PipelineConfig(resync=RESYNC))
     blk = pipe.run(np.arange(len(t)), t, u, y)
     return [d for _, d in blk.detections]
+
+
+limit_blas_threads()  # as `kfbank replay` runs (services/cli.py)
 
 
 def main():

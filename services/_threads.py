@@ -6,8 +6,10 @@ spinning threads contend with everything else. Measured (`bench/bank.py` prints 
 the same run): a 16,001-sample replay whose gain solves call ``scipy.linalg.expm`` and
 ``solve_discrete_are`` took 431 ms with OpenBLAS's default pool and 132 ms with one
 thread, on 2 cores with a test suite running on the other (``expm`` of one 6 x 6 matrix:
-2.4 ms -> 20 us). The commands (``services.cli.main``) and the benchmarks call
-:func:`limit_blas_threads` first; a user who sets a thread count keeps it.
+2.4 ms -> 20 us). The commands that run the bank (``services.cli.BANK_COMMANDS``) and
+the bank's benchmarks call :func:`limit_blas_threads` first; ``kfbank msd`` keeps the pool
+(its cross products are products of large matrices); a user who sets a thread count
+keeps it.
 """
 from __future__ import annotations
 

@@ -248,10 +248,16 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+# the commands that run the bank (small matrices): one BLAS thread (services/_threads.py);
+# msd's cross products are large and keep the pool
+BANK_COMMANDS = ("replay", "node", "teststand", "demo")
+
+
 def main(argv: list[str] | None = None) -> int:
-    limit_blas_threads()  # small matrices: one BLAS thread (services/_threads.py)
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command in BANK_COMMANDS:
+        limit_blas_threads()
     try:
         return int(args.func(args) or 0)
     except KfbankError as exc:
