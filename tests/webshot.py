@@ -54,7 +54,10 @@ def coloured_cells(png: bytes, rows: int = 4, cols: int = 3, min_share: float = 
 class Chromium:
     def __init__(self, port: int):
         self.profile = tempfile.mkdtemp(prefix="kfbank-chromium-")
+        # Chromium 111 and later refuse a DevTools websocket whose origin they were not
+        # told of; websocket-client sends the endpoint's own
         self.p = subprocess.Popen([chromium_path(), *CHROMIUM_FLAGS, f"--remote-debugging-port={port}",
+                                   f"--remote-allow-origins=http://127.0.0.1:{port}",
                                    f"--user-data-dir={self.profile}", "about:blank"],
                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
         self.port = port

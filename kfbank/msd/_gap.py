@@ -849,7 +849,9 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, cr
     and Fn fitted an independent stand's d(N1)/dt step as well as that step alone: sums
     of squares 71271.5 and 71274.8), and the exchanges, judged on linearized fits, do not
     see it when the effect is large. So when more than one term is found, the analysis
-    runs again without the largest term's kind in its equation, and the result with the
+    runs again without the largest term's kind in its equation (the largest of a group of
+    changes at about the same time where there is one, ``_suspects``: beside a sensor's
+    scale error the mimics are not the largest term), and the result with the
     smaller sum of squares plus the criterion's F per term (both fitted exactly through
     the filter) is reported. Where a channel's innovations stay coloured once the first
     found terms are entered and corrected (a sensor whose noise wanders:
@@ -1189,7 +1191,7 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
     score = _rss(w_after, fit, ar) + (f_crit or 0.0) * len(known)
     colour = _colour(w_after, fit, ar, m)  # ``analyze`` prewhitens where it matters
     largest = None
-    singles = [e for e in effects if e.kind != "poly"]
+    singles = _suspects([e for e in effects if e.kind != "poly"])
     if singles:
         e = max(singles, key=lambda e: e.f_ratio)
         if e.equation.startswith("health:"):
@@ -1200,6 +1202,24 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
             largest = (e.equation, e.kind)
     return (GapReport(tuple(effects), gap, validation, path, len(library), series, disagreement, selection), score,
             largest, colour)
+
+
+TOGETHER_S = 1.5  # s: found changes this close in time may be one change that the others mimic
+
+
+def _suspects(singles: list[Effect]) -> list[Effect]:
+    """The found terms among which the analysis without the largest one's kind looks for a
+    single term that several mimic (``analyze``): the largest group of changes at about
+    the same time (two or more within TOGETHER_S of the first; an LPT efficiency step with
+    steps in T5 and Fn at a d(N1)/dt step's time), else all of them. A term found beside
+    such a group (a sensor's scale error) is not what the group mimics."""
+    timed = sorted((e for e in singles if e.t_change is not None), key=lambda e: e.t_change)
+    best: list[Effect] = []
+    for i, a in enumerate(timed):
+        group = [b for b in timed[i:] if b.t_change - a.t_change <= TOGETHER_S]
+        if len(group) > len(best):
+            best = group
+    return best if len(best) >= 2 else singles
 
 
 def _effects(cs, coefs, cov, looks) -> list[Effect]:
