@@ -3,10 +3,10 @@
 The bank's matrices are small (a few states and outputs per hypothesis, 29 hypotheses):
 a BLAS thread pool costs more to wake than it saves on them, and on a shared machine its
 spinning threads contend with everything else. Measured (`bench/bank.py` prints both in
-the same run): a 16,001-sample replay whose gain solves call ``scipy.linalg.expm`` and
-``solve_discrete_are`` took 431 ms with OpenBLAS's default pool and 132 ms with one
-thread, on 2 cores with a test suite running on the other (``expm`` of one 6 x 6 matrix:
-2.4 ms -> 20 us). The commands that run the bank (``services.cli.BANK_COMMANDS``) and
+the same run): with a test suite busy on the other of 2 cores, a 16,001-sample replay
+(its gain solves call ``scipy.linalg.expm`` and ``solve_discrete_are``) took 431 ms with
+OpenBLAS's default pool and 132 ms with one thread (``expm`` of one 6 x 6 matrix: 2.4 ms
+-> 20 us); on an otherwise idle machine 1604x and 1679x real time (1.05x). The commands that run the bank (``services.cli.BANK_COMMANDS``) and
 the bank's benchmarks call :func:`limit_blas_threads` first; ``kfbank msd`` keeps the pool
 (its cross products are products of large matrices); a user who sets a thread count
 keeps it.
