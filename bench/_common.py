@@ -9,8 +9,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from services._threads import limit_blas_threads  # noqa: E402,F401  (the bank's benchmarks run as the
-# commands that run the bank do, services/cli.py: one BLAS thread)
+from services._threads import limit_blas_threads  # noqa: E402,F401  (bank and detection run as
+# `kfbank replay` does, services/cli.py: one BLAS thread)
 
 
 def args(description: str) -> argparse.Namespace:

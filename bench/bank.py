@@ -67,7 +67,7 @@ def filterpy_bank(model, hyps, x0):
     return MMAEFilterBank(filters, np.full(len(hyps), 1.0 / len(hyps)), model.A.shape[0])
 
 
-BLAS_LIMIT = limit_blas_threads()  # as `kfbank replay` and `kfbank node` run
+BLAS_LIMIT = limit_blas_threads()  # as `kfbank replay` runs
 
 
 def main():

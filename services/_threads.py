@@ -1,4 +1,4 @@
-"""One BLAS thread per kfbank process.
+"""One BLAS thread for the offline replay.
 
 The bank's matrices are small (a few states and outputs per hypothesis, 29 hypotheses):
 a BLAS thread pool costs more to wake than it saves on them, and on a shared machine its
@@ -6,10 +6,13 @@ spinning threads contend with everything else. Measured (`bench/bank.py` prints 
 the same run): with a test suite busy on the other of 2 cores, a 16,001-sample replay
 (its gain solves call ``scipy.linalg.expm`` and ``solve_discrete_are``) took 431 ms with
 OpenBLAS's default pool and 132 ms with one thread (``expm`` of one 6 x 6 matrix: 2.4 ms
--> 20 us); on an otherwise idle machine 1604x and 1679x real time (1.05x). The commands that run the bank (``services.cli.BANK_COMMANDS``) and
-the bank's benchmarks call :func:`limit_blas_threads` first; ``kfbank msd`` keeps the pool
-(its cross products are products of large matrices); a user who sets a thread count
-keeps it.
+-> 20 us); on an otherwise idle machine 1604x and 1679x real time (1.05x; CI's quick run
+1789x and 1800x). ``kfbank replay`` (``services.cli.BANK_COMMANDS``) and the bank's
+offline benchmarks call :func:`limit_blas_threads` first. ``kfbank node`` does not: with
+one thread its 1 kHz detection latency's p99 went over 2 ms in 4 of 6 quick runs of
+bench/latency.py (0.9 to 4.9 ms), with the pool in none of 5 (0.8 to 1.2 ms); the cause
+was not found. ``kfbank msd`` keeps the pool (its cross products are large); a user who
+sets a thread count keeps it.
 """
 from __future__ import annotations
 

@@ -248,9 +248,11 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-# the commands that run the bank (small matrices): one BLAS thread (services/_threads.py);
-# msd's cross products are large and keep the pool
-BANK_COMMANDS = ("replay", "node", "teststand", "demo")
+# the offline replay (the bank's small matrices as fast as it can): one BLAS thread
+# (services/_threads.py). The node keeps the pool: with one thread its 1 kHz detection
+# latency's p99 went over 2 ms in 4 of 6 quick latency runs (0 of 5 with the pool); msd's
+# cross products are large
+BANK_COMMANDS = ("replay",)
 
 
 def main(argv: list[str] | None = None) -> int:

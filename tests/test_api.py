@@ -34,10 +34,10 @@ def test_rk4_predict_for_models_without_a_closed_form():
     np.testing.assert_allclose(out, x * np.exp(-0.5), rtol=1e-9)
 
 
-def test_the_bank_commands_run_one_blas_thread_unless_the_user_sets_one(tmp_path):
-    """`kfbank replay`, `node`, `teststand`, `demo` limit every loaded BLAS library to one
-    thread (small matrices: services/_threads.py); msd keeps the pool; a thread count in
-    the environment is the user's and is kept."""
+def test_replay_runs_one_blas_thread_unless_the_user_sets_one(tmp_path):
+    """`kfbank replay` limits every loaded BLAS library to one thread (small matrices:
+    services/_threads.py); msd and the node keep the pool; a thread count in the
+    environment is the user's and is kept."""
     import os
     import subprocess
     import sys
