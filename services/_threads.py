@@ -9,9 +9,10 @@ OpenBLAS's default pool and 132 ms with one thread (``expm`` of one 6 x 6 matrix
 -> 20 us); on an otherwise idle machine 1604x and 1679x real time (1.05x; CI's quick run
 1789x and 1800x). ``kfbank replay`` (``services.cli.BANK_COMMANDS``) and the bank's
 offline benchmarks call :func:`limit_blas_threads` first. ``kfbank node`` does not: with
-one thread its 1 kHz detection latency's p99 went over 2 ms in 4 of 6 quick runs of
-bench/latency.py (0.9 to 4.9 ms), with the pool in none of 5 (0.8 to 1.2 ms); the cause
-was not found. ``kfbank msd`` keeps the pool (its cross products are large); a user who
+one thread its 1 kHz detection latency's p99 (the largest of 5 detections in quick mode)
+went over 2 ms in 4 of 6 quick runs of bench/latency.py, with the pool in none of 5; but
+CI's next run, with the pool, gave 6.3 ms: that tail is noisy either way, and no effect
+of the thread count on the node was established. ``kfbank msd`` keeps the pool (its cross products are large); a user who
 sets a thread count keeps it.
 """
 from __future__ import annotations

@@ -249,9 +249,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # the offline replay (the bank's small matrices as fast as it can): one BLAS thread
-# (services/_threads.py). The node keeps the pool: with one thread its 1 kHz detection
-# latency's p99 went over 2 ms in 4 of 6 quick latency runs (0 of 5 with the pool); msd's
-# cross products are large
+# (services/_threads.py). The node keeps the pool (no effect on it established: its
+# quick latency tail is noisy either way); msd's cross products are large
 BANK_COMMANDS = ("replay",)
 
 
