@@ -149,7 +149,7 @@ def main():
     row("(a) replay speed at 67 Hz", f"{rt:8.1f}x real time", "target >= 2000x", verdict(rt, 2000))
     if rt_pool is not None:
         row("(a) replay speed, BLAS default thread pools", f"{rt_pool:8.1f}x real time",
-            "kfbank's commands run 1 thread", f"ratio {rt / rt_pool:.2f}")
+            "kfbank replay runs 1 thread", f"ratio {rt / rt_pool:.2f}")
     emit("bank", {"synthetic_us_per_sample": t_ours * 1e6, "filterpy_us_per_sample": t_fp * 1e6,
                   "speedup_vs_filterpy": ratio, "loglik_max_abs_diff": agree,
                   "engine_stream_us_per_sample": t_stream * 1e6, "engine_replay_samples_per_s": thr,

@@ -3,8 +3,10 @@ arrival of the detection it triggers at a subscriber (one zenoh session of this 
 publishes and subscribes; the node is a separate `kfbank node` process on loopback,
 recording to MCAP as in production). At 67 Hz and at 1 kHz, with the default bank, on a
 stream whose N2 sensor bias switches on and off every 1.5 s; then the highest sustained rate
-(samples published as fast as the BLOCK publisher allows, counted by the node).
-Ends with one JSON line. Target (issue 4): p99 under 2 ms at 1 kHz.
+(samples published as fast as the BLOCK publisher allows, counted by the node). The
+latency percentiles are over the detections of all runs of a figure pooled (at 1 kHz
+about 18 in quick mode, 110 in full mode; a quick run of 10 s had 5, whose p99 is their
+largest), printed with their number and the largest. Ends with one JSON line. Target (issue 4): p99 under 2 ms at 1 kHz.
 """
 import json
 import statistics
@@ -29,7 +31,8 @@ from nodeutil import Proc, free_port, query_json, wait_for  # noqa: E402
 def stream(dt: float, seconds: float, stand: str) -> list[bytes]:
     engine = Turbofan()
     hyp = next(h for h in engine.default_hypotheses() if h.name == "sensor_bias:N2:+5sigma")
-    # on for 1.5 s, off for 1.5 s, after a 3 s start: a detection every 1.5 s
+    # on for 1.5 s, off for 1.5 s, after a 3 s start: a detection every 1.5 s (the return
+    # within CHATTER_S of the bias is declared unexplained, then nominal a second later)
     changes = [Change(hyp, 3.0 + 3.0 * i, 4.5 + 3.0 * i) for i in range(int((seconds - 3.0) // 3))]
     K = int(round(seconds / dt)) + 1
     wf = 1.7
@@ -81,38 +84,44 @@ def measure(dt: float, seconds: float, tmp: Path, rate_hz: float | None) -> dict
             sess.close()
     finally:
         node.stop()
-    lat = np.array([(arrivals[k] - sent[k]) / 1e6 for k in arrivals if k in sent])
-    return {"n": len(payloads), "detections": len(lat), "p50_ms": float(np.percentile(lat, 50)) if lat.size else None,
-            "p99_ms": float(np.percentile(lat, 99)) if lat.size else None, "publish_s": t_pub, "done_s": t_all,
+    lat = [(arrivals[k] - sent[k]) / 1e6 for k in arrivals if k in sent]
+    return {"n": len(payloads), "latencies_ms": lat, "publish_s": t_pub, "done_s": t_all,
             "rate": len(payloads) / t_all, "lag_s": st["lag_s"]}
 
 
 def main():
     a = args(__doc__)
     secs = 16.0 if a.quick else 60.0
-    secs_1k = 10.0 if a.quick else 30.0
-    tmp = Path(tempfile.mkdtemp(prefix="kfbank-latency-"))
-    print("latency benchmark" + (" (quick)" if a.quick else " (median of 3 runs per figure)"))
+    secs_1k = 30.0 if a.quick else 60.0
+    secs_sus = 10.0 if a.quick else 30.0
+    print("latency benchmark" + (" (quick)" if a.quick else " (3 runs per figure: latencies pooled, the rest medians)"))
     reps = 1 if a.quick else 3
 
-    def med(dt, s, rate):  # the machine is shared: the median of repeated runs, figure by figure
-        runs = [measure(dt, s, tmp, rate) for _ in range(reps)]
-        return {k: (statistics.median(r[k] for r in runs) if isinstance(runs[0][k], (int, float)) else runs[0][k])
-                for k in runs[0]}
+    def med(dt, s, rate):  # the machine is shared: the median of repeated runs, figure by figure;
+        runs = [measure(dt, s, tmp, rate) for _ in range(reps)]  # the detections' latencies pooled
+        out = {k: statistics.median(r[k] for r in runs) for k in runs[0] if k != "latencies_ms"}
+        lat = np.array([v for r in runs for v in r["latencies_ms"]])
+        out.update(detections=int(lat.size), p50_ms=float(np.percentile(lat, 50)) if lat.size else None,
+                   p99_ms=float(np.percentile(lat, 99)) if lat.size else None,
+                   max_ms=float(lat.max()) if lat.size else None)
+        return out
 
-    r67 = med(0.015, secs, 1 / 0.015)
-    r1k = med(0.001, secs_1k, 1000.0)
-    sus = med(0.001, secs_1k, None)
+    with tempfile.TemporaryDirectory(prefix="kfbank-latency-") as d:
+        tmp = Path(d)
+        r67 = med(0.015, secs, 1 / 0.015)
+        r1k = med(0.001, secs_1k, 1000.0)
+        sus = med(0.001, secs_sus, None)
     print(f"  {'figure':<44} {'kfbank':>22}   {'target':<26} verdict")
     row("67 Hz: detection latency p50 / p99", f"{r67['p50_ms']:.2f} / {r67['p99_ms']:.2f} ms",
-        f"{r67['detections']} detections", "")
+        f"{r67['detections']} detections, max {r67['max_ms']:.2f}", "")
     row("1 kHz: detection latency p50 / p99", f"{r1k['p50_ms']:.2f} / {r1k['p99_ms']:.2f} ms",
-        f"p99 < 2 ms ({r1k['detections']} detections)", verdict(r1k["p99_ms"], 2.0, False))
+        f"p99 < 2 ms ({r1k['detections']} det., max {r1k['max_ms']:.2f})", verdict(r1k["p99_ms"], 2.0, False))
     row("1 kHz: time to take every sample", f"{r1k['done_s']:.1f} s for {r1k['publish_s']:.1f} s", "no backlog",
         verdict(r1k["publish_s"] / r1k["done_s"], 0.95))
     row("highest sustained rate (default bank)", f"{sus['rate']:8.0f} samples/s", "peer: 1 kHz stand", verdict(sus["rate"], 1000))
     emit("latency", {"p50_ms_67hz": r67["p50_ms"], "p99_ms_67hz": r67["p99_ms"], "p50_ms_1khz": r1k["p50_ms"],
-                     "p99_ms_1khz": r1k["p99_ms"], "sustained_rate_per_s": sus["rate"], "quick": a.quick})
+                     "p99_ms_1khz": r1k["p99_ms"], "max_ms_1khz": r1k["max_ms"], "detections_1khz": r1k["detections"],
+                     "sustained_rate_per_s": sus["rate"], "quick": a.quick})
 
 
 if __name__ == "__main__":

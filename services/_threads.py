@@ -7,7 +7,7 @@ the same run): with a test suite busy on the other of 2 cores, a 16,001-sample r
 (its gain solves call ``scipy.linalg.expm`` and ``solve_discrete_are``) took 431 ms with
 OpenBLAS's default pool and 132 ms with one thread (``expm`` of one 6 x 6 matrix: 2.4 ms
 -> 20 us); on an otherwise idle machine 1604x and 1679x real time (1.05x; CI's quick run
-1789x and 1800x). ``kfbank replay`` (``services.cli.BANK_COMMANDS``) and the bank's
+1789x and 1800x). ``kfbank replay`` (``services.cli.ONE_BLAS_THREAD``) and the bank's
 offline benchmarks call :func:`limit_blas_threads` first. ``kfbank node`` does not: with
 one thread its 1 kHz detection latency's p99 (the largest of 5 detections in quick mode)
 went over 2 ms in 4 of 6 quick runs of bench/latency.py, with the pool in none of 5; but

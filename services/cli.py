@@ -251,13 +251,13 @@ def build_parser() -> argparse.ArgumentParser:
 # the offline replay (the bank's small matrices as fast as it can): one BLAS thread
 # (services/_threads.py). The node keeps the pool (no effect on it established: its
 # quick latency tail is noisy either way); msd's cross products are large
-BANK_COMMANDS = ("replay",)
+ONE_BLAS_THREAD = ("replay",)  # the commands that run with one BLAS thread
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.command in BANK_COMMANDS:
+    if args.command in ONE_BLAS_THREAD:
         limit_blas_threads()
     try:
         return int(args.func(args) or 0)

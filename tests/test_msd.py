@@ -35,10 +35,16 @@ def test_stepwise_selects_the_true_terms_and_matches_statsmodels():
     assert res.path[-1]["pse"] == pytest.approx((ols.ssr + 2 * ols.scale * 3) / N, rel=1e-9)
 
 
-def _run(terms, seed=3, duration=200.0):
-    sc = dataclasses.replace(get_scenario("hidden-power-extraction"), terms=tuple(terms), changes=(),
+def _sim(terms, seed=3, duration=200.0, changes=()):
+    """The simulator's hidden-power-extraction excitation with ``terms`` and ``changes``
+    hidden, nothing else."""
+    sc = dataclasses.replace(get_scenario("hidden-power-extraction"), terms=tuple(terms), changes=tuple(changes),
                              duration=duration)
-    r = run_scenario(sc, seed=seed)
+    return run_scenario(sc, seed=seed)
+
+
+def _run(terms, seed=3, duration=200.0):
+    r = _sim(terms, seed, duration)
     return analyze(Turbofan(), r.t, r.u[0], r.y[0], dt=0.015)
 
 
@@ -136,9 +142,7 @@ def test_a_ramp_degradation_along_one_health_direction():
     from kfbank.models import Hypothesis
     from kfbank.sim import Change
 
-    sc = dataclasses.replace(get_scenario("hidden-power-extraction"), terms=(), duration=200.0,
-                             changes=(Change(Hypothesis("hpc", "health", "hpc_eta", -0.02), 63.7, ramp=True),))
-    r = run_scenario(sc, seed=3)
+    r = _sim([], seed=3, changes=[Change(Hypothesis("hpc", "health", "hpc_eta", -0.02), 63.7, ramp=True)])
     rep = analyze(Turbofan(), r.t, r.u[0], r.y[0], dt=0.015)
     assert [(e.equation, e.kind) for e in rep.effects] == [("health:hpc_eta", "ramp")]
     e = rep.effects[0]
@@ -156,9 +160,7 @@ def test_a_fan_efficiency_ramp_is_not_taken_for_a_plain_ramp_in_the_fan_spool():
     from kfbank.models import Hypothesis
     from kfbank.sim import Change
 
-    sc = dataclasses.replace(get_scenario("hidden-power-extraction"), terms=(), duration=200.0,
-                             changes=(Change(Hypothesis("f", "health", "fan_eta", -0.015), 71.3, ramp=True),))
-    r = run_scenario(sc, seed=5)
+    r = _sim([], seed=5, changes=[Change(Hypothesis("f", "health", "fan_eta", -0.015), 71.3, ramp=True)])
     rep = analyze(Turbofan(), r.t, r.u[0], r.y[0], dt=0.015)
     assert [(e.equation, e.kind) for e in rep.effects] == [("health:fan_eta", "ramp")], rep.effects
     e = rep.effects[0]
@@ -421,9 +423,7 @@ def _wandering_t5(terms, seed, duration):
     white noise."""
     from scipy.signal import lfilter
 
-    sc = dataclasses.replace(get_scenario("hidden-power-extraction"), terms=tuple(terms), changes=(),
-                             duration=duration)
-    r = run_scenario(sc, seed=seed)
+    r = _sim(terms, seed, duration)
     model = Turbofan()
     j = [c.name for c in model.outputs].index("T5")
     y = r.y[0].copy()
@@ -470,9 +470,7 @@ def test_a_lag_of_a_sensor_the_model_reads_without_one():
     with it explains the recording (msd on it finds nothing)."""
     from kfbank.models import model_from_data
 
-    sc = dataclasses.replace(get_scenario("hidden-power-extraction"), terms=(Term("Ps3", "lag", 0.2, 0.0),),
-                             changes=(), duration=200.0)
-    r = run_scenario(sc, seed=3)
+    r = _sim([Term("Ps3", "lag", 0.2, 0.0)])
     rep = analyze(Turbofan(), r.t, r.u[0], r.y[0], dt=0.015)
     assert [(e.equation, e.kind, e.term) for e in rep.effects] == [("Ps3", "lag", "lag(Ps3)")], rep.effects
     e = rep.effects[0]
@@ -490,6 +488,29 @@ def test_a_lag_of_a_sensor_the_model_reads_without_one():
     assert analyze(aug, r.t, r.u[0], r.y[0], dt=0.015).effects == ()
 
 
+def test_the_second_analysis_leaves_out_the_largest_of_a_group_of_changes_at_one_time():
+    """Beside a sensor scale error (the largest term, no change time) an independent
+    stand's d(N1)/dt step was found as an LPT efficiency step with steps in T5 and Fn
+    within 0.6 s of it: the terms the analysis without one kind chooses among are those
+    changes (the largest of them is left out next), not the scale error; two changes far
+    apart are no group: then every term."""
+    from kfbank.msd._gap import TOGETHER_S, Effect, _suspects
+
+    def eff(eq, kind, f, t):
+        return Effect(eq, kind, kind, "", 1.0, "", (0.5, 1.5), f, t)
+
+    scale = eff("T3", "scale", 208390.0, None)
+    group = [eff("health:lpt_eta", "health", 11395.0, 91.74), eff("T5", "step", 1036.0, 92.31),
+             eff("Fn", "step", 69.0, 91.29)]
+    assert _suspects([scale, *group]) == sorted(group, key=lambda e: e.t_change)
+    # the biggest group wins over an earlier pair
+    pair = [eff("N2", "step", 50.0, 20.0), eff("Ps3", "step", 40.0, 20.0 + 0.9 * TOGETHER_S)]
+    assert set(map(id, _suspects([*pair, scale, *group]))) == set(map(id, group))
+    apart = [eff("N2", "step", 50.0, 20.0), eff("T5", "step", 40.0, 20.0 + 2.0 * TOGETHER_S)]
+    assert _suspects([scale, *apart]) == [scale, *apart]
+    assert _suspects([scale]) == [scale]
+
+
 def test_a_time_constant_the_spool_equations_lack():
     """The engine burns the measured Wf through a lag of 0.1 s (fuel reaching the burner
     after the flowmeter): named as lag(Wf), alone, its time constant in seconds, the gaps
@@ -497,9 +518,7 @@ def test_a_time_constant_the_spool_equations_lack():
     recording (msd on it finds nothing)."""
     from kfbank.models import model_from_data
 
-    sc = dataclasses.replace(get_scenario("hidden-power-extraction"), terms=(Term("Wf", "lag", 0.1, 0.0),),
-                             changes=(), duration=200.0)
-    r = run_scenario(sc, seed=3)
+    r = _sim([Term("Wf", "lag", 0.1, 0.0)])
     rep = analyze(Turbofan(), r.t, r.u[0], r.y[0], dt=0.015)
     assert [(e.equation, e.kind, e.term) for e in rep.effects] == [("Wf", "lag", "lag(Wf)")], rep.effects
     e = rep.effects[0]

@@ -40,6 +40,26 @@ def test_every_topic_round_trips(tmp_path):
     assert all(ch.compression == "zstd" for ch in summary.chunk_indexes)
 
 
+def test_records_are_strict_json_with_numpy_values_and_non_finite_numbers_as_null():
+    """The node's records hold numpy values; a number that is not finite is written as
+    null (JSON has no NaN: other tools' readers refuse it)."""
+    import numpy as np
+
+    buf = io.BytesIO()
+    rec = McapRecorder(buf, topics=("/bank",))
+    rec.write("/bank", {"seq": np.int64(7), "t": np.float64(0.105), "dll": np.array([0.25, -1.5]),
+                        "nis": [float("nan"), 1.0], "scale": float("inf"), "unexplained": np.bool_(False)}, t=0.105)
+    rec.close()
+    buf.seek(0)
+    (data,) = [m.data for _, _, m in make_reader(buf).iter_messages()]
+
+    def refuse(c):
+        raise ValueError(f"not JSON: {c}")
+
+    assert json.loads(data, parse_constant=refuse) == {"seq": 7, "t": 0.105, "dll": [0.25, -1.5], "nis": [None, 1.0],
+                                                       "scale": None, "unexplained": False}
+
+
 def test_in_memory_round_trip():
     buf = io.BytesIO()
     rec = McapRecorder(buf, topics=("/samples",))

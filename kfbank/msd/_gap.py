@@ -501,8 +501,9 @@ def _refresh_signals(model, library, sigs, xs, u, dt, known=()) -> None:
     states = [c.name for c in model.states]
     n = len(states)
     xp = uf = None
+    found = {id(kc): th for kc, th in known}
     for c in library:
-        tau = next((th for kc, th in known if kc is c), 0.0)
+        tau = found.get(id(c), 0.0)
         if xp is None and (c.kind == "input_lag" or (c.kind == "lag" and c.hvec.any())):
             xp, uf = _prior(model, xs, u, dt), _held(u)  # once per refresh
         if c.kind == "input_lag":  # at its estimate
