@@ -11,6 +11,12 @@ The loop returns to Python when it needs what only Python does:
   solved in Python, once per entry); the sample is redone;
 - ``EVENT``: the sample was processed and the detector declared (Python builds the event);
 - ``RESTART``: a gap in ``seq`` longer than the pipeline predicts across.
+
+It runs without the GIL (``nogil``): in the node its zenoh callback and recorder threads
+run beside it on the other core instead of waiting for it. Measured (session 11, 1 kHz
+through a real node, every sample timed from publication to processed, 12,000 per run,
+alternating on one machine): p99 1.9 to 2.5 ms (4 runs) with it, 1.7 to 4.8 ms (median
+4.0; 5 runs) holding the GIL; p99.9 4.4 to 5.3 ms beside 4.1 to 17 ms.
 """
 from __future__ import annotations
 
@@ -32,7 +38,7 @@ COUNTS = ("processed", "duplicates", "late", "gaps", "gap_samples", "dropouts", 
 _PROC, _DUP, _LATE, _GAPS, _GAPN, _DROP, _RESTART, _DET = range(1, 9)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", nogil=True)
 def run_block(tb, scheduled, seqs, ts, U, Y, k0,
               x, band, u_prev, params, dt, mean_hold, width, hyst,
               slot_of, b_lo, K, W, logdet, sd, pidx, pms,
