@@ -184,7 +184,7 @@ def _channels(buf, i, end, names, offs, row, p10):
         return False, i
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)  # replay decodes ahead in a thread beside the compiled loop
 def decode_block(buf, start, size, max_size, u_names, u_offs, y_names, y_offs, keys, key_offs, p10,
                  seq, t, U, Y, stand, ok):
     """Decode payloads buf[start[k]:start[k] + size[k]] into seq, t, U, Y (NaN: missing

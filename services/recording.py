@@ -217,7 +217,7 @@ _MAGIC = b"\x89MCAP0\r\n"
 _FOOTER, _CHANNEL, _MESSAGE, _CHUNK = 0x02, 0x04, 0x05, 0x06
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _scan_records(buf, pos, end, out_op, out_pos, out_len):
     """The records in buf[pos:end]: opcode, content offset and length of each (record =
     opcode u8, length u64 LE, content), up to and including a footer. Returns
@@ -245,7 +245,7 @@ def _scan_records(buf, pos, end, out_op, out_pos, out_len):
     return k, 0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _messages(buf, op, pos, length, count, chan_ok, out_start, out_size, out_lt, out_chan):
     """Message records of wanted channels (chan_ok[channel id]): payload offset, size,
     log time, channel. Returns the count."""

@@ -7,6 +7,8 @@ node, and reports the detections and, where ``/truth`` exists, the metrics.
 from __future__ import annotations
 
 import json
+import queue
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -56,24 +58,126 @@ def replay(path: str | Path, *, hypotheses: str | Path | None = None, false_alar
     dt = dt if dt is not None else node.get("dt")
     inputs = tuple(c.name for c in engine.inputs)
     outputs = tuple(c.name for c in engine.outputs)
-    blocks, truth = [], []
-    for b in iter_message_blocks(path, ["/samples", "/truth"]):
-        if b.topic == "/samples":
-            blocks.append((b.buf, b.start, b.size))
-        else:
-            truth.extend(json.loads(b.payload(k)) for k in range(b.start.size))
-    n_raw = sum(int(b[1].size) for b in blocks)
+    truth, rejects, n_raw, n = [], [], 0, 0
+    pending: list = []  # decoded blocks waiting for the pipeline (it needs dt and the stand first)
+    pipe = dash = bar = None
+    detections = []
+    decoded = _decode_ahead(path, inputs, outputs, truth)
+
+    def show(done):  # progress once the decoder (ahead) knows the total
+        if bar is not None and decoded.finished:
+            bar(done, decoded.total)
+
+    try:
+        for item in decoded:
+            if item is not _DONE:
+                sa, rej, raw = item
+                rejects.extend(rej)
+                n_raw += raw
+                if len(sa):
+                    pending.append(sa)
+                if pipe is None and sum(len(p) for p in pending) < DT_SAMPLES:
+                    continue  # the sample time is the median spacing of the first DT_SAMPLES
+            if pipe is None and pending:
+                pipe, dash, bank_sink = _start(engine, hyps, pending, dt, false_alarms_per_hour, rrd, bank_sink,
+                                               outputs)
+                dt = pipe.config.dt
+                bar = Progress(f"replay {Path(path).name}", enabled=progress)
+            for part in pending:
+                n = _run_part(pipe, part, n, detections, bank_sink, inputs, outputs, show)
+            pending = []
+    finally:
+        decoded.close()
     if not n_raw:
         raise RecordingError(f"{path} has no /samples")
-    sa, rejects = decode_samples(blocks, inputs=inputs, outputs=outputs)
-    if not len(sa):
+    if pipe is None:
         raise RecordingError(f"{path}: none of {n_raw} samples is valid (first: {rejects[0]})")
-    if dt is None:  # the recording's own sample time: median spacing
-        ts = np.unique(sa.t[:2000])
+    if dash is not None:
+        dash.close()
+    metrics = {"samples": n, "rejected": len(rejects), "dt": dt, **pipe.counts,
+               "threshold": pipe.detector.h, "false_alarm_rate_per_hour_set": false_alarms_per_hour}
+    if truth:
+        metrics.update(evaluate(detections, truth, hyps, decoded.t_first, decoded.t_last))
+    return {"detections": detections, "metrics": metrics, "hypotheses": list(pipe.bank.names),
+            "model": {"name": engine.name, "digest": engine.digest()}}
+
+
+DT_SAMPLES = 2000  # the recording's own sample time: the median spacing of its first samples
+_DONE = object()
+
+
+class _decode_ahead:
+    """The recording's /samples decoded part by part (DT_SAMPLES payloads of an MCAP chunk)
+    in a thread of its own, ahead of the pipeline: the decoder and the compiled loop both run without
+    the GIL, so on two cores the decoding is hidden behind the filtering. Iterating yields
+    (SampleArrays, rejects, payloads in the part) per part in file order, then ``_DONE``
+    after the last (``finished`` is set, and ``total``, the valid samples of all, as soon as
+    the thread has decoded every block, usually long before the caller is there); /truth
+    records are appended to ``truth``. An error of the reader is raised where it is met, in
+    order. ``close()`` stops the thread."""
+
+    def __init__(self, path, inputs, outputs, truth: list) -> None:
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._stop = threading.Event()
+        self.finished, self.total = False, 0
+        self.t_first = self.t_last = None
+        self._thread = threading.Thread(target=self._produce, args=(path, inputs, outputs), daemon=True,
+                                        name="kfbank-replay-decode")
+        self._truth = truth
+        self._thread.start()
+
+    def _produce(self, path, inputs, outputs) -> None:
+        try:
+            total = 0
+            for b in iter_message_blocks(path, ["/samples", "/truth"]):
+                if self._stop.is_set():
+                    return
+                if b.topic == "/samples":  # in parts of DT_SAMPLES: the pipeline starts after the first
+                    for k0 in range(0, b.start.size, DT_SAMPLES):
+                        st, sz = b.start[k0:k0 + DT_SAMPLES], b.size[k0:k0 + DT_SAMPLES]
+                        sa, rej = decode_samples([(b.buf, st, sz)], inputs=inputs, outputs=outputs)
+                        total += len(sa)
+                        self._q.put(("s", sa, rej, int(st.size)))
+                else:
+                    self._q.put(("t", [json.loads(b.payload(k)) for k in range(b.start.size)]))
+            self.total = total
+            self.finished = True  # (after total: the caller's thread reads both)
+            self._q.put(("done",))
+        except BaseException as exc:  # raised in the caller's thread, in order
+            self._q.put(("error", exc))
+
+    def __iter__(self):
+        while True:
+            item = self._q.get()
+            if item[0] == "s":
+                sa = item[1]
+                if len(sa):
+                    self.t_first = float(sa.t[0]) if self.t_first is None else self.t_first
+                    self.t_last = float(sa.t[-1])
+                yield item[1:]
+            elif item[0] == "t":
+                self._truth.extend(item[1])
+            elif item[0] == "done":
+                yield _DONE
+                return
+            else:
+                raise item[1]
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+def _start(engine, hyps, pending, dt, false_alarms_per_hour, rrd, bank_sink, outputs):
+    """The pipeline for a recording, its sample time (given, or the median spacing of the
+    first samples) and stand from its first decoded blocks; the dashboard sink with
+    ``rrd``. Returns (pipeline, dashboard or None, the bank sink)."""
+    if dt is None:
+        ts = np.unique(np.concatenate([p.t for p in pending])[:DT_SAMPLES])
         dts = np.sort(np.diff(ts))
         dt = round(float(dts[len(dts) // 2]), 9) if dts.size else 0.015
-    cfg = PipelineConfig(dt=dt, false_alarms_per_hour=false_alarms_per_hour)
-    pipe = Pipeline(engine, hyps, cfg, stand=sa.stand)
+    stand = next((p.stand for p in pending if p.stand is not None), None)
+    pipe = Pipeline(engine, hyps, PipelineConfig(dt=dt, false_alarms_per_hour=false_alarms_per_hour), stand=stand)
     dash = None
     if rrd is not None:
         from .dashboard import Dashboard
@@ -81,29 +185,27 @@ def replay(path: str | Path, *, hypotheses: str | Path | None = None, false_alar
         dash = Dashboard.from_spec(f"save:{rrd}", pipe.bank.names, outputs, footer=True)
         inner = bank_sink
 
-        def bank_sink(s, res):  # noqa: F811 - the dashboard is one more sink
+        def bank_sink(s, res):  # the dashboard is one more sink
             dash.log(s, res)
             if inner is not None:
                 inner(s, res)
-    bar = Progress(f"replay {Path(path).name}", enabled=progress)
-    n = len(sa)
-    detections = []
-    step = 4096  # blocks of samples through the pipeline's compiled loop; progress between them
-    for k0 in range(0, n, step):
-        sl = slice(k0, min(n, k0 + step))
+    return pipe, dash, bank_sink
+
+
+def _run_part(pipe, sa, n, detections, bank_sink, inputs, outputs, show) -> int:
+    """One decoded block through the pipeline, in steps of STEP samples (``show(samples
+    run)`` between them); returns the samples run so far."""
+    for k0 in range(0, len(sa), STEP):
+        sl = slice(k0, min(len(sa), k0 + STEP))
         blk = pipe.run(sa.seq[sl], sa.t[sl], sa.U[sl], sa.Y[sl], keep=bank_sink is not None)
         detections.extend(d.to_dict() for _k, d in blk.detections)
         if bank_sink is not None:
             _sink(pipe, blk, sa, k0, bank_sink, inputs, outputs)
-        bar(sl.stop, n)
-    if dash is not None:
-        dash.close()
-    metrics = {"samples": n, "rejected": len(rejects), "dt": dt, **pipe.counts,
-               "threshold": pipe.detector.h, "false_alarm_rate_per_hour_set": false_alarms_per_hour}
-    if truth:
-        metrics.update(evaluate(detections, truth, hyps, float(sa.t[0]), float(sa.t[-1])))
-    return {"detections": detections, "metrics": metrics, "hypotheses": list(pipe.bank.names),
-            "model": {"name": engine.name, "digest": engine.digest()}}
+        show(n + sl.stop)
+    return n + len(sa)
+
+
+STEP = 4096  # samples per call of the pipeline's compiled loop; progress between them
 
 
 def _sink(pipe: Pipeline, blk, sa, k0: int, bank_sink, inputs, outputs) -> None:
