@@ -17,6 +17,7 @@ from kfbank import Hypothesis, Turbofan
 from kfbank._pipeline import Pipeline
 from kfbank._samples import decode_sample, decode_samples
 from kfbank.bank import Bank, BankConfig
+from kfbank.bank import _bank
 from kfbank.models._linear import LinearModel
 from services.recording import iter_message_blocks, iter_messages
 from services.replay import replay
@@ -126,14 +127,20 @@ def main():
     row("(a) 29 hypotheses, streaming per sample", f"{t_stream * 1e6:8.1f} us/sample",
         "budget at 67 Hz 14925 us", verdict(1 / 67 / t_stream, 1.0))
     n_rep = 3 if a.quick else 7
-    replay(rec)  # compiled kernels loaded once, as in a running process
-    t_replay = median_time(lambda: replay(rec), n_rep)
+    replay(rec)  # compiled kernels loaded once, as a fresh process loads them from numba's disk cache
+
+    def cold():  # as a fresh `kfbank replay` process: no DARE solution kept from an earlier run
+        _bank._DARE_CACHE.clear()
+        return replay(rec)
+
+    t_replay = median_time(cold, n_rep)
     thr = 16001 / t_replay
     rt = thr / 67.0
+    rt_warm = 16001 / median_time(lambda: replay(rec), n_rep) / 67.0  # a process replaying recordings in turn
     rt_pool = None
     if BLAS_LIMIT is not None:  # the same replay with the BLAS libraries' default thread pools
         with threadpool_limits(limits=BLAS_LIMIT.get_original_num_threads()):
-            rt_pool = 16001 / median_time(lambda: replay(rec), n_rep) / 67.0
+            rt_pool = 16001 / median_time(cold, n_rep) / 67.0
 
     def read_decode():
         blocks = [(b.buf, b.start, b.size) for b in iter_message_blocks(rec, ["/samples"])]
@@ -147,13 +154,15 @@ def main():
     row("(a) replay: pipeline incl. gain solves", f"{t_pipe * 1e6:8.2f} us/sample", "", "")
     row("(a) offline replay throughput", f"{thr:8.0f} samples/s", "", "")
     row("(a) replay speed at 67 Hz", f"{rt:8.1f}x real time", "target >= 2000x", verdict(rt, 2000))
+    row("(a) replay speed, DARE solutions kept", f"{rt_warm:8.1f}x real time", "the same process again", "")
     if rt_pool is not None:
         row("(a) replay speed, BLAS default thread pools", f"{rt_pool:8.1f}x real time",
             "kfbank replay runs 1 thread", f"ratio {rt / rt_pool:.2f}")
     emit("bank", {"synthetic_us_per_sample": t_ours * 1e6, "filterpy_us_per_sample": t_fp * 1e6,
                   "speedup_vs_filterpy": ratio, "loglik_max_abs_diff": agree,
                   "engine_stream_us_per_sample": t_stream * 1e6, "engine_replay_samples_per_s": thr,
-                  "engine_replay_x_realtime_67hz": rt, "engine_replay_io_us_per_sample": t_io * 1e6,
+                  "engine_replay_x_realtime_67hz": rt, "engine_replay_x_realtime_67hz_dare_kept": rt_warm,
+                  "engine_replay_io_us_per_sample": t_io * 1e6,
                   "engine_replay_pipeline_us_per_sample": t_pipe * 1e6,
                   "engine_replay_x_realtime_67hz_blas_default_threads": rt_pool, "quick": a.quick})
 

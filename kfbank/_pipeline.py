@@ -132,6 +132,22 @@ class Pipeline:
         U = np.tile(np.asarray(u0, float), (n, 1))
         tmp.run(seq, seq * self.config.dt, U, Y, keep=True)
 
+    def prefill_gains(self) -> None:
+        """Put every band of the model's operating range (its ``operating_range`` of the
+        operating point) in the gain table, for samples with every channel present, before
+        the first sample: computed together (``Bank.prefill``: one call of the model's
+        Jacobians, one ZOH, one Cholesky factor of all), the same entries as band by band
+        when a sample first needs them (a test holds them equal), and no sample waits for
+        one. Dropout patterns are still computed when first met. A model without a range
+        or a schedule, or a pipeline without the compiled loop: nothing to do."""
+        rng = getattr(self.model, "operating_range", None)
+        if self._table is None or not self.bank._scheduled or rng is None:
+            return
+        lo, hi = self.bank.band_of(np.asarray(rng, float))
+        bands = np.arange(int(lo), int(hi) + 1)
+        self.bank.prefill(bands, np.ones(self.bank.m, bool))
+        self._table.ensure(bands, (1 << self.bank.m) - 1)
+
     # ---- state -----------------------------------------------------------------
     @property
     def counts(self) -> dict:

@@ -240,6 +240,7 @@ class Node:
 
             self.dashboard = Dashboard.from_spec(cfg.rerun, self.pipe.bank.names, self.outputs, out=self.out)
         self.pipe.warm_up()  # compiled kernels ready before the first sample (numba caches them on disk)
+        self.pipe.prefill_gains()  # and every band's gains: no sample waits for a DARE
         session = open_session(listen=cfg.listen, connect=cfg.connect, multicast=cfg.multicast, extra=cfg.zenoh)
         try:
             base = f"kfbank/{cfg.stand}"

@@ -178,6 +178,7 @@ def _start(engine, hyps, pending, dt, false_alarms_per_hour, rrd, bank_sink, out
         dt = round(float(dts[len(dts) // 2]), 9) if dts.size else 0.015
     stand = next((p.stand for p in pending if p.stand is not None), None)
     pipe = Pipeline(engine, hyps, PipelineConfig(dt=dt, false_alarms_per_hour=false_alarms_per_hour), stand=stand)
+    pipe.prefill_gains()  # every band's gains at once, before the first sample
     dash = None
     if rrd is not None:
         from .dashboard import Dashboard

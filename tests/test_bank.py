@@ -156,7 +156,7 @@ def test_bad_config():
 
 def test_dare_solutions_are_shared_by_identical_problems_only():
     """The process-wide DARE cache is keyed by the problem itself: the same matrices give
-    the solution already found, any other problem its own (scipy's)."""
+    the solution already found, any other problem its own (scipy's, to 1e-12)."""
     from scipy.linalg import solve_discrete_are
 
     from kfbank.bank._bank import _dare
@@ -173,3 +173,71 @@ def test_dare_solutions_are_shared_by_identical_problems_only():
     assert P2 is not P
     np.testing.assert_allclose(P2, solve_discrete_are(A2.T, H.T, Q, R), rtol=1e-12, atol=1e-12)
     assert not P.flags.writeable  # shared: nobody may change it in place
+
+
+def test_the_doubling_dare_agrees_with_scipy_alone_or_together_and_falls_back_to_it(monkeypatch):
+    """The bank's DARE solver (structure-preserving doubling, all problems at once) on
+    the reference engine's linearization of every band at 67 Hz and 1 kHz: within 1e-12
+    of scipy's solve_discrete_are, a smaller Riccati residual, and each problem's answer
+    bit for bit the same alone as among the others; a problem the doubling does not
+    finish goes to scipy."""
+    from scipy.linalg import solve_discrete_are
+
+    import kfbank.bank._bank as B
+    from kfbank._linalg import symmetrize
+
+    eng = Turbofan()
+    for dt in (0.015, 0.001):
+        bank = B.Bank(eng, eng.default_hypotheses(), dt)
+        bank._linearize_bands(range(15, 51))
+        lins = [bank._band_lin[b][2] for b in range(15, 51)]
+        Ad, H, Q, R = (np.concatenate([lin[i] for lin in lins]) for i in (0, 2, 4, 5))
+        B._DARE_CACHE.clear()
+        X, stuck = B._sda(Ad, H, Q, R)
+        assert stuck.size == 0
+        ref = np.stack([symmetrize(solve_discrete_are(a.T, h.T, q, r)) for a, h, q, r in zip(Ad, H, Q, R)])
+        assert np.max(np.abs(X - ref) / np.max(np.abs(ref), axis=(1, 2), keepdims=True)) < 1e-12
+
+        def residual(P):
+            S = H @ P @ np.swapaxes(H, 1, 2) + R
+            K = Ad @ P @ np.swapaxes(H, 1, 2) @ np.linalg.inv(S)
+            E = Ad @ P @ np.swapaxes(Ad, 1, 2) - K @ S @ np.swapaxes(K, 1, 2) + Q - P
+            return np.max(np.abs(E)) / np.max(np.abs(P))
+
+        assert residual(X) <= residual(ref)
+        for j in (0, 17, len(Ad) - 1):  # alone: the same bits
+            assert np.array_equal(B._sda(Ad[j:j + 1], H[j:j + 1], Q[j:j + 1], R[j:j + 1])[0][0], X[j])
+    monkeypatch.setattr(B, "SDA_MAX_ITER", 1)
+    B._DARE_CACHE.clear()
+    P = B._dare_many(Ad[:2], H[:2], Q[:2], R[:2])
+    for j in range(2):
+        assert np.array_equal(P[j], symmetrize(solve_discrete_are(Ad[j].T, H[j].T, Q[j], R[j])))
+    B._DARE_CACHE.clear()
+
+
+def test_the_gain_table_filled_at_once_holds_what_band_by_band_gives():
+    """Pipeline.prefill_gains fills the table with every band of the operating range
+    before the first sample (the linearizations, DAREs and gains of all bands computed
+    together): the same entries, bit for bit, as a table filled band by band when samples
+    first need them; a dropout pattern is still computed when met."""
+    from kfbank._pipeline import Pipeline, PipelineConfig
+    import kfbank.bank._bank as B
+
+    eng = Turbofan()
+    full = (1 << len(eng.outputs)) - 1
+    a = Pipeline(eng, eng.default_hypotheses(), PipelineConfig(dt=0.015))
+    B._DARE_CACHE.clear()
+    a.prefill_gains()
+    lo, hi = a.bank.band_of(np.array(eng.operating_range))
+    bands = np.arange(lo, hi + 1)
+    assert a._table.used == len(bands)
+    b = Pipeline(eng, eng.default_hypotheses(), PipelineConfig(dt=0.015))
+    B._DARE_CACHE.clear()
+    for band in bands[::-1]:  # one at a time, as samples meet them
+        b._table.ensure(np.array([band]), full)
+    for band in bands:
+        sa, sb = a._table.slot_of[band - a._table.b_lo, full], b._table.slot_of[band - b._table.b_lo, full]
+        assert sa >= 0 and sb >= 0
+        for name in ("K", "W", "logdet", "sd"):
+            assert np.array_equal(getattr(a._table, name)[sa], getattr(b._table, name)[sb]), (band, name)
+    assert (a._table.slot_of[:, full - 1] < 0).all()  # a dropout pattern: not yet

@@ -92,6 +92,7 @@ class AugmentedModel:
         self._in_lag: list[tuple[int, float]] = []  # (input index, time constant s): an added input state each
         self.param_names = base.param_names
         self.scheduled = getattr(base, "scheduled", True)
+        self.operating_range = getattr(base, "operating_range", None)
         self.sensor_tau = getattr(base, "sensor_tau", None)
         st = [c.name for c in base.states]
         ins = [c.name for c in base.inputs]

@@ -20,6 +20,8 @@ Conventions (one shape per quantity):
   transition the filters use); ``rk4_predict`` serves models without a closed form.
 - ``initial_state(u, y)`` -> (n,) a starting state from the first sample.
 - optional ``scheduled = False``: the model has no operating-point schedule (one band).
+- optional ``operating_range = (lo, hi)``: where ``operating_point`` goes; the pipeline
+  computes the gains of every band in it before the first sample (``Pipeline.prefill_gains``).
 - optional ``dynamics_classes(p)`` -> (M,) int: rows of one class have the same
   prediction from the same state and input (their parameters differ only in what the
   outputs see); the compiled pipeline loop predicts such rows once (``dynamics_classes``

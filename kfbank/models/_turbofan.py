@@ -320,6 +320,8 @@ class Turbofan:
         """The tables of the compiled kernels (``models._compiled``); dt is not needed."""
         return self._tables_c
 
+    operating_range = (SIGMA_MIN, SIGMA_MAX)  # where ``operating_point`` goes (it is clipped to it)
+
     def schedule_point(self, sigma: float) -> tuple[np.ndarray, np.ndarray]:
         """A state (n,) and input (nu,) on the trim line at operating point ``sigma``: the
         linearization point of the gain schedule."""
