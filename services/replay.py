@@ -86,6 +86,7 @@ def replay(path: str | Path, *, hypotheses: str | Path | None = None, false_alar
             for part in pending:
                 n = _run_part(pipe, part, n, detections, bank_sink, inputs, outputs, show)
             pending = []
+        show(n)  # the end (the decoder's total is known by now: its last item was read)
     finally:
         decoded.close()
     if not n_raw:

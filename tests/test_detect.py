@@ -209,3 +209,24 @@ def test_nothing_is_declared_during_warm_up():
     ev = _stream(det, lls)
     # statistics are held at zero up to the last warm-up sample (t = 9), which is the onset
     assert ev is not None and ev.t_detect == pytest.approx(11.0) and ev.t_onset == pytest.approx(9.0)
+
+
+def test_replay_shows_its_progress_to_the_end_and_its_errors_in_order(tmp_path, capsys):
+    """Replay decodes ahead in a thread: the progress bar still ends at 100 % with a
+    newline, and a file that is not a recording fails with the reader's error."""
+    from services.recording import RecordingError
+    from services.replay import replay
+
+    rep = replay(ROOT / "recordings" / "sensor-bias.mcap", progress=True)
+    err = capsys.readouterr().err
+    assert err.rstrip("\n").endswith("s") and "100%" in err.splitlines()[-1] and err.endswith("\n"), err[-200:]
+    assert rep["metrics"]["samples"] == 16001
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"not an mcap file at all")
+    with pytest.raises(RecordingError, match="not a readable MCAP file"):
+        replay(bad, progress=False)
+    cut = tmp_path / "cut.mcap"  # its metadata reads (none); the decoder's thread meets the end
+    raw = (ROOT / "recordings" / "sensor-bias.mcap").read_bytes()
+    cut.write_bytes(raw[:len(raw) // 2])
+    with pytest.raises(RecordingError, match="runs past the end"):
+        replay(cut, progress=False)
