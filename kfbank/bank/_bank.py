@@ -209,6 +209,19 @@ class _Gains(NamedTuple):
     idx: np.ndarray  # (ms,) channels used
 
 
+def _gains_of(P, H, Rr, idx, rows) -> _Gains:
+    """The constant gains of filters with prior covariances P (F, n, n), output matrices H
+    (F, ms, n) and noise Rr (F, ms, ms) over the channels ``idx``, for the hypotheses whose
+    filter is ``rows`` (each an index into F): K = P H' S^-1, the inverse Cholesky factor of
+    S = H P H' + Rr, log det S, sqrt(diag S)."""
+    S = symmetrize(H @ P @ np.swapaxes(H, 1, 2) + Rr)
+    L = chol(S, "innovation covariance S")
+    K = np.swapaxes(chol_solve(L, H @ P), 1, 2)  # P H^T S^-1
+    return _Gains(np.ascontiguousarray(K[rows]), np.ascontiguousarray(np.tril(tri_inverse(L))[rows]),
+                  chol_logdet(L)[rows], np.ascontiguousarray(np.sqrt(np.diagonal(S, axis1=1, axis2=2))[rows]),
+                  idx.astype(np.int64))
+
+
 class Bank:
     """A bank of filters over ``hypotheses`` of ``model`` at sample time ``dt``.
 
@@ -253,32 +266,15 @@ class Bank:
         hypotheses mostly share theirs (a sensor bias or a health change moves the model,
         not its slopes), so each distinct one is discretized, solved and inverted once;
         back (M,) maps every hypothesis to its own."""
-        hit = self._band_lin.get(band)
-        if hit is None:
-            sigma = (band + 0.5) * self.config.band_width
-            x0, u0 = self.model.schedule_point(sigma)
-            X = np.broadcast_to(x0, (self.M, self.n)).copy()
-            U = np.broadcast_to(u0, (self.M, self.nu)).copy()
-            Fx, Fu, Hx, Hu = self.model.jacobians(X, U, self.params)
-            if getattr(self.model, "transition_jacobians", None) is not None:
-                Ad, Bd = self._transition(X, U)
-                first, back = _distinct_rows(Ad, Bd, Hx, Hu)
-                Ad, Bd = Ad[first], Bd[first]
-            else:
-                first, back = _distinct_rows(Fx, Fu, Hx, Hu)
-                Ad, Bd = zoh(Fx[first], Fu[first], self.dt)
-            Hx, Hu = Hx[first], Hu[first]
-            Q = self.Qd + Bd @ self.Ru @ np.swapaxes(Bd, 1, 2)
-            Rr = self.R + Hu @ self.Ru @ np.swapaxes(Hu, 1, 2)
-            hit = (first, back, (Ad, Bd, Hx, Hu, symmetrize(Q), symmetrize(Rr)))
-            self._band_lin[band] = hit
-        return hit
+        if band not in self._band_lin:
+            self._linearize_bands([band])
+        return self._band_lin[band]
 
     def _linearize_bands(self, bands) -> None:
-        """``_compact_linearization`` of many bands at once (the bands not cached yet): the
-        model's Jacobians of every (band, hypothesis) in one call and one ZOH of all their
-        distinct linearizations, per band the same arrays as band by band (row by row the
-        same arithmetic; a test holds them equal)."""
+        """The linearizations of many bands at once (the bands not cached yet; one band is
+        ``_compact_linearization``'s): the model's Jacobians of every (band, hypothesis) in
+        one call and one ZOH of all their distinct linearizations, per band the same arrays
+        as one band alone (row by row the same arithmetic; a test holds them equal)."""
         todo = [int(b) for b in bands if int(b) not in self._band_lin]
         if not todo:
             return
@@ -342,20 +338,12 @@ class Bank:
             Rs.append(Rb[:, idx][:, :, idx])
             sizes.append(len(Hb))
         P, H, Rr = (np.concatenate(a) for a in (Ps, Hs, Rs))
-        S = symmetrize(H @ P @ np.swapaxes(H, 1, 2) + Rr)
-        L = chol(S, "innovation covariance S")
-        K = np.swapaxes(chol_solve(L, H @ P), 1, 2)
-        Wi = np.tril(tri_inverse(L))
-        ld = chol_logdet(L)
-        sd = np.sqrt(np.diagonal(S, axis1=1, axis2=2))
-        at = 0
-        for b, k in zip(todo, sizes):
-            q = slice(at, at + k)
-            at += k
-            back = self._compact_linearization(b)[1]
-            self._gains[key(b)] = _Gains(
-                np.ascontiguousarray(K[q][back]), np.ascontiguousarray(Wi[q][back]), ld[q][back],
-                np.ascontiguousarray(sd[q][back]), idx.astype(np.int64))
+        starts = np.cumsum([0] + sizes[:-1])  # every band's hypotheses: their rows of the distinct filters
+        rows = np.concatenate([at + self._compact_linearization(b)[1] for b, at in zip(todo, starts)])
+        g = _gains_of(P, H, Rr, idx, rows)
+        for i, b in enumerate(todo):
+            q = slice(i * self.M, (i + 1) * self.M)
+            self._gains[key(b)] = _Gains(*(np.ascontiguousarray(a[q]) for a in g[:4]), g.idx)
 
     def band_covariance(self, band: int) -> np.ndarray:
         """Steady-state prior covariance (M, n, n) of each hypothesis' filter in ``band``
@@ -393,12 +381,7 @@ class Bank:
                 Hs.append(Hb[used][:, idx])
                 Rs.append(Rb[used][:, idx][:, :, idx])
             P, H, Rr = (np.concatenate(a) if len(a) > 1 else a[0] for a in (Ps, Hs, Rs))
-            S = symmetrize(H @ P @ np.swapaxes(H, 1, 2) + Rr)
-            L = chol(S, "innovation covariance S")
-            K = np.swapaxes(chol_solve(L, H @ P), 1, 2)  # P H^T S^-1
-            g = _Gains(np.ascontiguousarray(K[back]), np.ascontiguousarray(np.tril(tri_inverse(L))[back]),
-                       chol_logdet(L)[back], np.ascontiguousarray(np.sqrt(np.diagonal(S, axis1=1, axis2=2))[back]),
-                       idx.astype(np.int64))
+            g = _gains_of(P, H, Rr, idx, back)
             self._gains[key] = g
         return g
 
