@@ -2,7 +2,7 @@
 
 Data path: zenoh subscriber callback -> bounded FIFO -> one worker thread running the
 pipeline (the same ``kfbank`` pipeline as ``kfbank replay``) -> sinks (zenoh publishers,
-MCAP recorder, Rerun dashboard). The callback never blocks and does no math: it stamps
+MCAP recorder, a process of its own: ``services.recorder``; Rerun dashboard). The callback never blocks and does no math: it stamps
 the receive time and hands the raw bytes over; when the FIFO is full the payload is
 counted as overflow and kept (bounded) for the recording's /rejects.
 """
@@ -15,7 +15,6 @@ import queue
 import threading
 import time
 import uuid
-from pathlib import Path
 
 import zenoh
 
@@ -26,7 +25,8 @@ from kfbank._samples import RejectedPayload, decode_sample
 from kfbank.models import hypotheses_to_data, load_hypotheses
 
 from .config import NodeConfig
-from .recording import McapRecorder, versions
+from .recorder import RotatingRecorder
+from .recording import versions
 from .zsession import open_session
 
 __all__ = ["Node", "RotatingRecorder"]
@@ -40,72 +40,6 @@ def reject_record(raw: bytes, reason: str) -> dict:
     except UnicodeDecodeError:
         return {"raw": raw.decode("utf-8", "backslashreplace"), "raw_base64": base64.b64encode(raw).decode(),
                 "reason": reason, "size": len(raw)}
-
-
-class RotatingRecorder:
-    """MCAP files in a directory, rotated by size or age, flushed about once a second.
-
-    Writing (JSON encoding, zstd compression, file I/O) happens on a thread of its own:
-    ``write`` only enqueues, so the pipeline's latency never waits for a chunk to
-    compress. ``close`` drains the queue and finishes the file."""
-
-    def __init__(self, directory: str | Path, stand: str, metadata: dict, *, rotate_mb: float, rotate_s: float) -> None:
-        self.dir = Path(directory)
-        self.dir.mkdir(parents=True, exist_ok=True)
-        self.stand, self.meta = stand, metadata
-        self.rotate_bytes = rotate_mb * 2**20
-        self.rotate_s = rotate_s
-        self.files: list[Path] = []
-        self._rec: McapRecorder | None = None
-        self._opened = 0.0
-        self._flushed = 0.0
-        self.counts: dict[str, int] = {}
-        self._q: queue.SimpleQueue = queue.SimpleQueue()
-        self._open()
-        self._thread = threading.Thread(target=self._run, name="kfbank-recorder", daemon=True)
-        self._thread.start()
-
-    def _open(self) -> None:
-        stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
-        path = self.dir / f"{self.stand}-{stamp}-{len(self.files):03d}.mcap"
-        self._rec = McapRecorder(path)
-        self._rec.metadata("kfbank", self.meta)
-        self.files.append(path)
-        self._opened = self._flushed = time.monotonic()
-
-    def write(self, topic: str, data, *, t: float, log_time_ns: int) -> None:
-        self._q.put((topic, data, t, log_time_ns))
-
-    def _tick(self) -> None:
-        now = time.monotonic()
-        if now - self._flushed >= 1.0:
-            self._rec.flush()
-            self._flushed = now
-            if now - self._opened >= self.rotate_s or self.files[-1].stat().st_size >= self.rotate_bytes:
-                self._rec.close()
-                self._open()
-
-    def _run(self) -> None:
-        while True:
-            try:
-                item = self._q.get(timeout=0.2)
-            except queue.Empty:
-                self._tick()
-                continue
-            if item is None:
-                break
-            topic, data, t, lt = item
-            self._rec.write(topic, data, t=t, log_time_ns=lt)
-            self.counts[topic] = self.counts.get(topic, 0) + 1
-            self._tick()
-
-    def close(self) -> None:
-        if self._rec is None:
-            return
-        self._q.put(None)
-        self._thread.join(timeout=120)
-        self._rec.close()
-        self._rec = None
 
 
 class Node:
@@ -153,6 +87,7 @@ class Node:
             "lag_s": round(self.last_lag_s, 6), "active": self.pipe.active, "unexplained": self.pipe.unexplained,
             "hypotheses": len(self.hyps), "config_digest": self.cfg.digest(), "model_digest": self.engine.digest(),
             "recording": [str(p) for p in self.recorder.files] if self.recorder else [],
+            "recording_error": self.recorder.error if self.recorder else None,
         }
 
     def _on_status(self, query: zenoh.Query) -> None:

@@ -30,7 +30,7 @@ from numba import njit
 
 from kfbank import KfbankError
 
-__all__ = ["MessageBlock", "McapRecorder", "Recording", "RecordingError", "iter_message_blocks", "iter_messages",
+__all__ = ["MessageBlock", "McapRecorder", "encode_record", "Recording", "RecordingError", "iter_message_blocks", "iter_messages",
            "read_metadata", "read_recording", "recover", "versions"]
 
 _NUM_OR_NULL = {"type": ["number", "null"]}
@@ -79,6 +79,15 @@ def versions() -> dict[str, str]:
     return out
 
 
+def encode_record(data: bytes | dict) -> bytes:
+    """A message's JSON: bytes as they are, a dict by orjson (numpy values as numbers,
+    non-finite numbers as null: strict JSON). orjson: 4 us for a /bank record of 29
+    hypotheses, json 40 us (in the node, under its GIL)."""
+    if isinstance(data, dict):
+        return orjson.dumps(data, option=orjson.OPT_SERIALIZE_NUMPY)
+    return data
+
+
 def _ns(t: float) -> int:
     return int(round(t * 1e9))
 
@@ -114,8 +123,7 @@ class McapRecorder:
 
     def write(self, topic: str, data: bytes | dict, *, t: float, log_time_ns: int | None = None) -> None:
         """Add one message; ``t`` is the stand time (s) -> publish_time."""
-        if isinstance(data, dict):  # orjson: 4 us for a /bank record of 29 hypotheses, json 40 us,
-            data = orjson.dumps(data, option=orjson.OPT_SERIALIZE_NUMPY)  # under the node's GIL
+        data = encode_record(data)
         pub = _ns(t)
         self._w.add_message(self._chan[topic], log_time=pub if log_time_ns is None else log_time_ns,
                             data=data, publish_time=pub, sequence=self._seq[topic])

@@ -1,5 +1,6 @@
 """Start and stop `kfbank node` processes for tests; every wait has a timeout."""
 import json
+import os
 import queue
 import signal
 import socket
@@ -44,7 +45,18 @@ class Proc:
                 return line
         raise TimeoutError(f"no line with {text!r} within {timeout} s; output so far: {''.join(self.all)}")
 
+    def children(self) -> list[int]:
+        """The pids of the node's own child processes (its recorder), from /proc."""
+        pids = []
+        for f in Path(f"/proc/{self.p.pid}/task").glob("*/children"):
+            try:
+                pids += [int(x) for x in f.read_text().split()]
+            except OSError:  # the task ended meanwhile
+                pass
+        return pids
+
     def stop(self, sig=signal.SIGTERM, timeout: float = 20.0) -> int:
+        kids = self.children() if self.p.poll() is None else []
         if self.p.poll() is None:
             self.p.send_signal(sig)
         try:
@@ -53,8 +65,29 @@ class Proc:
             if self.p.poll() is None:
                 self.p.kill()
                 self.p.wait(timeout=5)
+            for pid in kids:  # the recorder ends by itself at the node's end; not later than timeout
+                if not wait_gone(pid, timeout):
+                    os.kill(pid, signal.SIGKILL)
+                    wait_gone(pid, 5)
             self._reader.join(timeout=5)
             self.p.stdout.close()
+
+
+def wait_gone(pid: int, timeout: float) -> bool:
+    """Wait (at most ``timeout`` s) until process ``pid`` has exited; whether it has."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return True
+        try:
+            if Path(f"/proc/{pid}/stat").read_text().split(") ")[-1].startswith("Z"):
+                return True  # a zombie: it has exited, its parent not having reaped it yet
+        except OSError:
+            return True
+        time.sleep(0.02)
+    return False
 
 
 @contextmanager

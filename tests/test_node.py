@@ -2,6 +2,7 @@
 MCAP files."""
 import base64
 import json
+import os
 import signal
 import threading
 
@@ -107,19 +108,50 @@ def test_malformed_payloads_are_rejected_recorded_and_the_node_stays_up(tmp_path
     assert len(rec.samples) == 3
 
 
-def test_kill_9_then_recover_gets_every_flushed_sample_back(tmp_path):
+def _stream_400(ep):
     payloads = [p for t, p in scenario_payloads("sensor-bias", stand=STAND)][:400]
+    sess = open_session(connect=[ep])
+    try:
+        pub = stand_publisher(sess, STAND)
+        for p in payloads:  # BLOCK: losing samples is worse than slowing down
+            pub.put(p)
+        wait_for(lambda: query_json(sess, f"kfbank/{STAND}/status")["accepted"] == 400, 30, "400 accepted")
+        # the writer flushes about once a second: wait for two flush periods
+        threading.Event().wait(2.5)
+    finally:
+        sess.close()
+    return payloads
+
+
+def _readable(path):
+    try:
+        return read_recording(path)
+    except Exception:  # noqa: BLE001 (not finished yet)
+        return None
+
+
+def test_kill_9_the_node_and_its_recorder_process_still_finishes_the_file(tmp_path):
+    """The recorder is a process of its own: when the node dies (kill -9) it reads what the
+    node had sent to its end and finishes the file (summary and all): every sample is in it."""
     with node(tmp_path, stand=STAND) as (proc, ep, rec_dir):
-        sess = open_session(connect=[ep])
-        try:
-            pub = stand_publisher(sess, STAND)
-            for p in payloads:  # BLOCK: losing samples is worse than slowing down
-                pub.put(p)
-            wait_for(lambda: query_json(sess, f"kfbank/{STAND}/status")["accepted"] == 400, 30, "400 accepted")
-            # the writer flushes about once a second: wait for two flush periods
-            threading.Event().wait(2.5)
-        finally:
-            sess.close()
+        payloads = _stream_400(ep)
+        assert len(proc.children()) == 1  # the recorder process
+        proc.stop(sig=signal.SIGKILL)
+    path = sorted(rec_dir.glob("*.mcap"))[0]
+    wait_for(lambda: _readable(path) is not None, 30, "the recording finished")
+    rec = read_recording(path)
+    assert [json.dumps(s, separators=(",", ":")).encode() for s in rec.samples] == payloads
+    assert len(rec.topic("/bank")) == 400
+    assert rec.metadata["kfbank"]["source"] == "kfbank node"
+
+
+def test_kill_9_node_and_recorder_then_recover_gets_every_flushed_sample_back(tmp_path):
+    """Both killed (a power cut): the file has no summary; `recover` gets back every
+    sample flushed (about once a second)."""
+    with node(tmp_path, stand=STAND) as (proc, ep, rec_dir):
+        payloads = _stream_400(ep)
+        for pid in proc.children():
+            os.kill(pid, signal.SIGKILL)
         proc.stop(sig=signal.SIGKILL)
     path = sorted(rec_dir.glob("*.mcap"))[0]
     with pytest.raises(Exception):
@@ -156,3 +188,27 @@ def test_recording_rotates_and_loses_nothing_across_files(tmp_path):
     got = [json.dumps(s, separators=(",", ":")).encode() for f in files for s in read_recording(f).samples]
     assert got == payloads
     assert all(read_recording(f).metadata["kfbank"]["source"] == "kfbank node" for f in files)
+
+
+def test_the_node_goes_on_when_its_recorder_process_dies_and_says_so(tmp_path):
+    payloads = [p for t, p in scenario_payloads("sensor-bias", stand=STAND)][:200]
+    with node(tmp_path, stand=STAND) as (proc, ep, rec_dir):
+        sess = open_session(connect=[ep])
+        try:
+            pub = stand_publisher(sess, STAND)
+            for p in payloads[:100]:
+                pub.put(p)
+            wait_for(lambda: query_json(sess, f"kfbank/{STAND}/status")["accepted"] == 100, 30, "100 accepted")
+            assert query_json(sess, f"kfbank/{STAND}/status")["recording_error"] is None
+            for pid in proc.children():
+                os.kill(pid, signal.SIGKILL)
+            for p in payloads[100:]:
+                pub.put(p)
+            wait_for(lambda: query_json(sess, f"kfbank/{STAND}/status")["accepted"] == 200, 30, "200 accepted")
+            st = wait_for(lambda: (s := query_json(sess, f"kfbank/{STAND}/status"))["recording_error"] and s,
+                          10, "the recorder's end reported")
+            assert "recorder process ended" in st["recording_error"], st
+        finally:
+            sess.close()
+        assert proc.stop() == 0
+    assert any("recorder process ended" in line for line in proc.all), proc.all
