@@ -1,12 +1,13 @@
 """Detection latency through the real node: time from a sample's publication to the
 arrival of the detection it triggers at a subscriber (one zenoh session of this process
 publishes and subscribes; the node is a separate `kfbank node` process on loopback,
-recording to MCAP as in production). At 67 Hz and at 1 kHz, with the default bank, on a
-stream whose N2 sensor bias switches on and off every 1.5 s; then the highest sustained rate
-(samples published as fast as the BLOCK publisher allows, counted by the node). The
-latency percentiles are over the detections of all runs of a figure pooled (at 1 kHz
-about 18 in quick mode, 110 in full mode; a quick run of 10 s had 5, whose p99 is their
-largest), printed with their number and the largest. Ends with one JSON line. Target (issue 4): p99 under 2 ms at 1 kHz.
+recording to MCAP as in production, its recorder a process of its own). At 67 Hz and at
+1 kHz, with the default bank, on a stream whose N2 sensor bias switches on and off every
+1.5 s; then the highest sustained rate (samples published as fast as the BLOCK publisher
+allows, counted by the node). The latency percentiles are over the detections of all runs
+of a figure pooled (at 1 kHz 23 in quick mode, one run of 30 s, whose p99 is about their
+largest; about 110 in full mode), printed with their number and the largest. Ends with one
+JSON line. Target (issue 4): p99 under 2 ms at 1 kHz.
 """
 import json
 import statistics
@@ -97,7 +98,7 @@ def main():
     print("latency benchmark" + (" (quick)" if a.quick else " (3 runs per figure: latencies pooled, the rest medians)"))
     reps = 1 if a.quick else 3
 
-    def med(dt, s, rate):  # the machine is shared: the median of repeated runs, figure by figure;
+    def figure(dt, s, rate):  # the machine is shared: the median of repeated runs, figure by figure;
         runs = [measure(dt, s, tmp, rate) for _ in range(reps)]  # the detections' latencies pooled
         out = {k: statistics.median(r[k] for r in runs) for k in runs[0] if k != "latencies_ms"}
         lat = np.array([v for r in runs for v in r["latencies_ms"]])
@@ -108,9 +109,9 @@ def main():
 
     with tempfile.TemporaryDirectory(prefix="kfbank-latency-") as d:
         tmp = Path(d)
-        r67 = med(0.015, secs, 1 / 0.015)
-        r1k = med(0.001, secs_1k, 1000.0)
-        sus = med(0.001, secs_sus, None)
+        r67 = figure(0.015, secs, 1 / 0.015)
+        r1k = figure(0.001, secs_1k, 1000.0)
+        sus = figure(0.001, secs_sus, None)
     print(f"  {'figure':<44} {'kfbank':>22}   {'target':<26} verdict")
     row("67 Hz: detection latency p50 / p99", f"{r67['p50_ms']:.2f} / {r67['p99_ms']:.2f} ms",
         f"{r67['detections']} detections, max {r67['max_ms']:.2f}", "")

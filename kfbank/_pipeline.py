@@ -114,6 +114,7 @@ class Pipeline:
         self._ctr[F.C_LAST] = -1
         self._ev = np.zeros(4)
         self._need = np.zeros(1 + self.bank.M, np.int64)
+        self._solved_in_stream = 0  # gain-table entries the compiled loop stopped for (see ``gains``)
 
     def warm_up(self) -> None:
         """Compile (or load from numba's cache) every kernel the pipeline runs, on a
@@ -149,6 +150,16 @@ class Pipeline:
         self._table.ensure(bands, (1 << self.bank.m) - 1)
 
     # ---- state -----------------------------------------------------------------
+    @property
+    def gains(self) -> dict | None:
+        """The compiled loop's gain table: ``entries`` (a band and dropout pattern each) and
+        ``solved_in_stream``, the entries solved while a sample waited for them (the rest
+        came from ``prefill_gains``: with every channel present and the operating point in
+        the model's range, none). None without the compiled loop."""
+        if self._table is None:
+            return None
+        return {"entries": int(self._table.used), "solved_in_stream": int(self._solved_in_stream)}
+
     @property
     def counts(self) -> dict:
         return {k: int(v) for k, v in zip(F.COUNTS, self._ctr[1:])}
@@ -275,7 +286,9 @@ class Pipeline:
             *self._det, self._prm, self._ctr, self.config.resync, MAX_GAP, self._dyn,
             keep, blk.ll, blk.nis, blk.z, blk.g, blk.post, blk.f, blk.act, blk.status, self._ev, self._need)
         if code == F.MISS:  # solve the missing gains, redo the sample
+            before = tab.used
             tab.ensure(self._need[1:], int(self._need[0]))
+            self._solved_in_stream += tab.used - before
         elif code == F.EVENT:
             self._event(blk, k - 1, int(self._ev[3]))
         return k

@@ -88,6 +88,7 @@ class Node:
             "hypotheses": len(self.hyps), "config_digest": self.cfg.digest(), "model_digest": self.engine.digest(),
             "recording": [str(p) for p in self.recorder.files] if self.recorder else [],
             "recording_error": self.recorder.error if self.recorder else None,
+            "gains": self.pipe.gains,
         }
 
     def _on_status(self, query: zenoh.Query) -> None:

@@ -96,7 +96,8 @@ def replay(path: str | Path, *, hypotheses: str | Path | None = None, false_alar
     if dash is not None:
         dash.close()
     metrics = {"samples": n, "rejected": len(rejects), "dt": dt, **pipe.counts,
-               "threshold": pipe.detector.h, "false_alarm_rate_per_hour_set": false_alarms_per_hour}
+               "threshold": pipe.detector.h, "false_alarm_rate_per_hour_set": false_alarms_per_hour,
+               "gains": pipe.gains}
     if truth:
         metrics.update(evaluate(detections, truth, hyps, decoded.t_first, decoded.t_last))
     return {"detections": detections, "metrics": metrics, "hypotheses": list(pipe.bank.names),

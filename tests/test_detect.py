@@ -100,6 +100,10 @@ def test_each_scenario_gives_the_right_events_in_time(name):
         assert d["threshold"] == pytest.approx(threshold_for_rate(0.1, 0.015, 29))
     m = rep["metrics"]
     assert m["processed"] == m["samples"] == 16001 or name == "nominal-cycle"
+    # replay solves the operating range's gains before the first sample: only a dropout
+    # pattern's are solved while samples wait (one entry per band it is met in)
+    assert m["gains"]["entries"] >= 36
+    assert (m["gains"]["solved_in_stream"] == 0) == (m["dropouts"] == 0), m
     if EXPECT[name]:
         assert m["false_alarms"] == 0 and m["isolated"] == len(EXPECT[name])
 

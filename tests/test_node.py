@@ -46,6 +46,7 @@ def test_teststand_to_node_to_subscriber_and_replay_agrees(tmp_path):
     assert status["received"] == 1001 and status["rejected"] == 0 and status["hypotheses"] == 29
     assert status["active"] == "sensor_bias:N2:+5sigma" and len(status["config_digest"]) == 16
     assert status["unexplained"] is False  # the bank explains the data
+    assert status["gains"]["entries"] >= 36 and status["gains"]["solved_in_stream"] == 0  # solved ahead
     assert len(hyps["hypotheses"]) == 29
     files = sorted(rec_dir.glob("*.mcap"))
     assert len(files) == 1

@@ -76,6 +76,27 @@ def test_compiled_loop_equals_the_step_by_step_path():
     assert pf.dstate.active == pg.dstate.active
 
 
+def test_gains_solved_ahead_leave_only_dropout_patterns_to_the_stream():
+    """``prefill_gains`` puts the operating range's bands in the table before the first
+    sample: on samples with every channel present none is solved while they wait; the
+    stream's dropout patterns still are (and without the prefill, every entry is)."""
+    seq, t, U, Y = _stream()
+    full = np.isfinite(Y).all(axis=1)
+    for prefill, rows in ((True, full), (True, slice(None)), (False, full)):
+        pipe = Pipeline(ENGINE, ENGINE.default_hypotheses())
+        if prefill:
+            pipe.prefill_gains()
+            assert pipe.gains == {"entries": 36, "solved_in_stream": 0}
+        pipe.run(seq[rows], t[rows], U[rows], Y[rows])
+        g = pipe.gains
+        if not prefill:
+            assert g["solved_in_stream"] == g["entries"] > 0, g
+        elif rows is full:
+            assert g == {"entries": 36, "solved_in_stream": 0}, g
+        else:  # the dropout patterns met, each in the bands it is met in
+            assert g["solved_in_stream"] == g["entries"] - 36 > 10, g
+
+
 def test_compiled_loop_equals_the_step_by_step_path_on_a_linear_model():
     model = linear_model()
     U, Y = data(model, 800, offset=np.array([0.9, 0.0, 0.0]))
