@@ -48,7 +48,7 @@ CLOSE_TIMEOUT_S = 120.0  # for it to write what is queued and finish the file
 class RotatingRecorder:
     """The node's side: ``write`` frames a message and queues it (never blocks), a feeder
     thread writes the queue down the recorder process's pipe. ``files`` lists the files
-    the process has opened, ``counts`` the messages written per topic; ``close`` sends the
+    the process has opened, ``counts`` the messages handed to it per topic; ``close`` sends the
     end and waits for the process to finish the file. A recorder process that died is
     reported (``error``) and the node goes on without recording."""
 
