@@ -153,9 +153,9 @@ class Pipeline:
     @property
     def gains(self) -> dict | None:
         """The compiled loop's gain table: ``entries`` (a band and dropout pattern each) and
-        ``solved_in_stream``, the entries solved while a sample waited for them (the rest
-        came from ``prefill_gains``: with every channel present and the operating point in
-        the model's range, none). None without the compiled loop."""
+        ``solved_in_stream``, those solved while a sample waited for them. After
+        ``prefill_gains`` that is none for samples with every channel present and the
+        operating point in the model's range. None without the compiled loop."""
         if self._table is None:
             return None
         return {"entries": int(self._table.used), "solved_in_stream": int(self._solved_in_stream)}

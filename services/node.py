@@ -87,7 +87,8 @@ class Node:
             "lag_s": round(self.last_lag_s, 6), "active": self.pipe.active, "unexplained": self.pipe.unexplained,
             "hypotheses": len(self.hyps), "config_digest": self.cfg.digest(), "model_digest": self.engine.digest(),
             "recording": [str(p) for p in self.recorder.files] if self.recorder else [],
-            "recording_error": self.recorder.error if self.recorder else None,
+            "recorder": ({"error": self.recorder.error, "restarts": self.recorder.restarts,
+                          "lost": self.recorder.lost} if self.recorder else None),
             "gains": self.pipe.gains,
         }
 

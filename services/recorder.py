@@ -14,17 +14,21 @@ releases the GIL.
 Nothing is lost when the node dies: the recorder process reads the pipe to its end (the
 kernel closes it with the node, whatever killed it) and finishes the file, index and
 summary included. It ignores SIGINT and SIGTERM for that reason (a Ctrl-C reaches the
-terminal's whole process group): the node's end is its signal.
+terminal's whole process group): the node's end is its signal. Nor when the recorder
+process dies: the node starts another and sends it what the dead one had not flushed
+(``RotatingRecorder``).
 
 Frames, node -> recorder (stdin): ``<BIqq`` (topic index in ``TOPICS``, payload length,
 publish time ns, log time ns), then the payload; the first frame (topic ``CONFIG``) is a
-JSON object {dir, stand, metadata, rotate_bytes, rotate_s}. Recorder -> node (stdout),
-one line each: ``open PATH`` when a file is opened, ``error TEXT`` before it exits on an
+JSON object {dir, stand, metadata, rotate_bytes, rotate_s, first_index (of its file names)}. Recorder -> node (stdout),
+one line each: ``open PATH`` when a file is opened, ``flushed N`` when the first N
+frames after the configuration are in its files, ``error TEXT`` before it exits on an
 error.
 """
 from __future__ import annotations
 
 import json
+import math
 import queue
 import signal
 import struct
@@ -32,6 +36,8 @@ import subprocess
 import sys
 import threading
 import time
+from collections import deque
+from itertools import islice
 from pathlib import Path
 
 from .recording import McapRecorder, RecordingError, _ns, encode_record
@@ -43,14 +49,24 @@ CONFIG = 255
 _HEAD = struct.Struct("<BIqq")
 START_TIMEOUT_S = 60.0  # for the recorder process to open its first file
 CLOSE_TIMEOUT_S = 120.0  # for it to write what is queued and finish the file
+RESPAWN_S = 2.0  # at most one start of a recorder process in this time
+MAX_PENDING = 200_000  # frames kept while no recorder process runs (about 100 s at 1 kHz)
 
 
 class RotatingRecorder:
     """The node's side: ``write`` frames a message and queues it (never blocks), a feeder
     thread writes the queue down the recorder process's pipe. ``files`` lists the files
-    the process has opened, ``counts`` the messages handed to it per topic; ``close`` sends the
-    end and waits for the process to finish the file. A recorder process that died is
-    reported (``error``) and the node goes on without recording."""
+    the processes have opened, ``counts`` the messages handed over per topic; ``close``
+    sends the end and waits for the process to finish the file.
+
+    A recorder process that dies is replaced (at the next message, at most every
+    ``RESPAWN_S``; the new one starts a new file), and nothing is lost: the node keeps each
+    frame until the process reports it flushed to its file (``flushed N``, about once a
+    second) and sends the new process what the old one had not flushed. (A process killed
+    between a flush and its report leaves that second in both files.) While no process
+    runs, the frames wait, at most ``MAX_PENDING``; older ones are dropped and counted in
+    ``lost``. ``error`` is the last failure while recording is down, else None;
+    ``restarts`` counts the replacements."""
 
     def __init__(self, directory: str | Path, stand: str, metadata: dict, *, rotate_mb: float,
                  rotate_s: float) -> None:
@@ -59,20 +75,20 @@ class RotatingRecorder:
         self.files: list[Path] = []
         self.counts: dict[str, int] = {}
         self.error: str | None = None
+        self.restarts = self.lost = 0
         self._index = {t: i for i, t in enumerate(TOPICS)}
         self._q: queue.SimpleQueue = queue.SimpleQueue()
-        self._opened = threading.Event()
+        self._cfg = {"dir": str(self.dir), "stand": stand, "metadata": metadata,
+                     "rotate_bytes": rotate_mb * 2**20, "rotate_s": rotate_s}
+        self._lock = threading.Lock()  # the pending frames and their counts, with the replies' thread
+        self._pending: deque = deque()  # frames not reported flushed: the first _sent sent to the process
+        self._sent = 0
+        self._acked = 0  # frames the current process has reported flushed
+        self._proc = self._reader = None
         self._closing = False
-        self._proc = subprocess.Popen([sys.executable, "-m", "services.recorder"], stdin=subprocess.PIPE,
-                                      stdout=subprocess.PIPE, bufsize=0)  # its stderr: the node's
-        self._reader = threading.Thread(target=self._read_replies, name="kfbank-recorder-replies", daemon=True)
-        self._reader.start()
-        cfg = json.dumps({"dir": str(self.dir), "stand": stand, "metadata": metadata,
-                          "rotate_bytes": rotate_mb * 2**20, "rotate_s": rotate_s}).encode()
-        self._send([_HEAD.pack(CONFIG, len(cfg), 0, 0) + cfg])
-        if not self._opened.wait(START_TIMEOUT_S) or self.error is not None:
-            self._stop_process()
-            raise RecordingError(f"cannot record to {self.dir}: {self.error or 'the recorder process did not start'}")
+        self._spawned_at = -math.inf
+        if not self._spawn():
+            raise RecordingError(f"cannot record to {self.dir}: {self.error}")
         self._feeder = threading.Thread(target=self._feed, name="kfbank-recorder-feed", daemon=True)
         self._feeder.start()
 
@@ -81,20 +97,93 @@ class RotatingRecorder:
         self._q.put(_HEAD.pack(self._index[topic], len(data), _ns(t), log_time_ns) + data)
         self.counts[topic] = self.counts.get(topic, 0) + 1
 
-    def _send(self, frames) -> bool:
-        if self.error is not None:
-            return False
+    def close(self) -> None:
+        """Write what is queued, finish the file, wait for the recorder process."""
+        if self._closing:
+            return
+        self._closing = True
+        self._q.put(None)
+        self._feeder.join(timeout=CLOSE_TIMEOUT_S)
+        if self._proc is not None:
+            self._end()
+        with self._lock:  # what no process reported flushed (it failed at the end)
+            self.lost += len(self._pending)
+            self._pending.clear()
+
+    # ---- the recorder process ------------------------------------------------------
+    def _spawn(self) -> bool:
+        """Start a recorder process and wait for its first file; whether it runs."""
+        self._spawned_at = time.monotonic()
+        proc = subprocess.Popen([sys.executable, "-m", "services.recorder"], stdin=subprocess.PIPE,
+                                stdout=subprocess.PIPE, bufsize=0)  # its stderr: the node's
+        opened = threading.Event()
+        with self._lock:
+            self._proc, self._sent, self._acked = proc, 0, 0
+            self._reader = threading.Thread(target=self._read_replies, args=(proc, opened), daemon=True,
+                                            name="kfbank-recorder-replies")
+        self._reader.start()
+        cfg = json.dumps({**self._cfg, "first_index": len(self.files)}).encode()  # file names go on counting
+        if self._write(proc, [_HEAD.pack(CONFIG, len(cfg), 0, 0) + cfg]):
+            opened.wait(START_TIMEOUT_S)
+        if opened.is_set() and proc.poll() is None and self._reader.is_alive():
+            self.error = None
+            return True
+        self.error = self.error or "the recorder process did not start"
+        self._end()
+        return False
+
+    def _end(self) -> None:
+        """Close the current process's pipe and wait for it (kill it after CLOSE_TIMEOUT_S);
+        its last replies are read before it stops being the current one."""
+        proc = self._proc
+        try:
+            proc.stdin.close()
+        except OSError:
+            pass
+        try:
+            proc.wait(timeout=CLOSE_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
+        self._reader.join(timeout=10)
+        proc.stdout.close()
+        with self._lock:
+            self._proc = None
+
+    def _write(self, proc, frames) -> bool:
         buf = memoryview(b"".join(frames))
         try:
             while buf:  # (the pipe unbuffered, the GIL released while it writes; a signal can cut a write short)
-                buf = buf[self._proc.stdin.write(buf):]
+                buf = buf[proc.stdin.write(buf):]
             return True
         except (BrokenPipeError, OSError) as exc:
-            if self.error is None:
-                self.error = f"the recorder process ended ({exc.__class__.__name__}); not recording"
-                print(f"kfbank node: {self.error}", file=sys.stderr)
+            self.error = self.error or f"the recorder process ended ({exc.__class__.__name__})"
             return False
 
+    def _read_replies(self, proc, opened: threading.Event) -> None:
+        for line in proc.stdout:
+            kind, _, text = line.decode("utf-8", "replace").rstrip("\n").partition(" ")
+            if kind == "open":
+                self.files.append(Path(text))
+                opened.set()
+            elif kind == "flushed":  # the first int(text) frames sent to it are in its file
+                with self._lock:
+                    if proc is self._proc:
+                        done = min(int(text) - self._acked, self._sent)
+                        for _ in range(done):
+                            self._pending.popleft()
+                        self._sent -= done
+                        self._acked += done
+            elif kind == "error":
+                self.error = text
+        if not opened.is_set():
+            self.error = self.error or "the recorder process ended before it opened a file (its error is above)"
+            opened.set()
+        elif not self._closing:
+            self.error = self.error or "the recorder process ended"
+            print(f"kfbank node: {self.error}; another is started with the next message", file=sys.stderr)
+
+    # ---- the feeder --------------------------------------------------------------
     def _feed(self) -> None:
         while True:
             frames = [self._q.get()]
@@ -106,71 +195,68 @@ class RotatingRecorder:
             end = frames[-1] is None
             if end:
                 frames.pop()
-            if frames:
-                self._send(frames)
+            self._deliver(frames)
             if end:
                 return
 
-    def _read_replies(self) -> None:
-        for line in self._proc.stdout:
-            kind, _, text = line.decode("utf-8", "replace").rstrip("\n").partition(" ")
-            if kind == "open":
-                self.files.append(Path(text))
-                self._opened.set()
-            elif kind == "error":
-                self.error = text
-                self._opened.set()
-        if not self._opened.is_set():
-            self.error = self.error or "the recorder process ended before it opened a file (its error is above)"
-            self._opened.set()
-        elif not self._closing and self.error is None:
-            self.error = "the recorder process ended; not recording"
-            print(f"kfbank node: {self.error}", file=sys.stderr)
+    def _deliver(self, frames) -> None:
+        """Send the pending frames and ``frames``; a process that has died is replaced first."""
+        with self._lock:
+            self._pending.extend(frames)
+            while len(self._pending) > MAX_PENDING:  # no process for too long: the oldest go
+                self._pending.popleft()
+                self.lost += 1
+                if self._sent:  # (one the old process had: as if reported)
+                    self._sent -= 1
+                    self._acked += 1
+        proc = self._proc
+        if proc is None or proc.poll() is not None:
+            if not self._respawn():
+                return  # tried again with the next message
+            proc = self._proc
+        with self._lock:
+            todo = list(islice(self._pending, self._sent, None))
+        if todo and self._write(proc, todo):
+            with self._lock:
+                self._sent += len(todo)
 
-    def _stop_process(self) -> None:
-        try:
-            self._proc.stdin.close()
-        except OSError:
-            pass
-        try:
-            self._proc.wait(timeout=CLOSE_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            self._proc.kill()
-            self._proc.wait(timeout=10)
-        self._reader.join(timeout=10)
-        self._proc.stdout.close()
-
-    def close(self) -> None:
-        """Write what is queued, finish the file, wait for the recorder process."""
-        if self._proc is None:
-            return
-        self._closing = True
-        self._q.put(None)
-        self._feeder.join(timeout=CLOSE_TIMEOUT_S)
-        self._stop_process()
-        if self._proc.returncode not in (0, None) and self.error is None:
-            self.error = f"the recorder process exited with {self._proc.returncode}"
-        self._proc = None
+    def _respawn(self) -> bool:
+        """Replace the dead process (not sooner than RESPAWN_S after the last start; on
+        close, after waiting for that)."""
+        wait = self._spawned_at + RESPAWN_S - time.monotonic()
+        if wait > 0:
+            if not self._closing:
+                return False
+            time.sleep(wait)
+        if self._proc is not None:
+            self._end()
+        if self._spawn():
+            self.restarts += 1
+            return True
+        return False
 
 
 class Rotator:
     """The recorder process's files: ``write`` adds a message, ``tick`` flushes about once a
     second and rotates by size or age, ``close`` finishes the file. ``on_open(path)`` is
-    told of each file opened."""
+    told of each file opened, ``on_flush(n)`` after each flush: the first n messages
+    written are in the files (the operating system has them)."""
 
     def __init__(self, directory: str | Path, stand: str, metadata: dict, *, rotate_bytes: float,
-                 rotate_s: float, on_open) -> None:
+                 rotate_s: float, on_open, on_flush, first_index: int = 0) -> None:
         self.dir = Path(directory)
+        self.first_index = first_index
         self.stand, self.meta = stand, metadata
         self.rotate_bytes, self.rotate_s = rotate_bytes, rotate_s
-        self.on_open = on_open
+        self.on_open, self.on_flush = on_open, on_flush
         self.files: list[Path] = []
+        self.written = 0
         self._rec = None
         self._open()
 
     def _open(self) -> None:
         stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
-        path = self.dir / f"{self.stand}-{stamp}-{len(self.files):03d}.mcap"
+        path = self.dir / f"{self.stand}-{stamp}-{self.first_index + len(self.files):03d}.mcap"
         self._rec = McapRecorder(path)
         self._rec.metadata("kfbank", self.meta)
         self.files.append(path)
@@ -179,6 +265,7 @@ class Rotator:
 
     def write(self, topic: str, data: bytes, publish_ns: int, log_ns: int) -> None:
         self._rec.write_raw(topic, data, log_time_ns=log_ns, publish_time_ns=publish_ns)
+        self.written += 1
 
     def tick(self) -> None:
         now = time.monotonic()
@@ -188,11 +275,13 @@ class Rotator:
             if now - self._opened >= self.rotate_s or self.files[-1].stat().st_size >= self.rotate_bytes:
                 self._rec.close()
                 self._open()
+            self.on_flush(self.written)
 
     def close(self) -> None:
         if self._rec is not None:
             self._rec.close()
             self._rec = None
+            self.on_flush(self.written)
 
 
 def _read_exact(fh, n: int) -> bytes | None:
@@ -240,7 +329,8 @@ def main() -> int:
     cfg = json.loads(first[1])
     try:
         rot = Rotator(cfg["dir"], cfg["stand"], cfg["metadata"], rotate_bytes=cfg["rotate_bytes"],
-                      rotate_s=cfg["rotate_s"], on_open=lambda p: reply("open", str(p)))
+                      rotate_s=cfg["rotate_s"], on_open=lambda p: reply("open", str(p)),
+                      on_flush=lambda n: reply("flushed", str(n)), first_index=cfg["first_index"])
     except Exception as exc:  # noqa: BLE001 (told to the node, which raises it)
         reply("error", str(exc))
         return 1

@@ -67,7 +67,10 @@ class Proc:
                 self.p.wait(timeout=5)
             for pid in kids:  # the recorder ends by itself at the node's end; not later than timeout
                 if not wait_gone(pid, timeout):
-                    os.kill(pid, signal.SIGKILL)
+                    try:
+                        os.kill(pid, signal.SIGKILL)
+                    except ProcessLookupError:  # it ended just now
+                        continue
                     wait_gone(pid, 5)
             self._reader.join(timeout=5)
             self.p.stdout.close()

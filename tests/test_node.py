@@ -8,12 +8,12 @@ import threading
 
 import pytest
 
-from services.recording import read_recording, recover
+from services.recording import RecordingError, read_recording, recover
 from services.replay import replay
 from services.teststand import scenario_payloads
 from services.zsession import open_session
 
-from nodeutil import Proc, free_port, node, query_json, stand_publisher, wait_for
+from nodeutil import Proc, free_port, node, query_json, stand_publisher, wait_for, wait_gone
 
 STAND = "t-1"
 
@@ -191,25 +191,46 @@ def test_recording_rotates_and_loses_nothing_across_files(tmp_path):
     assert all(read_recording(f).metadata["kfbank"]["source"] == "kfbank node" for f in files)
 
 
-def test_the_node_goes_on_when_its_recorder_process_dies_and_says_so(tmp_path):
-    payloads = [p for t, p in scenario_payloads("sensor-bias", stand=STAND)][:200]
+@pytest.mark.parametrize("wait_s", [0.0, 2.5])
+def test_a_recorder_process_that_dies_is_replaced_and_nothing_is_lost(tmp_path, wait_s):
+    """kill -9 of the recorder process alone, before it flushed the first samples or after:
+    the node starts another (a new file) with the next message and sends it what the dead
+    one had not flushed; the files hold every sample (that second may be in both), the
+    status counts the restart."""
+    payloads = [p for t, p in scenario_payloads("sensor-bias", stand=STAND)][:300]
     with node(tmp_path, stand=STAND) as (proc, ep, rec_dir):
         sess = open_session(connect=[ep])
         try:
             pub = stand_publisher(sess, STAND)
-            for p in payloads[:100]:
+            for p in payloads[:150]:
                 pub.put(p)
-            wait_for(lambda: query_json(sess, f"kfbank/{STAND}/status")["accepted"] == 100, 30, "100 accepted")
-            assert query_json(sess, f"kfbank/{STAND}/status")["recording_error"] is None
-            for pid in proc.children():
-                os.kill(pid, signal.SIGKILL)
-            for p in payloads[100:]:
+            wait_for(lambda: query_json(sess, f"kfbank/{STAND}/status")["accepted"] == 150, 30, "150 accepted")
+            st = query_json(sess, f"kfbank/{STAND}/status")
+            assert st["recorder"] == {"error": None, "restarts": 0, "lost": 0}, st
+            threading.Event().wait(wait_s)  # 2.5 s: flushed (about once a second), in the first file
+            (old,) = proc.children()
+            os.kill(old, signal.SIGKILL)
+            wait_gone(old, 10)
+            for p in payloads[150:]:
                 pub.put(p)
-            wait_for(lambda: query_json(sess, f"kfbank/{STAND}/status")["accepted"] == 200, 30, "200 accepted")
-            st = wait_for(lambda: (s := query_json(sess, f"kfbank/{STAND}/status"))["recording_error"] and s,
-                          10, "the recorder's end reported")
-            assert "recorder process ended" in st["recording_error"], st
+            wait_for(lambda: query_json(sess, f"kfbank/{STAND}/status")["accepted"] == 300, 30, "300 accepted")
+            st = wait_for(lambda: (s := query_json(sess, f"kfbank/{STAND}/status"))["recorder"]["restarts"] == 1
+                          and s, 20, "the recorder replaced")
+            assert st["recorder"] == {"error": None, "restarts": 1, "lost": 0}, st
+            assert len(st["recording"]) == 2, st
         finally:
             sess.close()
         assert proc.stop() == 0
     assert any("recorder process ended" in line for line in proc.all), proc.all
+    first, second = sorted(rec_dir.glob("*.mcap"))
+    with pytest.raises(Exception):
+        read_recording(first)  # killed: no footer
+    files = [second]
+    try:
+        recover(first, tmp_path / "first.mcap")
+        files.insert(0, tmp_path / "first.mcap")
+    except RecordingError as exc:  # killed before its first flush: the second has them all
+        assert wait_s == 0.0 and "no complete chunk" in str(exc)
+    got = [json.dumps(s, separators=(",", ":")).encode() for f in files for s in read_recording(f).samples]
+    assert list(dict.fromkeys(got)) == payloads  # every sample, in order (a second may be in both)
+    assert read_recording(second).metadata["kfbank"]["source"] == "kfbank node"
