@@ -37,7 +37,6 @@ import sys
 import threading
 import time
 from collections import deque
-from itertools import islice
 from pathlib import Path
 
 from .recording import McapRecorder, RecordingError, _ns, encode_record
@@ -80,9 +79,9 @@ class RotatingRecorder:
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self._cfg = {"dir": str(self.dir), "stand": stand, "metadata": metadata,
                      "rotate_bytes": rotate_mb * 2**20, "rotate_s": rotate_s}
-        self._lock = threading.Lock()  # the pending frames and their counts, with the replies' thread
-        self._pending: deque = deque()  # frames not reported flushed: the first _sent sent to the process
-        self._sent = 0
+        self._lock = threading.Lock()  # the frames kept and the count below (the replies' thread)
+        self._unacked: deque = deque()  # sent to the current process, not reported flushed yet
+        self._unsent: deque = deque()  # to send (while no process runs; and a dead one's unflushed)
         self._acked = 0  # frames the current process has reported flushed
         self._proc = self._reader = None
         self._closing = False
@@ -107,8 +106,9 @@ class RotatingRecorder:
         if self._proc is not None:
             self._end()
         with self._lock:  # what no process reported flushed (it failed at the end)
-            self.lost += len(self._pending)
-            self._pending.clear()
+            self.lost += len(self._unacked) + len(self._unsent)
+            self._unacked.clear()
+            self._unsent.clear()
 
     # ---- the recorder process ------------------------------------------------------
     def _spawn(self) -> bool:
@@ -117,8 +117,10 @@ class RotatingRecorder:
         proc = subprocess.Popen([sys.executable, "-m", "services.recorder"], stdin=subprocess.PIPE,
                                 stdout=subprocess.PIPE, bufsize=0)  # its stderr: the node's
         opened = threading.Event()
-        with self._lock:
-            self._proc, self._sent, self._acked = proc, 0, 0
+        with self._lock:  # what the last process had not flushed goes first to this one
+            self._proc, self._acked = proc, 0
+            self._unsent.extendleft(reversed(self._unacked))
+            self._unacked.clear()
             self._reader = threading.Thread(target=self._read_replies, args=(proc, opened), daemon=True,
                                             name="kfbank-recorder-replies")
         self._reader.start()
@@ -169,10 +171,9 @@ class RotatingRecorder:
             elif kind == "flushed":  # the first int(text) frames sent to it are in its file
                 with self._lock:
                     if proc is self._proc:
-                        done = min(int(text) - self._acked, self._sent)
+                        done = min(int(text) - self._acked, len(self._unacked))
                         for _ in range(done):
-                            self._pending.popleft()
-                        self._sent -= done
+                            self._unacked.popleft()
                         self._acked += done
             elif kind == "error":
                 self.error = text
@@ -202,23 +203,25 @@ class RotatingRecorder:
     def _deliver(self, frames) -> None:
         """Send the pending frames and ``frames``; a process that has died is replaced first."""
         with self._lock:
-            self._pending.extend(frames)
-            while len(self._pending) > MAX_PENDING:  # no process for too long: the oldest go
-                self._pending.popleft()
-                self.lost += 1
-                if self._sent:  # (one the old process had: as if reported)
-                    self._sent -= 1
+            self._unsent.extend(frames)
+            while len(self._unsent) + len(self._unacked) > MAX_PENDING:  # no process for too long:
+                if self._unacked:  # the oldest go (as if reported flushed: the count stays right)
+                    self._unacked.popleft()
                     self._acked += 1
+                else:
+                    self._unsent.popleft()
+                self.lost += 1
         proc = self._proc
         if proc is None or proc.poll() is not None:
             if not self._respawn():
                 return  # tried again with the next message
             proc = self._proc
-        with self._lock:
-            todo = list(islice(self._pending, self._sent, None))
-        if todo and self._write(proc, todo):
-            with self._lock:
-                self._sent += len(todo)
+        with self._lock:  # kept until reported flushed; a failed write leaves them to the next process
+            todo = list(self._unsent)
+            self._unsent.clear()
+            self._unacked.extend(todo)
+        if todo:
+            self._write(proc, todo)
 
     def _respawn(self) -> bool:
         """Replace the dead process (not sooner than RESPAWN_S after the last start; on
