@@ -2,9 +2,10 @@
 
 Data path: zenoh subscriber callback -> bounded FIFO -> one worker thread running the
 pipeline (the same ``kfbank`` pipeline as ``kfbank replay``) -> sinks (zenoh publishers,
-MCAP recorder, a process of its own: ``services.recorder``; Rerun dashboard). The callback never blocks and does no math: it stamps
-the receive time and hands the raw bytes over; when the FIFO is full the payload is
-counted as overflow and kept (bounded) for the recording's /rejects.
+the MCAP recorder, a process of its own: ``services.recorder``; the Rerun dashboard). The
+callback never blocks and does no math: it stamps the receive time and hands the raw
+bytes over; when the FIFO is full the payload is counted as overflow and kept (bounded)
+for the recording's /rejects.
 """
 from __future__ import annotations
 
