@@ -89,7 +89,7 @@ class Node:
             "hypotheses": len(self.hyps), "config_digest": self.cfg.digest(), "model_digest": self.engine.digest(),
             "recording": [str(p) for p in self.recorder.files] if self.recorder else [],
             "recorder": ({"error": self.recorder.error, "restarts": self.recorder.restarts,
-                          "lost": self.recorder.lost} if self.recorder else None),
+                          "lost": self.recorder.lost, "pending": self.recorder.pending} if self.recorder else None),
             "gains": self.pipe.gains,
         }
 

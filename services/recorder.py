@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import queue
 import signal
 import struct
@@ -39,7 +40,7 @@ import time
 from collections import deque
 from pathlib import Path
 
-from .recording import McapRecorder, RecordingError, _ns, encode_record
+from .recording import McapRecorder, RecordingError, encode_record, time_ns_of
 
 __all__ = ["CONFIG", "TOPICS", "RotatingRecorder", "Rotator"]
 
@@ -55,24 +56,23 @@ MAX_PENDING = 200_000  # frames kept while no recorder process runs (about 100 s
 class RotatingRecorder:
     """The node's side: ``write`` frames a message and queues it (never blocks), a feeder
     thread writes the queue down the recorder process's pipe. ``files`` lists the files
-    the processes have opened, ``counts`` the messages handed over per topic; ``close``
-    sends the end and waits for the process to finish the file.
+    the processes have opened; ``close`` sends the end and waits for the process to finish
+    the file.
 
-    A recorder process that dies is replaced (at the next message, at most every
-    ``RESPAWN_S``; the new one starts a new file), and nothing is lost: the node keeps each
+    A recorder process that dies is replaced (within about ``RESPAWN_S``, at most one start
+    in that time; the new one starts a new file), and nothing is lost: the node keeps each
     frame until the process reports it flushed to its file (``flushed N``, about once a
     second) and sends the new process what the old one had not flushed. (A process killed
     between a flush and its report leaves that second in both files.) While no process
-    runs, the frames wait, at most ``MAX_PENDING``; older ones are dropped and counted in
-    ``lost``. ``error`` is the last failure while recording is down, else None;
-    ``restarts`` counts the replacements."""
+    runs, the frames wait, at most ``MAX_PENDING`` (beside the dead one's unflushed, until the
+    next start); older ones are dropped and counted in ``lost``. ``error`` is the last failure while recording is down, else None;
+    ``restarts`` counts the replacements; ``pending``, the frames kept."""
 
     def __init__(self, directory: str | Path, stand: str, metadata: dict, *, rotate_mb: float,
                  rotate_s: float) -> None:
         self.dir = Path(directory)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.files: list[Path] = []
-        self.counts: dict[str, int] = {}
         self.error: str | None = None
         self.restarts = self.lost = 0
         self._index = {t: i for i, t in enumerate(TOPICS)}
@@ -93,8 +93,13 @@ class RotatingRecorder:
 
     def write(self, topic: str, data, *, t: float, log_time_ns: int) -> None:
         data = encode_record(data)
-        self._q.put(_HEAD.pack(self._index[topic], len(data), _ns(t), log_time_ns) + data)
-        self.counts[topic] = self.counts.get(topic, 0) + 1
+        self._q.put(_HEAD.pack(self._index[topic], len(data), time_ns_of(t), log_time_ns) + data)
+
+    @property
+    def pending(self) -> int:
+        """Messages handed over and not reported flushed yet (queued, sent, or waiting for a process)."""
+        with self._lock:
+            return self._q.qsize() + len(self._unacked) + len(self._unsent)
 
     def close(self) -> None:
         """Write what is queued, finish the file, wait for the recorder process."""
@@ -182,12 +187,17 @@ class RotatingRecorder:
             opened.set()
         elif not self._closing:
             self.error = self.error or "the recorder process ended"
-            print(f"kfbank node: {self.error}; another is started with the next message", file=sys.stderr)
+            print(f"kfbank node: {self.error}; another is started within {RESPAWN_S:g} s", file=sys.stderr)
 
     # ---- the feeder --------------------------------------------------------------
     def _feed(self) -> None:
         while True:
-            frames = [self._q.get()]
+            try:
+                frames = [self._q.get(timeout=RESPAWN_S / 2)]
+            except queue.Empty:  # no message: a dead process is replaced all the same
+                if self._proc is None or self._proc.poll() is not None:
+                    self._deliver([])
+                continue
             while True:  # what else is queued goes in the same write
                 try:
                     frames.append(self._q.get_nowait())
@@ -204,17 +214,13 @@ class RotatingRecorder:
         """Send the pending frames and ``frames``; a process that has died is replaced first."""
         with self._lock:
             self._unsent.extend(frames)
-            while len(self._unsent) + len(self._unacked) > MAX_PENDING:  # no process for too long:
-                if self._unacked:  # the oldest go (as if reported flushed: the count stays right)
-                    self._unacked.popleft()
-                    self._acked += 1
-                else:
-                    self._unsent.popleft()
+            while len(self._unsent) > MAX_PENDING:  # no process for too long: the oldest go
+                self._unsent.popleft()  # (not those sent to a live process: they are in its pipe or file)
                 self.lost += 1
         proc = self._proc
         if proc is None or proc.poll() is not None:
             if not self._respawn():
-                return  # tried again with the next message
+                return  # tried again with the next message, or after a while without one
             proc = self._proc
         with self._lock:  # kept until reported flushed; a failed write leaves them to the next process
             todo = list(self._unsent)
@@ -355,4 +361,7 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    sys.stdout.flush()
+    os._exit(code)  # not sys.exit: the reader thread may be inside a read of stdin (on an error), and the
+    # interpreter's shutdown would abort on its lock

@@ -88,7 +88,8 @@ def encode_record(data: bytes | dict) -> bytes:
     return data
 
 
-def _ns(t: float) -> int:
+def time_ns_of(t: float) -> int:
+    """A time in seconds as integer nanoseconds (MCAP's publish and log times)."""
     return int(round(t * 1e9))
 
 
@@ -124,7 +125,7 @@ class McapRecorder:
     def write(self, topic: str, data: bytes | dict, *, t: float, log_time_ns: int | None = None) -> None:
         """Add one message; ``t`` is the stand time (s) -> publish_time."""
         data = encode_record(data)
-        pub = _ns(t)
+        pub = time_ns_of(t)
         self._w.add_message(self._chan[topic], log_time=pub if log_time_ns is None else log_time_ns,
                             data=data, publish_time=pub, sequence=self._seq[topic])
         self._seq[topic] += 1

@@ -46,14 +46,8 @@ class Proc:
         raise TimeoutError(f"no line with {text!r} within {timeout} s; output so far: {''.join(self.all)}")
 
     def children(self) -> list[int]:
-        """The pids of the node's own child processes (its recorder), from /proc."""
-        pids = []
-        for f in Path(f"/proc/{self.p.pid}/task").glob("*/children"):
-            try:
-                pids += [int(x) for x in f.read_text().split()]
-            except OSError:  # the task ended meanwhile
-                pass
-        return pids
+        """The pids of the node's own child processes (its recorder)."""
+        return children(self.p.pid)
 
     def stop(self, sig=signal.SIGTERM, timeout: float = 20.0) -> int:
         kids = self.children() if self.p.poll() is None else []
@@ -74,6 +68,17 @@ class Proc:
                     wait_gone(pid, 5)
             self._reader.join(timeout=5)
             self.p.stdout.close()
+
+
+def children(pid: int) -> list[int]:
+    """The pids of process ``pid``'s child processes, from /proc."""
+    pids = []
+    for f in Path(f"/proc/{pid}/task").glob("*/children"):
+        try:
+            pids += [int(x) for x in f.read_text().split()]
+        except OSError:  # the task ended meanwhile
+            pass
+    return pids
 
 
 def wait_gone(pid: int, timeout: float) -> bool:

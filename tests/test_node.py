@@ -194,7 +194,7 @@ def test_recording_rotates_and_loses_nothing_across_files(tmp_path):
 @pytest.mark.parametrize("wait_s", [0.0, 2.5])
 def test_a_recorder_process_that_dies_is_replaced_and_nothing_is_lost(tmp_path, wait_s):
     """kill -9 of the recorder process alone, before it flushed the first samples or after:
-    the node starts another (a new file) with the next message and sends it what the dead
+    the node starts another (a new file) within 2 s and sends it what the dead
     one had not flushed; the files hold every sample (that second may be in both), the
     status counts the restart."""
     payloads = [p for t, p in scenario_payloads("sensor-bias", stand=STAND)][:300]
@@ -206,7 +206,8 @@ def test_a_recorder_process_that_dies_is_replaced_and_nothing_is_lost(tmp_path, 
                 pub.put(p)
             wait_for(lambda: query_json(sess, f"kfbank/{STAND}/status")["accepted"] == 150, 30, "150 accepted")
             st = query_json(sess, f"kfbank/{STAND}/status")
-            assert st["recorder"] == {"error": None, "restarts": 0, "lost": 0}, st
+            assert {k: st["recorder"][k] for k in ("error", "restarts", "lost")} == {
+                "error": None, "restarts": 0, "lost": 0}, st
             threading.Event().wait(wait_s)  # 2.5 s: flushed (about once a second), in the first file
             (old,) = proc.children()
             os.kill(old, signal.SIGKILL)
@@ -216,7 +217,8 @@ def test_a_recorder_process_that_dies_is_replaced_and_nothing_is_lost(tmp_path, 
             wait_for(lambda: query_json(sess, f"kfbank/{STAND}/status")["accepted"] == 300, 30, "300 accepted")
             st = wait_for(lambda: (s := query_json(sess, f"kfbank/{STAND}/status"))["recorder"]["restarts"] == 1
                           and s, 20, "the recorder replaced")
-            assert st["recorder"] == {"error": None, "restarts": 1, "lost": 0}, st
+            assert {k: st["recorder"][k] for k in ("error", "restarts", "lost")} == {
+                "error": None, "restarts": 1, "lost": 0}, st
             assert len(st["recording"]) == 2, st
         finally:
             sess.close()
