@@ -195,7 +195,8 @@ class RotatingRecorder:
             try:
                 frames = [self._q.get(timeout=RESPAWN_S / 2)]
             except queue.Empty:  # no message: a dead process is replaced all the same
-                if self._proc is None or self._proc.poll() is not None:
+                proc = self._proc
+                if proc is None or proc.poll() is not None:
                     self._deliver([])
                 continue
             while True:  # what else is queued goes in the same write
