@@ -61,6 +61,7 @@ def test_each_independent_change_is_declared_once_with_the_right_hypothesis(tmp_
     ([("drift", "Fn", 1.3, 58.4)], 3, ("Fn", "ramp", 1.3, 58.4)),  # a thrust load cell drifting
     ([("lag", "Ps3", 0.2)], 3, ("Ps3", "lag", 0.2, None)),  # a pressure line: no lag in the model
     ([("lag", "Wf", 0.12)], 6, ("Wf", "lag", 0.12, None)),  # the fuel burned lags the flowmeter's reading
+    ([("scale", "N2", -0.004, 90.1)], 6, ("N2", "scale", -0.004, 90.1)),  # N2 reads 0.4 % low from 90.1 s
 ])
 def test_msd_names_an_effect_hidden_in_an_independent_recording(tmp_path, effects, seed, want):
     """`kfbank msd` on an independent stand's recording (its own integrator, valve, noise

@@ -79,6 +79,19 @@ def test_a_sensor_scale_error():
     assert rep.gap["T5"]["after"] < 0.5 * rep.gap["T5"]["before"]
 
 
+def test_a_sensor_scale_that_changes_during_the_run():
+    """N2 reads 0.4 % low from 50.3 s on (a gain switched): a scale from that time, not a
+    step of the reading (its size moves with the speed: -52 to -58 rpm), the change time
+    refined, the truth in the interval."""
+    rep = _run([Term("N2", "scale", -0.004, 50.3)])
+    assert [(e.equation, e.kind) for e in rep.effects] == [("N2", "scale")], rep.effects
+    e = rep.effects[0]
+    assert e.term.startswith("step(t-50.3") and e.term.endswith("*scale(N2)") and abs(e.t_change - 50.3) < 0.1, e
+    assert e.ci95[0] <= -0.004 <= e.ci95[1], e
+    assert e.look_alike["kind"] == "step" and e.look_alike["delta_chi2"] > 20, e.look_alike
+    assert rep.gap["N2"]["after"] < 0.3 * rep.gap["N2"]["before"]
+
+
 def test_a_drifting_sensor():
     rep = _run([Term("Fn", "ramp", -1.0, 71.9)])
     assert [(e.equation, e.kind) for e in rep.effects] == [("Fn", "ramp")]
@@ -713,12 +726,17 @@ def test_model_json_holds_the_found_terms_a_model_file_can_hold():
                {"equation": "T5", "kind": "lag", "term": "lag(T5)", "coefficient": -0.2, "unit": "s"},
                {"equation": "P25", "kind": "lag", "term": "lag(P25)", "coefficient": 0.1, "unit": "s"},
                {"equation": "d(N2)/dt", "kind": "step", "term": "step(t-47.31)", "coefficient": -150.0,
-                "unit": "rpm/s", "t_change": 47.31}]
+                "unit": "rpm/s", "t_change": 47.31},
+               {"equation": "N2", "kind": "scale", "term": "step(t-90.10)*scale(N2)", "coefficient": -0.004,
+                "unit": "1", "t_change": 90.1}]
     terms, refused = model_terms(base, kept, effects)
-    assert [t["term"] for t in terms] == ["lag(T5)", "scale(T3)", "lag(P25)", "step(t-47.31)"]
+    assert [t["term"] for t in terms] == ["lag(T5)", "scale(T3)", "lag(P25)", "step(t-47.31)",
+                                          "step(t-90.10)*scale(N2)"]
     assert [(r["term"], r["equation"]) for r in refused] == [("lag(Ps3)", "Ps3"), ("lag(T5)", "T5")]
     assert "must be positive" in refused[0]["reason"] and "must be positive" in refused[1]["reason"]
     m = model_from_data({"base": base, "terms": terms})
+    # the changes (the step; the scale from 90.1 s on) are not the model's structure
+    assert [t["term"] for t in m.terms] == ["lag(T5)", "scale(T3)", "lag(P25)"]
     assert m.sensor_taus["T5"] == pytest.approx(0.2) and m.sensor_taus["P25"] == pytest.approx(0.1)
     assert [c.name for c in m.states][-1] == "P25_sensed"
     assert np.ndim(m.operating_point(m.equilibrium(1.2))) == 0  # one state in, one operating point out

@@ -32,9 +32,10 @@ the engine's structure added,
   and the engine's equations take it in the input's place;
 - ``scale`` of an output: the measured value times ``1 + coefficient``;
 
-Steps and ramps in time (a change at t = 47.31 s of that recording) and health changes
-are changes, not structure: they are the file's ``hypotheses`` (``--hypotheses``), and the
-model ignores them. The file is data: the terms are parsed, never evaluated as code.
+Steps and ramps in time (a change at t = 47.31 s of that recording), scale errors from a
+time on (a ``scale`` with ``t_change``) and health changes are changes, not structure: the
+model ignores them (the steps and health changes are the file's ``hypotheses``, for
+``--hypotheses``). The file is data: the terms are parsed, never evaluated as code.
 """
 from __future__ import annotations
 
@@ -110,8 +111,8 @@ class AugmentedModel:
             where = f"{source}: term {i + 1}"
             if not isinstance(t, dict) or t.get("kind") not in STRUCTURAL + ("step", "ramp", "health"):
                 raise ConfigError(f"{where}: kind must be one of {', '.join(STRUCTURAL + ('step', 'ramp', 'health'))}")
-            if t["kind"] not in STRUCTURAL:
-                continue  # a change: the file's hypotheses hold it
+            if t["kind"] not in STRUCTURAL or (t["kind"] == "scale" and t.get("t_change") is not None):
+                continue  # a change (a scale from a time on too): the file's hypotheses hold it, or none
             eq = t.get("equation")
             coef = t.get("coefficient")
             if not isinstance(coef, (int, float)) or isinstance(coef, bool) or not np.isfinite(coef):

@@ -38,7 +38,7 @@ from ..models._discretize import zoh
 from ..models._hypotheses import Hypothesis
 from ..models._protocol import rk4_predict
 from ._regress import CRITERIA, _partialled, ar_fit, best_subset, entry_penalty, stepwise
-from ._sensitivity import (RAMP, SIGNAL, STEP, VEC, forcing_series, prewhiten, prewhitened_mask, signatures,
+from ._sensitivity import (RAMP, SIGNAL, SIGSTEP, STEP, VEC, forcing_series, prewhiten, prewhitened_mask, signatures,
                            signatures_split)
 
 __all__ = ["Effect", "GapReport", "analyze", "colour_factor", "effect_hypotheses"]
@@ -105,7 +105,7 @@ class GapReport:
 class _Cand:
     equation: str
     kind: str  # step | ramp | poly | spline | scale | lag | input_lag | health | health_ramp
-    shape: int  # STEP | RAMP | SIGNAL | VEC (its rows of the signals: sig .. sig + n + m - 1)
+    shape: int  # STEP | RAMP | SIGNAL | SIGSTEP | VEC (its rows of the signals: sig .. sig + n + m - 1)
     fvec: np.ndarray
     hvec: np.ndarray
     tau: float = 0.0
@@ -348,8 +348,17 @@ def _candidates(model, bank, t, u, y, xs, grid_s):
         for tau in taus:  # a sensor that jumps, or drifts
             cands.append(_Cand(o, "step", STEP, zero_n, e, tau, unit=units_y[o]))
             cands.append(_Cand(o, "ramp", RAMP, zero_n, e, tau, unit=f"{units_y[o]}/s"))
-        signals.append(np.where(np.isfinite(y[:, j]), y[:, j], 0.0))
+        # a scale error: the reading is (1 + s) times the model's; the signal is the
+        # model's reading along the filter's predictions (not the reading itself: s times
+        # it would scale the sensor's noise too, and a step would fit better), refreshed
+        # with the states of each run (``_refresh_signals``)
+        if xp is None:
+            xp, uf = _prior(model, xs, u, bank.dt), _held(u)
+        signals.append(_model_reading(model, xp, uf, j))
         cands.append(_Cand(o, "scale", SIGNAL, zero_n, e, sig=len(signals) - 1, term=f"scale({o})", unit="1"))
+        for tau in taus:  # a scale that changes during the run (a gain switched, a calibration applied)
+            cands.append(_Cand(o, "scale", SIGSTEP, zero_n, e, tau, sig=len(signals) - 1, term=f"scale({o})",
+                               unit="1"))
         if f"{o}_sensed" not in states:
             # a sensor the model reads without a lag that has one (a pressure line, a speed
             # pickup's filter): the reading is y - tau r, r the rate of the lagged reading;
@@ -396,7 +405,15 @@ def _candidates(model, bank, t, u, y, xs, grid_s):
             cands.append(_Cand(f"health:{sc}", "health", STEP, fv, hv, tau, unit="%"))
             cands.append(_Cand(f"health:{sc}", "health_ramp", RAMP, fv, hv, tau, unit="%/s"))
     sigs = np.array(signals) if signals else np.zeros((1, len(t)))
+    for c in cands:
+        if c.kind == "scale":
+            c.values["signal"] = sigs[c.sig]  # (a view: the latest run's, for _Known)
     return cands, sigs
+
+
+def _model_reading(model, xp, uf, j):
+    """The model's reading j (nominal parameters) along the filter's predicted states xp."""
+    return np.asarray(model.h(xp, uf, _nominal_rows(model, len(xp))), float)[:, j]
 
 
 def _pack(cands):
@@ -439,12 +456,13 @@ def _describe(c: _Cand, coef: float, se: float, f: float) -> Effect:
         lo, hi = sorted(dtau[1:])
         return Effect(c.equation, "lag", c.term, f"{c.equation} sensor time constant {tau + dtau[0]:.3g} s, "
                       f"not the model's {tau:g} s", dtau[0], "s", (lo, hi), f, None)
-    if c.kind == "scale":
-        # the candidate's signal is the measured value, (1 + s) times the true one: the
-        # fitted c is s / (1 + s); reported is s (monotone, so the interval maps too)
-        sc = [v / (1.0 - v) if v < 1.0 else math.inf for v in (coef, *ci)]
-        return Effect(c.equation, "scale", c.term, f"{c.equation} sensor reads {100 * sc[0]:.3g} % off scale",
-                      sc[0], c.unit, (sc[1], sc[2]), f, None)
+    if c.kind == "scale":  # s: the reading is (1 + s) times the model's
+        if c.shape == SIGSTEP:
+            return Effect(c.equation, "scale", f"step(t-{c.tau:.2f})*{c.term}",
+                          f"{c.equation} sensor reads {100 * coef:.3g} % off scale from {c.tau:.2f} s",
+                          coef, c.unit, ci, f, round(c.tau, 3), t_change_ci95=_tau_interval(c))
+        return Effect(c.equation, "scale", c.term, f"{c.equation} sensor reads {100 * coef:.3g} % off scale",
+                      coef, c.unit, ci, f, None)
     if c.kind == "spline":
         name, kn = c.spline
         return Effect(c.equation, "spline", f"bspline3({name}; {kn[0]:.6g}, {kn[-1]:.6g})",
@@ -504,7 +522,7 @@ def _refresh_signals(model, library, sigs, xs, u, dt, known=()) -> None:
     found = {id(kc): th for kc, th in known}
     for c in library:
         tau = found.get(id(c), 0.0)
-        if xp is None and (c.kind == "input_lag" or (c.kind == "lag" and c.hvec.any())):
+        if xp is None and (c.kind in ("input_lag", "scale") or (c.kind == "lag" and c.hvec.any())):
             xp, uf = _prior(model, xs, u, dt), _held(u)  # once per refresh
         if c.kind == "input_lag":  # at its estimate
             rows, r = _input_lag_rows(model, xp, uf, c.values["input"], dt, tau)
@@ -515,6 +533,8 @@ def _refresh_signals(model, library, sigs, xs, u, dt, known=()) -> None:
             c.values["signal"] = sigs[c.sig].copy()
         elif c.kind == "lag":
             sigs[c.sig] = c.tau_model * _sensed_rate(model, xs, u, states.index(f"{c.equation}_sensed"))
+        elif c.kind == "scale" and c.shape == SIGNAL:  # (its timed ones share the row)
+            sigs[c.sig] = _model_reading(model, xp, uf, int(np.flatnonzero(c.hvec)[0]))
         if c.kind == "poly":
             sig = np.ones(len(u))
             for name, deg in c.poly:
@@ -763,14 +783,14 @@ class _Known:
         self.input_shift = []  # (input index, (N,) what the engine takes less than the reading, per interval)
         self.states = [c.name for c in model.states]
         self.inputs = [c.name for c in model.inputs]
-        yz = np.where(np.isfinite(y), y, 0.0)
         for c, theta in terms:
             if c.shape in (STEP, RAMP):
                 a, cc = forcing_series(c.shape, c.tau, t, dt, np.zeros(N))
                 self.g_time[1:] += theta * c.fvec[None, :] * a[:-1, None]
                 self.dy += theta * c.hvec[None, :] * cc[:, None]
-            elif c.kind == "scale":
-                self.dy += theta * c.hvec[None, :] * yz
+            elif c.kind == "scale":  # the model's reading (of the latest run) scaled, from its change time on
+                on = (t >= c.tau) if c.shape == SIGSTEP else 1.0
+                self.dy += theta * c.hvec[None, :] * (c.values["signal"] * on)[:, None]
             elif c.kind == "poly":  # (coefficient vector, [(is_state, index, centre, half, degree)])
                 spec = [(name in self.states, self.states.index(name) if name in self.states
                          else self.inputs.index(name), *c.norm[name][:2], deg) for name, deg in c.poly]
@@ -1427,7 +1447,7 @@ def _best_rivals(known, library, XtX, Xtw, wtw, refused=frozenset()):
             cj = library[j - nk]
             if id(cj) in found or cj.kind == "poly" or d[j] <= 1e-12 * max(XtX[j, j], 1e-300):
                 continue
-            if (cj.equation, cj.kind) == (ci.equation, ci.kind) and cj.shape in (STEP, RAMP):
+            if (cj.equation, cj.kind) == (ci.equation, ci.kind) and cj.shape in (STEP, RAMP, SIGSTEP):
                 continue  # the same term at another time: its change time is fitted, not a rival
             if cj.kind == ci.kind == "spline" and (cj.equation, cj.spline[0]) == (ci.equation, ci.spline[0]):
                 continue  # the same variable's spline elsewhere: its knots are fitted
@@ -1504,7 +1524,7 @@ def _refine_knots(c: _Cand, rss, sigs) -> None:
 
 
 def _refine_tau(c: _Cand, rss, grid_s: float, sigs=None) -> None:
-    """The change time of a step or ramp candidate refined continuously: ``c.tau`` set to
+    """The change time of a step, ramp or timed scale candidate refined continuously: ``c.tau`` set to
     the minimizer of ``rss()`` (the sum of squares with c at its current tau) within
     +-grid_s of the coarse knot (bounded scalar minimization); a spline's knots by
     ``_refine_knots`` (``sigs``: the signal rows, its own rewritten). Other shapes:
@@ -1512,7 +1532,7 @@ def _refine_tau(c: _Cand, rss, grid_s: float, sigs=None) -> None:
     if c.kind == "spline":
         _refine_knots(c, rss, sigs)
         return
-    if c.shape not in (STEP, RAMP):
+    if c.shape not in (STEP, RAMP, SIGSTEP):
         return
 
     def rss_at(tau):

@@ -16,9 +16,10 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["VEC", "prewhiten", "prewhitened_mask", "signatures", "signatures_split"]
+__all__ = ["SIGSTEP", "VEC", "prewhiten", "prewhitened_mask", "signatures", "signatures_split"]
 
-STEP, RAMP, SIGNAL, VEC = 0, 1, 2, 3
+STEP, RAMP, SIGNAL, VEC, SIGSTEP = 0, 1, 2, 3, 4
+# SIGSTEP: a signal from a change time on (a sensor's scale that changes during the run)
 # VEC: a term whose direction moves with the sample (a lagged input, its effect on every
 # state and output through the model's slopes at that sample): its forcing on state l at
 # sample k is signals[sig + l, k], its offset on output i signals[sig + n + i, k]
@@ -36,6 +37,10 @@ def forcing(kind, tau, tk, dt, sig):
         a = tk + 0.5 * dt - tau
         c = tk - tau
         return (a if a > 0.0 else 0.0), (c if c > 0.0 else 0.0)
+    if kind == SIGSTEP:
+        a = (tk + dt - max(tau, tk)) / dt
+        a = 0.0 if a < 0.0 else (1.0 if a > 1.0 else a)
+        return sig * a, (sig if tk >= tau else 0.0)
     return sig, sig
 
 
