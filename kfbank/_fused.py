@@ -66,7 +66,7 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
     sig = np.empty(M)
     xn = np.empty((M, n))
     ll = np.empty(M)
-    lle = np.empty(M)
+    lle = np.empty((2, M))
     nis = np.empty(M)
     wf = np.empty((M, m))
     z = np.empty((1, m))  # cg_rows' z_full: not written (want_z False; z_row normalizes the in-force row)

@@ -32,11 +32,15 @@ from .models._hypotheses import Hypothesis
 
 __all__ = ["Block", "Pipeline", "PipelineConfig", "PipelineResult"]
 
-# hypothesis kinds the detector sizes as alternatives (a sensor bias of any size is that
-# fault); health and flowmeter changes keep their sizes: their directions are shared by
-# changes outside the bank (a spool power extraction fits a quarter of an HPC efficiency
-# change, or a flowmeter bias, for about a second)
-SIZABLE = ("sensor_bias",)
+# hypothesis kinds the detector sizes as alternatives, each within (lo, hi) times its
+# hypothesis' size: a sensor bias of any size is that fault; a health change from 0.9 to
+# twice the bank's (-1.8 % to -4 % where it holds -2 %; at its own size a -3.2 % HPC
+# efficiency change was isolated as the HPT's, a -3.7 % fan efficiency change as the
+# LPT's), not smaller: a health direction sized down absorbs changes outside the bank
+# (from 0.7 up, the hidden spool power extraction was declared an HPC efficiency change,
+# then unexplained). Flowmeter biases keep their sizes (a spool power extraction fits one
+# for about a second).
+SIZABLE = {"sensor_bias": (0.05, 20.0), "health": (0.9, 2.0)}
 MAX_GAP = 10_000  # samples predicted across at most; a longer gap restarts the filters
 STATUS = {F.S_PROCESSED: "processed", F.S_DUPLICATE: "duplicate", F.S_LATE: "late", F.S_STARTED: "processed"}
 
@@ -93,7 +97,7 @@ class Pipeline:
         self.detector = Detector(self.bank.names, self.config.dt,
                                  false_alarms_per_hour=self.config.false_alarms_per_hour,
                                  initial=self.config.initial, stand=stand, settle_s=self.config.settle_s,
-                                 sizable=[h.kind in SIZABLE for h in self.bank.hypotheses])
+                                 sizable=[SIZABLE.get(h.kind) for h in self.bank.hypotheses])
         self.outputs = tuple(c.name for c in model.outputs)
         self.inputs = tuple(c.name for c in model.inputs)
         self.stand = stand

@@ -21,6 +21,18 @@ def test_threshold_from_a_false_alarm_rate():
         threshold_for_rate(1e9, 0.015, 29)
 
 
+
+def test_a_size_range_must_hold_the_hypothesis_size():
+    names = ["nominal", "bias", "health"]
+    det = Detector(names, 1.0, sizable=[None, True, (0.7, 2.0)])
+    assert det.sizable.tolist() == [[0.0, 0.0], [0.05, 20.0], [0.7, 2.0]]
+    prm = det.params()
+    assert prm[-6:].tolist() == [0.0, 20.0, 2.0, 0.0, 0.05, 0.7]  # upper ends, then lower ends
+    with pytest.raises(ConfigError, match=r"sizable\[2\]: a size range"):
+        Detector(names, 1.0, sizable=[None, None, (1.5, 3.0)])  # excludes the hypothesis' own size
+    with pytest.raises(ConfigError, match="one entry per hypothesis"):
+        Detector(names, 1.0, sizable=[None, True])
+
 def _siegmund(h, I):
     delta = math.sqrt(2 * I)
     b = h + 1.166 * delta

@@ -27,21 +27,34 @@ def test_no_false_alarm_on_independent_nominal_running(tmp_path):
     assert rep["detections"] == []
 
 
-@pytest.mark.parametrize("change, kind, target, sign", [
-    (("sensor", "T3", 12.0, 37.31), "sensor_bias", "T3", +1),  # +4 sigma (the bank holds 5)
-    (("sensor", "N2", -22.0, 41.77), "sensor_bias", "N2", -1),  # -3 sigma
-    (("sensor", "T5", 6.2, 38.64), "sensor_bias", "T5", +1),  # +2 sigma: the bank's +5 sigma sized
-    (("sensor", "Fn", -110.0, 40.05), "sensor_bias", "Fn", -1),  # -2 sigma
-    (("sensor", "T3", 36.0, 37.31), "sensor_bias", "T3", +1),  # +12 sigma, on a lagged sensor
-    (("sensor", "N1", -26.0, 40.2), "sensor_bias", "N1", -1),  # -10 sigma
-    (("flowmeter", "Wf", 0.021, 39.23), "input_bias", "Wf", +1),  # 0.73 % of take-off fuel flow (the bank: 2 %)
-    (("health", "lpt_flow", -3.0, 44.12), "health", "lpt_flow", -1),
-    (("health", "fan_flow", -2.5, 36.58), "health", "fan_flow", -1),
+@pytest.mark.parametrize("change, kind, target, sign, seed", [
+    (("sensor", "T3", 12.0, 37.31), "sensor_bias", "T3", +1, 202),  # +4 sigma (the bank holds 5)
+    (("sensor", "N2", -22.0, 41.77), "sensor_bias", "N2", -1, 202),  # -3 sigma
+    (("sensor", "T5", 6.2, 38.64), "sensor_bias", "T5", +1, 202),  # +2 sigma: the bank's +5 sigma sized
+    (("sensor", "Fn", -110.0, 40.05), "sensor_bias", "Fn", -1, 202),  # -2 sigma
+    (("sensor", "T3", 36.0, 37.31), "sensor_bias", "T3", +1, 202),  # +12 sigma, on a lagged sensor
+    (("sensor", "N1", -26.0, 40.2), "sensor_bias", "N1", -1, 202),  # -10 sigma
+    (("flowmeter", "Wf", 0.021, 39.23), "input_bias", "Wf", +1, 202),  # 0.73 % of take-off fuel flow (the bank: 2 %)
+    (("health", "lpt_flow", -3.0, 44.12), "health", "lpt_flow", -1, 202),
+    (("health", "fan_flow", -2.5, 36.58), "health", "fan_flow", -1, 202),
+    # health changes of other sizes than the bank's -2 %: at its size these were isolated
+    # as the HPT's and the LPT's efficiency, then declared unexplained
+    (("health", "hpc_eta", -3.19, 42.10), "health", "hpc_eta", -1, 6741),
+    (("health", "fan_eta", -3.68, 38.56), "health", "fan_eta", -1, 5713),
+    # large biases on sensors a health change moves at once: isolated at their first
+    # sample as fan and booster flow changes, until the opponents were sized (see method.md)
+    (("sensor", "Fn", -566.6, 47.47), "sensor_bias", "Fn", -1, 2182),  # -10 sigma
+    (("sensor", "P25", -0.779, 46.33), "sensor_bias", "P25", -1, 4414),  # -12 sigma
+    # 25 sigma: declared right, then "unexplained" a second later (the misfit while the
+    # model in force was being sized; see method.md, "A change in no hypothesis")
+    (("sensor", "N2", 182.5, 38.7), "sensor_bias", "N2", +1, 310),
+    (("sensor", "T5", -77.5, 40.55), "sensor_bias", "T5", -1, 315),
 ])
-def test_each_independent_change_is_declared_once_with_the_right_hypothesis(tmp_path, change, kind, target, sign):
+def test_each_independent_change_is_declared_once_with_the_right_hypothesis(tmp_path, change, kind, target, sign,
+                                                                            seed):
     from kfbank import Turbofan
 
-    us, ys = stand_run(75.0, DT, seed=202, change=change)
+    us, ys = stand_run(75.0, DT, seed=seed, change=change)
     rep = _replay(tmp_path, us, ys, target)
     by_name = {h.name: h for h in Turbofan().default_hypotheses()}
     got = [(d["from"], d["to"]) for d in rep["detections"]]

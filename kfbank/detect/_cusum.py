@@ -19,9 +19,10 @@ gains), so with whitened innovations ``w`` the estimate is
 log-likelihood is that of the sized model; the scale is reported in the state.
 
 Sensor biases of any size: while the base model is in force, each alternative marked
-``sizable`` (the pipeline marks sensor biases) enters its CUSUM and the pairwise
-statistics at its own size a, estimated from the samples before the current one since its
-restart (exponential memory ``SIZE_MEMORY_S``, a prior of one sample at a = 1): the
+``sizable`` (the pipeline marks sensor biases, and health changes within a narrower
+range) enters its CUSUM and the pairwise statistics at its own size a, within its range,
+estimated from the samples before the current one since its restart (exponential memory
+``SIZE_MEMORY_S``, a prior of one sample at a = 1): the
 sample's log-likelihood ratio of innovations ``v + a (w_j - v)``. A predictable estimate
 keeps each increment a likelihood ratio, so the threshold below keeps its false-alarm rate
 (Lorden and Pollak 2005). A +2 sigma bias where the bank holds +5 sigma is detected as
@@ -31,7 +32,9 @@ Isolation (Nikiforov's multi-hypothesis rule with pairwise statistics): alongsid
 ``g_j`` the detector keeps ``G[j, i] = max(0, G[j, i] + ll_j - ll_i)`` for every pair.
 A change is detected when some ``g_j >= h``; j is declared when it also beats every other
 alternative i by ``G[j, i] >= h_iso`` (default ``ln(100 (M - 2))``, about 1 %
-misisolation by the union bound). A health change first looks like a sensor bias (its
+misisolation by the union bound), a sized alternative i entering ``G[j, i]`` at its size
+estimated with the current sample too (j must beat it at its best size; ``g_j`` does not
+change). A health change first looks like a sensor bias (its
 instant output effect) and shows its dynamics only later: this waits for them. If no j
 isolates within ``isolation_wait_s`` (1 s) of the alarm, the best separated j is declared.
 
@@ -141,6 +144,7 @@ class DetectorState(NamedTuple):
     e_on: np.ndarray | None = None  # (M,) their last restarts
     declared_at: float = -math.inf
     sz: np.ndarray | None = None  # (2, M) each alternative's size sums (memory SIZE_MEMORY_S)
+    v_sums: tuple = (0.0, 0.0, 0.0, 0.0)  # v's sums since v_on: |w_b|^2, w_b.d, |d|^2, k0 (see _kernels)
 
 
 class Detector:
@@ -174,8 +178,17 @@ class Detector:
             raise ConfigError(f"warmup_s must be >= 0 s, got {warmup_s!r}")
         self.warmup_s = float(warmup_s)
         self.chatter_s = CHATTER_S
-        # the alternatives sized while the base model is in force (default: none)
-        self.sizable = np.zeros(self.M) if sizable is None else np.asarray(sizable, float).reshape(self.M)
+        # the alternatives sized while the base model is in force, each within its range
+        # (lo, hi) in its hypothesis' size (None or False: not sized; True: SCALE_RANGE)
+        rng = []
+        for j, r in enumerate([None] * self.M if sizable is None else sizable):
+            r = SCALE_RANGE if r is True else (0.0, 0.0) if r is None or r is False else tuple(map(float, r))
+            if r != (0.0, 0.0) and not (len(r) == 2 and 0.0 < r[0] <= 1.0 <= r[1] < math.inf):
+                raise ConfigError(f"sizable[{j}]: a size range (lo, hi) with 0 < lo <= 1 <= hi, got {r!r}")
+            rng.append(r)
+        if len(rng) != self.M:
+            raise ConfigError(f"sizable: one entry per hypothesis ({self.M}), got {len(rng)}")
+        self.sizable = np.array(rng, float).reshape(self.M, 2)
 
     def init(self, t: float) -> DetectorState:
         lp = np.full(self.M, -math.log(self.M))
@@ -187,8 +200,9 @@ class Detector:
 
     def params(self) -> np.ndarray:
         """The kernel's parameter vector (``_kernels.P_*``)."""
-        prm = np.empty(_k.N_PRM + self.M)
-        prm[_k.N_PRM:] = self.sizable
+        prm = np.empty(_k.N_PRM + 2 * self.M)
+        prm[_k.N_PRM:_k.N_PRM + self.M] = self.sizable[:, 1]
+        prm[_k.N_PRM + self.M:] = self.sizable[:, 0]
         prm[_k.P_H], prm[_k.P_H_ISO], prm[_k.P_ISO_WAIT] = self.h, self.h_iso, self.iso_wait
         prm[_k.P_SCALE_LO], prm[_k.P_SCALE_HI] = SCALE_RANGE
         prm[_k.P_SWITCH_P], prm[_k.P_FLOOR] = math.exp(SWITCH_LOGPROB), math.exp(LOG_POST_FLOOR)
@@ -206,6 +220,7 @@ class Detector:
                                                                       state.fit_bd, state.scale)
         df[_k.ALARM_SINCE], df[_k.ARMED_AT], df[_k.V] = state.alarm_since, state.armed_at, state.v
         df[_k.V_ON], df[_k.V_SINCE], df[_k.DECLARED_AT] = state.v_on, state.v_since, state.declared_at
+        df[_k.V_BB], df[_k.V_BD], df[_k.V_DD], df[_k.V_K0] = state.v_sums
         M = self.M
         G = state.G if state.G is not None else np.zeros((M, M))
         e = state.e if state.e is not None else np.zeros(M)
@@ -221,7 +236,7 @@ class Detector:
                              G=G, alarm_since=float(df[_k.ALARM_SINCE]), armed_at=float(df[_k.ARMED_AT]),
                              unexplained=bool(di[_k.UNEXPL]), v=float(df[_k.V]), v_on=float(df[_k.V_ON]),
                              v_since=float(df[_k.V_SINCE]), e=e, e_on=e_on, declared_at=float(df[_k.DECLARED_AT]),
-                             sz=sz)
+                             sz=sz, v_sums=tuple(float(x) for x in df[_k.V_BB:_k.V_K0 + 1]))
 
     def event(self, seq: int, t: float, code: int, ev: np.ndarray) -> Detection:
         """The Detection of a declaration the kernel returned (``code``, ``ev``)."""

@@ -25,24 +25,27 @@ NONE = -1  # nothing declared
 ACTIVE, UNEXPL = 0, 1
 # df
 Q_UNTIL, FIT_DD, FIT_BD, SCALE, ALARM_SINCE, ARMED_AT, V, V_ON, V_SINCE, DECLARED_AT = range(10)
-N_DF = 10
+V_BB, V_BD, V_DD, V_K0 = range(10, 14)  # v's sums since its restart (see advance)
+N_DF = 14
 # prm
 (P_H, P_H_ISO, P_ISO_WAIT, P_SCALE_LO, P_SCALE_HI, P_SWITCH_P, P_FLOOR, P_LAM, P_SETTLE, P_CHATTER,
  P_PRIOR, P_BASE, P_FORGET) = range(13)
-N_PRM = 13  # then one entry per hypothesis: 1 if it is sized as an alternative
+N_PRM = 13  # then per hypothesis the upper end of its size range as an alternative, in its
+# hypothesis' size (0: not sized), then per hypothesis the lower end
 ALT_PRIOR = 1.0  # samples at a = 1 in an alternative's size estimate
 
 
 @njit(cache=True, error_model="numpy")
 def detector_advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, logdet, t, prm, ev):
     """One sample (see ``advance``); w (M, ms)."""
-    return advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, w.shape[1], logdet, t, prm, ev, np.empty_like(ll))
+    return advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, w.shape[1], logdet, t, prm, ev,
+                   np.empty((2, ll.shape[0])))
 
 
 @njit(inline="always", error_model="numpy")
 def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, ms, logdet, t, prm, ev, lle):
     """One sample: ll (M,) log-likelihoods, w[:, :ms] whitened innovations, logdet (M,);
-    lle (M,) work space. Returns the declared index j, ``NONE`` or ``UNEXPLAINED``; on a
+    lle (2, M) work space. Returns the declared index j, ``NONE`` or ``UNEXPLAINED``; on a
     declaration ``ev`` = [from (index or UNEXPLAINED), onset time, llr] and the state is
     restarted (the declared model in force, re-armed, settling)."""
     M = ll.shape[0]
@@ -58,9 +61,13 @@ def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, ms, logdet, t, prm, e
     zz_c = 0.0
     for a in range(ms):
         zz_c += w[c, a] * w[c, a]
+    s_dd = 0.0
+    s_bd = 0.0
+    s_bb = zz_c
     if c != b and ms > 0:
-        s_dd = 0.0
-        s_bd = 0.0
+        s_bb = 0.0
+        for a in range(ms):
+            s_bb += w[b, a] * w[b, a]
         for a in range(ms):
             d = w[c, a] - w[b, a]
             s_dd += d * d
@@ -82,15 +89,27 @@ def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, ms, logdet, t, prm, e
     lam = prm[P_LAM]
     k1 = 0.5 * (1.0 - 1.0 / lam)
     k0 = 0.5 * ms * math.log(lam)
+    # v: sum over the samples since its restart of k1 nis - k0, the nis of the model in
+    # force at its current size (its innovations w_b + a d, so the sum is a quadratic in a
+    # kept as three sums): evidence gathered while the size was still being estimated is
+    # re-weighed at the estimate (a +25 sigma bias sized from the prior alone left 50 nats
+    # of "misfit" that took more than a second to decay, and was declared unexplained)
     vc, v_on, v_since = df[V], df[V_ON], df[V_SINCE]
+    vbb, vbd, vdd, vk0 = df[V_BB], df[V_BD], df[V_DD], df[V_K0]
     if not armed or ms == 0:
         vc = 0.0
         v_on = t
+        vbb = vbd = vdd = vk0 = 0.0
     else:
-        vc = vc + k1 * zz_c - k0
+        vbb += s_bb
+        vbd += s_bd
+        vdd += s_dd
+        vk0 += k0
+        vc = k1 * (vbb + 2.0 * scale * vbd + scale * scale * vdd) - vk0
         if vc <= 0.0:
             vc = 0.0
             v_on = t
+            vbb = vbd = vdd = vk0 = 0.0
         # each hypothesis at its own size; the in-force one too when it is sized (that it
         # fits again at a re-estimated size is no news)
         for k in range(M):
@@ -108,7 +127,7 @@ def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, ms, logdet, t, prm, e
         v_since = min(v_since, t)
     else:
         v_since = math.inf
-    # the alternatives marked sizable (prm[N_PRM + j]) at their sizes, while the base model is
+    # the alternatives marked sizable (prm[N_PRM + j] > 0) at their sizes, while the base model is
     # in force: the sample's log-likelihood ratio against it of j's change at a times its
     # hypothesis' size, innovations v + a d, d = w_j - v (a = 1: j as given), with a
     # estimated from the samples before this one since j's restart (sums with an exponential
@@ -116,13 +135,19 @@ def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, ms, logdet, t, prm, e
     # increment a likelihood ratio, so the threshold and its false-alarm rate stay (Lorden
     # and Pollak). Not with another model in force: there v + a d mixes that change with
     # j's (a = 1/2 of the opposite bias of the same sensor is the base model).
-    lle[:] = ll
-    lle[c] = ref
+    # lle[1]: the same as an opponent in the pairwise statistics, sized with the current
+    # sample too (the declared j must beat every alternative at that alternative's best
+    # size: at its first sample a -10 sigma bias fits its -5 sigma hypothesis sized from
+    # the prior alone worse than a health change that moves that sensor at once)
+    lle[0, :] = ll
+    lle[0, c] = ref
+    lle[1, :] = lle[0, :]
     if ms > 0 and c == b:
-        lo, hi, lam_s, prior = prm[P_SCALE_LO], prm[P_SCALE_HI], prm[P_FORGET], ALT_PRIOR
+        lam_s, prior = prm[P_FORGET], ALT_PRIOR
         for j in range(M):
             if j == c or prm[N_PRM + j] == 0.0:  # j in force, or not to be sized
                 continue
+            lo, hi = prm[N_PRM + M + j], prm[N_PRM + j]  # j's size range, in its hypothesis' size
             qv = 0.0
             qq = 0.0
             for a in range(ms):
@@ -130,16 +155,21 @@ def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, ms, logdet, t, prm, e
                 qv += dj * w[c, a]
                 qq += dj * dj
             if qq > 0.0:
+                dl = 0.5 * (logdet[c] - logdet[j])
                 aj = (prior * qq - sz[0, j]) / (prior * qq + sz[1, j])
                 aj = min(max(aj, lo), hi)
-                lle[j] = ref - aj * qv - 0.5 * aj * aj * qq + aj * 0.5 * (logdet[c] - logdet[j])
+                lle[0, j] = ref - aj * qv - 0.5 * aj * aj * qq + aj * dl
+                ao = (prior * qq - sz[0, j] - qv) / (prior * qq + sz[1, j] + qq)
+                ao = min(max(ao, lo), hi)
+                lle[1, j] = ref - ao * qv - 0.5 * ao * ao * qq + ao * dl
             sz[0, j] = lam_s * sz[0, j] + qv
             sz[1, j] = lam_s * sz[1, j] + qq
-    # pairwise CUSUMs on the (sized) log-likelihoods
+    # pairwise CUSUMs on the (sized) log-likelihoods, each opponent at its best size
+    # (g_j = G[j, c] is unchanged by that: the model in force is not sized as an opponent)
     for j in range(M):
-        lj = lle[j]
+        lj = lle[0, j]
         for i in range(M):
-            v = G[j, i] + lj - lle[i]
+            v = G[j, i] + lj - lle[1, i]
             G[j, i] = v if v > 0.0 else 0.0
         G[j, j] = 0.0
     for j in range(M):
@@ -212,6 +242,7 @@ def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, ms, logdet, t, prm, e
     if best == NONE:
         df[FIT_DD], df[FIT_BD], df[SCALE] = dd, bd, scale
         df[ALARM_SINCE], df[V], df[V_ON], df[V_SINCE] = since, vc, v_on, v_since
+        df[V_BB], df[V_BD], df[V_DD], df[V_K0] = vbb, vbd, vdd, vk0
         return NONE
     # a declaration: the event, then every statistic restarts
     if best == UNEXPLAINED:  # the model in force stays the bank's reference (and its size)
@@ -229,10 +260,18 @@ def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, ms, logdet, t, prm, e
                 d = w[best, a] - w[b, a]
                 s += d * d
             dd0 = prm[P_PRIOR] * max(s, 1e-12)
-        # prior: PRIOR_SAMPLES samples' worth of evidence at scale 1 (bd = -dd)
+        # prior: PRIOR_SAMPLES samples' worth of evidence at scale 1 (bd = -dd); an
+        # alternative sized against the base model brings its evidence on its size (the same
+        # sums: d = w_best - w_b; from the prior alone a +20 sigma bias was fitted too slowly,
+        # and its misfit meanwhile declared "unexplained" a second later)
+        bd0 = -dd0
+        if c == b and prm[N_PRM + best] > 0.0:
+            dd0 += sz[1, best]
+            bd0 += sz[0, best]
         di[ACTIVE] = best
         di[UNEXPL] = 0
-        df[FIT_DD], df[FIT_BD], df[SCALE] = dd0, -dd0, 1.0
+        df[FIT_DD], df[FIT_BD] = dd0, bd0
+        df[SCALE] = min(max(-bd0 / dd0, prm[P_SCALE_LO]), prm[P_SCALE_HI]) if dd0 > 0.0 else 1.0
     g[:] = 0.0
     onset[:] = t
     G[:, :] = 0.0
@@ -240,5 +279,6 @@ def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, ms, logdet, t, prm, e
     df[Q_UNTIL] = t + prm[P_SETTLE]
     df[ALARM_SINCE] = math.inf
     df[V], df[V_ON], df[V_SINCE] = 0.0, t, math.inf
+    df[V_BB], df[V_BD], df[V_DD], df[V_K0] = 0.0, 0.0, 0.0, 0.0
     df[DECLARED_AT] = t
     return best
