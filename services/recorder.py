@@ -65,8 +65,9 @@ class RotatingRecorder:
     second) and sends the new process what the old one had not flushed. (A process killed
     between a flush and its report leaves that second in both files.) While no process
     runs, the frames wait, at most ``MAX_PENDING`` (beside the dead one's unflushed, until the
-    next start); older ones are dropped and counted in ``lost``. ``error`` is the last failure while recording is down, else None;
-    ``restarts`` counts the replacements; ``pending``, the frames kept."""
+    next start); older ones are dropped and counted in ``lost``. ``error`` is the last
+    failure while recording is down, else None; ``restarts`` counts the replacements;
+    ``pending``, the frames kept."""
 
     def __init__(self, directory: str | Path, stand: str, metadata: dict, *, rotate_mb: float,
                  rotate_s: float) -> None:
