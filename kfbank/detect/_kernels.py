@@ -67,11 +67,10 @@ def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, ms, logdet, t, prm, e
     if c != b and ms > 0:
         s_bb = 0.0
         for a in range(ms):
-            s_bb += w[b, a] * w[b, a]
-        for a in range(ms):
             d = w[c, a] - w[b, a]
             s_dd += d * d
             s_bd += w[b, a] * d
+            s_bb += w[b, a] * w[b, a]
         dd += s_dd
         bd += s_bd
         scale = 1.0

@@ -342,6 +342,7 @@ def _candidates(model, bank, t, u, y, xs, grid_s):
                                    term=f"bspline3({name}; {kn[0]:.6g}, {kn[-1]:.6g})",
                                    unit=f"{units_x[states[i]]}/s", spline=(name, kn), values=values))
     xp = uf = None  # the filter's predicted states and the held inputs, for the lag candidates
+    yh = None  # the model's readings along them, for the scale candidates
     for j, o in enumerate(outs):
         e = np.zeros(m)
         e[j] = 1.0
@@ -354,7 +355,9 @@ def _candidates(model, bank, t, u, y, xs, grid_s):
         # with the states of each run (``_refresh_signals``)
         if xp is None:
             xp, uf = _prior(model, xs, u, bank.dt), _held(u)
-        signals.append(_model_reading(model, xp, uf, j))
+        if yh is None:
+            yh = _model_readings(model, xp, uf)
+        signals.append(yh[:, j].copy())
         cands.append(_Cand(o, "scale", SIGNAL, zero_n, e, sig=len(signals) - 1, term=f"scale({o})", unit="1"))
         for tau in taus:  # a scale that changes during the run (a gain switched, a calibration applied)
             cands.append(_Cand(o, "scale", SIGSTEP, zero_n, e, tau, sig=len(signals) - 1, term=f"scale({o})",
@@ -411,9 +414,9 @@ def _candidates(model, bank, t, u, y, xs, grid_s):
     return cands, sigs
 
 
-def _model_reading(model, xp, uf, j):
-    """The model's reading j (nominal parameters) along the filter's predicted states xp."""
-    return np.asarray(model.h(xp, uf, _nominal_rows(model, len(xp))), float)[:, j]
+def _model_readings(model, xp, uf):
+    """The model's readings (N, outputs), nominal parameters, along the filter's predicted states xp."""
+    return np.asarray(model.h(xp, uf, _nominal_rows(model, len(xp))), float)
 
 
 def _pack(cands):
@@ -518,7 +521,7 @@ def _refresh_signals(model, library, sigs, xs, u, dt, known=()) -> None:
     values.update({c.name: u[:, j] for j, c in enumerate(model.inputs)})
     states = [c.name for c in model.states]
     n = len(states)
-    xp = uf = None
+    xp = uf = yh = None
     found = {id(kc): th for kc, th in known}
     for c in library:
         tau = found.get(id(c), 0.0)
@@ -534,7 +537,9 @@ def _refresh_signals(model, library, sigs, xs, u, dt, known=()) -> None:
         elif c.kind == "lag":
             sigs[c.sig] = c.tau_model * _sensed_rate(model, xs, u, states.index(f"{c.equation}_sensed"))
         elif c.kind == "scale" and c.shape == SIGNAL:  # (its timed ones share the row)
-            sigs[c.sig] = _model_reading(model, xp, uf, int(np.flatnonzero(c.hvec)[0]))
+            if yh is None:
+                yh = _model_readings(model, xp, uf)
+            sigs[c.sig] = yh[:, int(np.flatnonzero(c.hvec)[0])]
         if c.kind == "poly":
             sig = np.ones(len(u))
             for name, deg in c.poly:
