@@ -33,14 +33,16 @@ from .models._hypotheses import Hypothesis
 __all__ = ["Block", "Pipeline", "PipelineConfig", "PipelineResult"]
 
 # hypothesis kinds the detector sizes as alternatives, each within (lo, hi) times its
-# hypothesis' size: a sensor bias of any size is that fault; a health change from 0.9 to
-# twice the bank's (-1.8 % to -4 % where it holds -2 %; at its own size a -3.2 % HPC
+# hypothesis' size: a sensor bias of any size is that fault; a health change from 0.75 to
+# twice the bank's (-1.5 % to -4 % where it holds -2 %; at its own size a -3.2 % HPC
 # efficiency change was isolated as the HPT's, a -3.7 % fan efficiency change as the
-# LPT's), not smaller: a health direction sized down absorbs changes outside the bank
-# (from 0.7 up, the hidden spool power extraction was declared an HPC efficiency change,
-# then unexplained). Flowmeter biases keep their sizes (a spool power extraction fits one
+# LPT's; from 0.9 up, 2 of 10 changes of -1.5 % were isolated as a Ps3 bias and as the fan's
+# efficiency, 5 of 10 of -1.25 %), not smaller: a health direction sized down absorbs
+# changes outside the bank (from 0.5, a -1 % change was isolated right in 19 of 20 runs,
+# but the hidden spool power extraction was declared an HPC efficiency change, then
+# unexplained). Flowmeter biases keep their sizes (a spool power extraction fits one
 # for about a second).
-SIZABLE = {"sensor_bias": (0.05, 20.0), "health": (0.9, 2.0)}
+SIZABLE = {"sensor_bias": (0.05, 20.0), "health": (0.75, 2.0)}
 MAX_GAP = 10_000  # samples predicted across at most; a longer gap restarts the filters
 STATUS = {F.S_PROCESSED: "processed", F.S_DUPLICATE: "duplicate", F.S_LATE: "late", F.S_STARTED: "processed"}
 

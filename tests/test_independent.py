@@ -41,6 +41,10 @@ def test_no_false_alarm_on_independent_nominal_running(tmp_path):
     # as the HPT's and the LPT's efficiency, then declared unexplained
     (("health", "hpc_eta", -3.19, 42.10), "health", "hpc_eta", -1, 6741),
     (("health", "fan_eta", -3.68, 38.56), "health", "fan_eta", -1, 5713),
+    # -1.5 %: with the health alternatives sized from -1.8 % up, isolated as a Ps3 bias and
+    # as the fan's efficiency, each then unexplained
+    (("health", "hpt_flow", -1.5, 43.12), "health", "hpt_flow", -1, 961657),
+    (("health", "lpt_eta", -1.5, 37.41), "health", "lpt_eta", -1, 924931),
     # large biases on sensors a health change moves at once: isolated at their first
     # sample as fan and booster flow changes, until the opponents were sized (see method.md)
     (("sensor", "Fn", -566.6, 47.47), "sensor_bias", "Fn", -1, 2182),  # -10 sigma

@@ -165,18 +165,22 @@ def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, ms, logdet, t, prm, e
             sz[1, j] = lam_s * sz[1, j] + qq
     # pairwise CUSUMs on the (sized) log-likelihoods, each opponent at its best size
     # (g_j = G[j, c] is unchanged by that: the model in force is not sized as an opponent)
+    # (a row j whose g_j was 0 is all 0, see below, and is updated only if g_j leaves 0)
     for j in range(M):
         lj = lle[0, j]
-        for i in range(M):
-            v = G[j, i] + lj - lle[1, i]
-            G[j, i] = v if v > 0.0 else 0.0
-        G[j, j] = 0.0
-    for j in range(M):
-        g[j] = 0.0 if j == c else G[j, c]
-    for j in range(M):
-        if g[j] == 0.0 or not armed:  # a restarted g_j restarts j's pairwise evidence too
+        gj = 0.0
+        if j != c and armed:
+            gj = G[j, c] + lj - lle[1, c]
+        if gj > 0.0:
             for i in range(M):
-                G[j, i] = 0.0
+                v = G[j, i] + lj - lle[1, i]
+                G[j, i] = v if v > 0.0 else 0.0
+            G[j, j] = 0.0
+            g[j] = gj
+        else:  # a restarted g_j restarts j's pairwise evidence too
+            if g[j] != 0.0:
+                for i in range(M):
+                    G[j, i] = 0.0
             g[j] = 0.0
             onset[j] = t
             sz[0, j] = 0.0  # and its size estimate

@@ -131,16 +131,20 @@ def _h_into(x, u, p, ref, smin, smax, knots, dk, flat, dflat, out):
         s = _sigma(x[m, 0], ref, smin, smax)
         i = _knot(s, knots)
         w = (s - knots[i]) * dk[i]
+        # the offsets from trim once per row (as _ytrue_j computes them: the same bits)
+        d0 = x[m, 0] - _v(flat, dflat, i, w, _XT)
+        d1 = x[m, 1] - _v(flat, dflat, i, w, _XT + 1)
+        dw = u[m, 0] - p[m, 0] - _v(flat, dflat, i, w, _UT)
         for j in range(8):
             if j == 3:
-                out[m, j] = x[m, 2]
+                y = x[m, 2]
             elif j == 5:
-                out[m, j] = x[m, 3]
+                y = x[m, 3]
             elif j == 6:
-                out[m, j] = x[m, 4]
+                y = x[m, 4]
             else:
-                out[m, j] = _ytrue_j(x[m], u[m, 0], p, m, flat, dflat, i, w, j)
-            out[m, j] += p[m, 11 + j]
+                y = _ytrue_d(d0, d1, dw, p, m, flat, dflat, i, w, j)
+            out[m, j] = y + p[m, 11 + j]
 
 
 @njit(**_fast)
