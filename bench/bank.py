@@ -1,7 +1,8 @@
-"""Filter-bank speed: (a) the default 29-hypothesis bank on the reference engine,
-streaming (per sample) and offline replay (throughput); (b) a synthetic bank of 16 linear
-filters, 6 states, 4 outputs, beside filterpy's MMAEFilterBank on the same data, with the
-agreement of their log-likelihoods. Medians of repeated runs; ends with one JSON line.
+"""Filter-bank speed: (a) the default 29-hypothesis bank (33 filters with the engine's 4
+sentinels) on the reference engine, streaming (per sample) and offline replay
+(throughput); (b) a synthetic bank of 16 linear filters, 6 states, 4 outputs, beside
+filterpy's MMAEFilterBank on the same data, with the agreement of their log-likelihoods.
+Medians of repeated runs; ends with one JSON line.
 
 Targets (issue 3): (b) at least 150x faster than filterpy per sample with the same
 answers; (a) replay at least 2000x real time at 67 Hz.
@@ -124,7 +125,7 @@ def main():
 
     stream()  # warm the gain cache the same way a running node has it warm
     t_stream = median_time(stream, reps) / len(samples)
-    row("(a) 29 hypotheses, streaming per sample", f"{t_stream * 1e6:8.1f} us/sample",
+    row("(a) 29 hypotheses + 4 sentinels, streaming per sample", f"{t_stream * 1e6:8.1f} us/sample",
         "budget at 67 Hz 14925 us", verdict(1 / 67 / t_stream, 1.0))
     n_rep = 3 if a.quick else 7
     replay(rec)  # compiled kernels loaded once, as a fresh process loads them from numba's disk cache

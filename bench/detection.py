@@ -36,7 +36,6 @@ from _common import args, emit, limit_blas_threads, row, verdict
 
 from kfbank import Turbofan
 from kfbank._pipeline import Pipeline, PipelineConfig
-from kfbank.detect import threshold_for_rate
 from kfbank.models import zoh
 from kfbank.sim import FUEL_VALVE, Change, simulate
 
@@ -106,7 +105,7 @@ def main():
     t0 = time.time()
     ref = Pipeline(engine, hyps)
     gamma = 3600.0 / (RATE * DT)
-    h = threshold_for_rate(RATE, DT, len(hyps))
+    h = ref.detector.h  # the bank's threshold (its sentinels counted)
     h_iso = ref.detector.h_iso
     ratios, ratios_h, ratios_iso, isolated, missed = [], [], [], 0, 0
     confused = []

@@ -42,7 +42,8 @@ __all__ = ["Block", "Pipeline", "PipelineConfig", "PipelineResult"]
 # but the hidden spool power extraction was declared an HPC efficiency change, then
 # unexplained). Flowmeter biases keep their sizes (a spool power extraction fits one
 # for about a second).
-SIZABLE = {"sensor_bias": (0.05, 20.0), "health": (0.75, 2.0)}
+SIZABLE = {"sensor_bias": (0.05, 20.0), "health": (0.5, 2.0), "input_bias": (0.2, 2.0)}
+SENTINEL_RANGE = (1.0, 20.0)  # the model's sentinels (changes outside the bank): from their own size up
 MAX_GAP = 10_000  # samples predicted across at most; a longer gap restarts the filters
 STATUS = {F.S_PROCESSED: "processed", F.S_DUPLICATE: "duplicate", F.S_LATE: "late", F.S_STARTED: "processed"}
 
@@ -54,6 +55,7 @@ class PipelineConfig:
     settle_s: float = 1.0
     initial: str | None = None
     resync: bool = True
+    sentinels: bool = True  # run the model's sentinel hypotheses beside the bank (see Pipeline)
     bank: BankConfig = field(default_factory=BankConfig)
 
 
@@ -95,11 +97,22 @@ class Pipeline:
                  *, stand: str = "", fused: bool | None = None) -> None:
         self.config = config or PipelineConfig()
         self.model = model
+        # the model's sentinels (``sentinel_hypotheses``: changes outside any bank, e.g. a
+        # step in a spool's acceleration) run as the last filters of the bank, sized; when
+        # one fits best the change is declared unexplained
+        hypotheses = tuple(hypotheses)
+        sent = tuple(getattr(model, "sentinel_hypotheses", tuple)()) if self.config.sentinels else ()
+        names = {h.name for h in hypotheses}
+        hypotheses += tuple(h for h in sent if h.name not in names)
+        sent_names = {h.name for h in sent}
         self.bank = Bank(model, hypotheses, self.config.dt, self.config.bank)
+        is_sent = [h.name in sent_names for h in self.bank.hypotheses]
         self.detector = Detector(self.bank.names, self.config.dt,
                                  false_alarms_per_hour=self.config.false_alarms_per_hour,
                                  initial=self.config.initial, stand=stand, settle_s=self.config.settle_s,
-                                 sizable=[SIZABLE.get(h.kind) for h in self.bank.hypotheses])
+                                 sizable=[SENTINEL_RANGE if x else SIZABLE.get(h.kind)
+                                          for h, x in zip(self.bank.hypotheses, is_sent)],
+                                 sentinel=is_sent)
         self.outputs = tuple(c.name for c in model.outputs)
         self.inputs = tuple(c.name for c in model.inputs)
         self.stand = stand

@@ -1,6 +1,6 @@
 """One BLAS thread for the offline replay.
 
-The bank's matrices are small (a few states and outputs per hypothesis, 29 hypotheses):
+The bank's matrices are small (a few states and outputs per hypothesis, 33 filters):
 a BLAS thread pool costs more to wake than it saves on them, and on a shared machine its
 spinning threads contend with everything else. Measured (`bench/bank.py` prints both in
 the same run): with a test suite busy on the other of 2 cores, a 16,001-sample replay

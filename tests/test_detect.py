@@ -27,7 +27,8 @@ def test_a_size_range_must_hold_the_hypothesis_size():
     det = Detector(names, 1.0, sizable=[None, True, (0.7, 2.0)])
     assert det.sizable.tolist() == [[0.0, 0.0], [0.05, 20.0], [0.7, 2.0]]
     prm = det.params()
-    assert prm[-6:].tolist() == [0.0, 20.0, 2.0, 0.0, 0.05, 0.7]  # upper ends, then lower ends
+    # upper ends, then lower ends, then the sentinel flags
+    assert prm[-9:].tolist() == [0.0, 20.0, 2.0, 0.0, 0.05, 0.7, 0.0, 0.0, 0.0]
     with pytest.raises(ConfigError, match=r"sizable\[2\]: a size range"):
         Detector(names, 1.0, sizable=[None, None, (1.5, 3.0)])  # excludes the hypothesis' own size
     with pytest.raises(ConfigError, match="one entry per hypothesis"):
@@ -109,7 +110,9 @@ def test_each_scenario_gives_the_right_events_in_time(name):
     for d, (_, _, t_true) in zip(rep["detections"], EXPECT[name]):
         assert 0 <= d["t_detect"] - t_true < 0.5, d  # a fraction of a second
         assert d["t_onset"] <= d["t_detect"] and d["delay_s"] == pytest.approx(d["t_detect"] - d["t_onset"])
-        assert d["threshold"] == pytest.approx(threshold_for_rate(0.1, 0.015, 29))
+        # the threshold of the whole bank: its 29 hypotheses and the engine's 4 sentinels
+        assert len(rep["hypotheses"]) == 33
+        assert d["threshold"] == pytest.approx(threshold_for_rate(0.1, 0.015, 33))
     m = rep["metrics"]
     assert m["processed"] == m["samples"] == 16001 or name == "nominal-cycle"
     # replay solves the operating range's gains before the first sample: only a dropout
@@ -217,6 +220,33 @@ def test_isolation_waits_until_the_declared_model_beats_every_other():
     # and if it never isolates within the wait, the best separated one is declared
     hurried = Detector(names, 1.0, false_alarms_per_hour=rate, warmup_s=0.0, isolation_wait_s=1.0)
     assert _stream(hurried, lls).t_detect == pytest.approx(56.0)
+
+
+def test_a_sentinel_that_fits_best_is_declared_unexplained_and_must_beat_the_bank_by_twice_the_margin():
+    names = ["nominal", "A", "S"]  # S: a change outside the bank (a sentinel)
+    # (dt is 1 s here: an isolation wait of 20 samples, as 1 s gives 67 at the stand's rate)
+    rate = 3600.0 / (math.exp(10.0 - math.log(2)) * 1.0)  # h = 10 nats with M = 3
+    det = Detector(names, 1.0, false_alarms_per_hour=rate, warmup_s=0.0, isolation_wait_s=20.0,
+                   sentinel=[False, False, True])
+    assert det.h_iso == pytest.approx(math.log(100.0))
+    # S fits best: 1 nat per sample over A; without the flag S itself would be declared
+    lls = [[0.0, 0.0, 0.0]] * 50 + [[0.0, 1.0, 2.0]] * 40
+    plain = _stream(Detector(names, 1.0, false_alarms_per_hour=rate, warmup_s=0.0, isolation_wait_s=20.0), lls)
+    ev = _stream(det, lls)
+    assert plain.to == "S" and plain.t_detect == pytest.approx(55.0)  # G[S, A] >= ln 100 after 5 samples
+    assert (ev.from_, ev.to) == ("nominal", "unexplained") and ev.t_onset == pytest.approx(50.0)
+    assert ev.t_detect == pytest.approx(60.0)  # G[S, A] >= 2 ln 100 after 10 samples
+    assert ev.llr == pytest.approx(20.0)  # the sentinel's evidence
+    # a bank hypothesis that beats the sentinel by the margin is declared as usual
+    lls = [[0.0, 0.0, 0.0]] * 50 + [[0.0, 2.0, 1.0]] * 40
+    det = Detector(names, 1.0, false_alarms_per_hour=rate, warmup_s=0.0, isolation_wait_s=20.0,
+                   sentinel=[False, False, True])
+    ev = _stream(det, lls)
+    assert ev.to == "A" and ev.t_detect == pytest.approx(55.0)
+    with pytest.raises(ConfigError, match="initial model 'nominal' cannot be a sentinel"):
+        Detector(names, 1.0, sentinel=[True, False, False])
+    with pytest.raises(ConfigError, match=r"sentinel: one entry per hypothesis \(3\)"):
+        Detector(names, 1.0, sentinel=[False, True])
 
 
 def test_nothing_is_declared_during_warm_up():

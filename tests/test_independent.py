@@ -70,6 +70,21 @@ def test_each_independent_change_is_declared_once_with_the_right_hypothesis(tmp_
     assert 0.0 <= d["t_detect"] - t_on < 1.5 and abs(d["t_onset"] - t_on) < 0.5, d
 
 
+@pytest.mark.parametrize("effect, seed", [
+    (("step", 1, -150.0, 41.3), 404),  # a power extraction on the HP spool
+    (("step", 0, 80.0, 44.7), 405),  # before the sentinels: an N1 bias, then unexplained
+    (("step", 1, 100.0, 39.9), 406),  # before: a Ps3 bias 2.5 s late; then, with sentinels but
+    # the model in force kept, unexplained and back to nominal every second or two
+])
+def test_a_spool_step_outside_the_bank_is_declared_once_as_unexplained(tmp_path, effect, seed):
+    us, ys = stand_run(75.0, DT, seed=seed, effects=[effect])
+    rep = _replay(tmp_path, us, ys, "spool-step")
+    assert [(d["from"], d["to"]) for d in rep["detections"]] == [("nominal", "unexplained")], rep["detections"]
+    d = rep["detections"][0]
+    t_on = effect[3]
+    assert 0.0 <= d["t_detect"] - t_on < 1.5 and abs(d["t_onset"] - t_on) < 0.5, d
+
+
 @pytest.mark.parametrize("effects, seed, want", [
     # a spool step that an LPT efficiency step plus two sensor steps mimicked (see analyze)
     ([("step", 0, 60.0, 91.7)], 4, ("d(N1)/dt", "step", 60.0, 91.7)),

@@ -56,6 +56,16 @@ would replace one declared less than ``CHATTER_S`` ago while ``v >= h``, the det
 declares ``UNEXPLAINED`` once and then declares nothing until some hypothesis fits again
 (the same test with the evidence turned round reaches ``2 h``). docs/method.md.
 
+Sentinels (``sentinel``): hypotheses of changes outside the bank (the pipeline adds the
+model's, for the turbofan a step in either spool's acceleration), sized like the others
+while the base model is in force and left out while another is. They alarm and isolate
+as the others do, but one must beat every other alternative by ``SENTINEL_ISO`` times the
+isolation margin (a catalogued change comes first where the data cannot yet tell the two
+apart), and when one is declared the change is ``UNEXPLAINED`` (onset and llr the
+sentinel's) and the sentinel, sized, is the model in force while it lasts, so its end is
+an ordinary detection against it. A health direction sized down would otherwise absorb
+such a change.
+
 Threshold from a false-alarm rate (alarms per hour) at sample time dt::
 
     gamma = 3600 / (rate_per_hour * dt)      mean samples between false alarms
@@ -153,7 +163,7 @@ class Detector:
     def __init__(self, names, dt: float, *, false_alarms_per_hour: float = 0.1,
                  initial: str | None = None, stand: str = "", settle_s: float = 1.0,
                  isolation_nats: float | None = None, isolation_wait_s: float = 1.0,
-                 warmup_s: float = 2.0, sizable=None) -> None:
+                 warmup_s: float = 2.0, sizable=None, sentinel=None) -> None:
         self.names = tuple(names)
         self.M = len(self.names)
         self.dt = dt
@@ -189,6 +199,15 @@ class Detector:
         if len(rng) != self.M:
             raise ConfigError(f"sizable: one entry per hypothesis ({self.M}), got {len(rng)}")
         self.sizable = np.array(rng, float).reshape(self.M, 2)
+        # sentinels: hypotheses of a change outside the bank (``Pipeline`` adds the model's):
+        # filtered and tested like the others, but when one fits best the change is
+        # declared UNEXPLAINED, and one must beat the bank's by twice the isolation margin
+        sen = [False] * self.M if sentinel is None else [bool(x) for x in sentinel]
+        if len(sen) != self.M:
+            raise ConfigError(f"sentinel: one entry per hypothesis ({self.M}), got {len(sen)}")
+        if sen[self.initial]:
+            raise ConfigError(f"the initial model {self.names[self.initial]!r} cannot be a sentinel")
+        self.sentinel = np.array(sen, bool)
 
     def init(self, t: float) -> DetectorState:
         lp = np.full(self.M, -math.log(self.M))
@@ -200,9 +219,11 @@ class Detector:
 
     def params(self) -> np.ndarray:
         """The kernel's parameter vector (``_kernels.P_*``)."""
-        prm = np.empty(_k.N_PRM + 2 * self.M)
-        prm[_k.N_PRM:_k.N_PRM + self.M] = self.sizable[:, 1]
-        prm[_k.N_PRM + self.M:] = self.sizable[:, 0]
+        M = self.M
+        prm = np.empty(_k.N_PRM + 3 * M)
+        prm[_k.N_PRM:_k.N_PRM + M] = self.sizable[:, 1]
+        prm[_k.N_PRM + M:_k.N_PRM + 2 * M] = self.sizable[:, 0]
+        prm[_k.N_PRM + 2 * M:] = self.sentinel
         prm[_k.P_H], prm[_k.P_H_ISO], prm[_k.P_ISO_WAIT] = self.h, self.h_iso, self.iso_wait
         prm[_k.P_SCALE_LO], prm[_k.P_SCALE_HI] = SCALE_RANGE
         prm[_k.P_SWITCH_P], prm[_k.P_FLOOR] = math.exp(SWITCH_LOGPROB), math.exp(LOG_POST_FLOOR)

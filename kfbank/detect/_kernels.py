@@ -31,7 +31,9 @@ N_DF = 14
 (P_H, P_H_ISO, P_ISO_WAIT, P_SCALE_LO, P_SCALE_HI, P_SWITCH_P, P_FLOOR, P_LAM, P_SETTLE, P_CHATTER,
  P_PRIOR, P_BASE, P_FORGET) = range(13)
 N_PRM = 13  # then per hypothesis the upper end of its size range as an alternative, in its
-# hypothesis' size (0: not sized), then per hypothesis the lower end
+# hypothesis' size (0: not sized), then per hypothesis the lower end, then per hypothesis
+# 1.0 if it is a sentinel (a change outside the bank: when it fits best, "unexplained")
+SENTINEL_ISO = 2.0  # a sentinel isolates at this many times the isolation margin
 ALT_PRIOR = 1.0  # samples at a = 1 in an alternative's size estimate
 
 
@@ -55,7 +57,11 @@ def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, ms, logdet, t, prm, e
     armed = t >= df[ARMED_AT]
     quiet = t < df[Q_UNTIL]
     recent = t - df[DECLARED_AT] < prm[P_CHATTER]
-    was_unexplained = di[UNEXPL] != 0
+    sen = N_PRM + 2 * M  # the sentinel flags in prm
+    # a sentinel in force: the change is unexplained, and the sentinel (sized) is its model,
+    # so its end is an ordinary detection against it
+    c_sen = prm[sen + c] != 0.0
+    was_unexplained = di[UNEXPL] != 0 and not c_sen
     dd, bd, scale = df[FIT_DD], df[FIT_BD], df[SCALE]
     ref = ll[c]
     zz_c = 0.0
@@ -134,10 +140,13 @@ def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, ms, logdet, t, prm, e
     # increment a likelihood ratio, so the threshold and its false-alarm rate stay (Lorden
     # and Pollak). Not with another model in force: there v + a d mixes that change with
     # j's (a = 1/2 of the opposite bias of the same sensor is the base model).
-    # lle[1]: the same as an opponent in the pairwise statistics, sized with the current
-    # sample too (the declared j must beat every alternative at that alternative's best
-    # size: at its first sample a -10 sigma bias fits its -5 sigma hypothesis sized from
-    # the prior alone worse than a health change that moves that sensor at once)
+    # lle[1]: the same as an opponent in the pairwise statistics, sized by maximum
+    # likelihood on the samples since its restart, the current one too, without the prior
+    # (the declared j must beat every alternative at that alternative's best size: at its
+    # first sample a -10 sigma bias fits its -5 sigma hypothesis sized from the prior alone
+    # worse than a health change that moves that sensor at once; with the prior, an HPT
+    # flow change of -1 % (Ps3 +5.9 sigma at once) sized half-way to the bank's -2 % lost
+    # to a Ps3 bias within 3 samples)
     lle[0, :] = ll
     lle[0, c] = ref
     lle[1, :] = lle[0, :]
@@ -158,18 +167,22 @@ def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, ms, logdet, t, prm, e
                 aj = (prior * qq - sz[0, j]) / (prior * qq + sz[1, j])
                 aj = min(max(aj, lo), hi)
                 lle[0, j] = ref - aj * qv - 0.5 * aj * aj * qq + aj * dl
-                ao = (prior * qq - sz[0, j] - qv) / (prior * qq + sz[1, j] + qq)
+                ao = (-sz[0, j] - qv) / (sz[1, j] + qq)
                 ao = min(max(ao, lo), hi)
                 lle[1, j] = ref - ao * qv - 0.5 * ao * ao * qq + ao * dl
             sz[0, j] = lam_s * sz[0, j] + qv
             sz[1, j] = lam_s * sz[1, j] + qq
     # pairwise CUSUMs on the (sized) log-likelihoods, each opponent at its best size
     # (g_j = G[j, c] is unchanged by that: the model in force is not sized as an opponent)
-    # (a row j whose g_j was 0 is all 0, see below, and is updated only if g_j leaves 0)
+    # (a row j whose g_j was 0 is all 0, see below, and is updated only if g_j leaves 0).
+    # The sentinels take part only while the base model is in force: each is the base
+    # model plus its change, so with another model in force (a bias, say) a sentinel of a
+    # small size is the base model again, and the return to it would wait for them
+    sen_on = c == b
     for j in range(M):
         lj = lle[0, j]
         gj = 0.0
-        if j != c and armed:
+        if j != c and armed and (sen_on or prm[sen + j] == 0.0):
             gj = G[j, c] + lj - lle[1, c]
         if gj > 0.0:
             for i in range(M):
@@ -205,11 +218,12 @@ def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, ms, logdet, t, prm, e
         post[j] /= s2
     since = df[ALARM_SINCE]
     best = NONE
+    sentinel = NONE  # the sentinel that fits best, when it is why the change is unexplained
     if was_unexplained:  # until some hypothesis explains the data again
         since = math.inf
         if armed and not quiet:
             for k in range(M):
-                if e[k] >= 2.0 * h and (best < 0 or post[k] > post[best]):
+                if e[k] >= 2.0 * h and prm[sen + k] == 0.0 and (best < 0 or post[k] > post[best]):
                     best = k
     else:
         any_alarm = False
@@ -218,7 +232,7 @@ def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, ms, logdet, t, prm, e
                 any_alarm = True
         if not any_alarm:
             since = math.inf
-            if armed and not quiet and t - v_since >= prm[P_ISO_WAIT]:  # inconsistent, and no hypothesis alarms
+            if armed and not quiet and not c_sen and t - v_since >= prm[P_ISO_WAIT]:  # inconsistent, and no hypothesis alarms
                 best = UNEXPLAINED
         else:
             since = min(since, t)
@@ -230,15 +244,20 @@ def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, ms, logdet, t, prm, e
                         continue
                     margin = math.inf
                     for i in range(M):
-                        if i != j and i != c and G[j, i] < margin:
+                        if i != j and i != c and G[j, i] < margin and (sen_on or prm[sen + i] == 0.0):
                             margin = G[j, i]
-                    if margin >= prm[P_H_ISO] and g[j] > best_g:
+                    # a sentinel (a change outside the bank) must be told from the bank's
+                    # hypotheses by more: they come first where the data cannot yet tell
+                    need = prm[P_H_ISO] * (SENTINEL_ISO if prm[sen + j] != 0.0 else 1.0)
+                    if margin >= need and g[j] > best_g:
                         best, best_g = j, g[j]
                     if margin > fall_m:
                         fall, fall_m = j, margin
                 if best < 0 and t - since >= prm[P_ISO_WAIT]:  # not isolated in time: the best separated one
                     best = fall
-                if best >= 0 and recent and vc >= h:
+                if best >= 0 and prm[sen + best] != 0.0:  # a sentinel: in no hypothesis
+                    sentinel = best
+                if best >= 0 and sentinel < 0 and not c_sen and recent and vc >= h:
                     # the model declared moments ago does not explain the data and another
                     # would replace it: none of them does (a change outside the bank), say so once
                     best = UNEXPLAINED
@@ -248,6 +267,7 @@ def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, ms, logdet, t, prm, e
         df[V_BB], df[V_BD], df[V_DD], df[V_K0] = vbb, vbd, vdd, vk0
         return NONE
     # a declaration: the event, then every statistic restarts
+    code = best
     if best == UNEXPLAINED:  # the model in force stays the bank's reference (and its size)
         ev[0], ev[1], ev[2] = c, v_on, vc
         di[UNEXPL] = 1
@@ -255,7 +275,7 @@ def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, ms, logdet, t, prm, e
         if was_unexplained:
             ev[0], ev[1], ev[2] = UNEXPLAINED, e_on[best], e[best]
         else:
-            ev[0], ev[1], ev[2] = c, onset[best], g[best]
+            ev[0], ev[1], ev[2] = UNEXPLAINED if c_sen else c, onset[best], g[best]
         dd0 = 0.0
         if ms > 0 and best != b:
             s = 0.0
@@ -273,6 +293,9 @@ def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, ms, logdet, t, prm, e
             bd0 += sz[0, best]
         di[ACTIVE] = best
         di[UNEXPL] = 0
+        if sentinel >= 0:  # declared as unexplained, the sentinel in force
+            di[UNEXPL] = 1
+            code = UNEXPLAINED
         df[FIT_DD], df[FIT_BD] = dd0, bd0
         df[SCALE] = min(max(-bd0 / dd0, prm[P_SCALE_LO]), prm[P_SCALE_HI]) if dd0 > 0.0 else 1.0
     g[:] = 0.0
@@ -284,4 +307,4 @@ def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, ms, logdet, t, prm, e
     df[V], df[V_ON], df[V_SINCE] = 0.0, t, math.inf
     df[V_BB], df[V_BD], df[V_DD], df[V_K0] = 0.0, 0.0, 0.0, 0.0
     df[DECLARED_AT] = t
-    return best
+    return code

@@ -387,6 +387,9 @@ class AugmentedModel:
     def default_hypotheses(self):
         return self.base.default_hypotheses()
 
+    def sentinel_hypotheses(self):
+        return tuple(getattr(self.base, "sentinel_hypotheses", tuple)())
+
     def digest(self) -> str:
         h = hashlib.sha256(self.base.digest().encode())
         h.update(json.dumps(self.terms, sort_keys=True).encode())

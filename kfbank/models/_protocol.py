@@ -22,6 +22,9 @@ Conventions (one shape per quantity):
 - optional ``scheduled = False``: the model has no operating-point schedule (one band).
 - optional ``operating_range = (lo, hi)``: where ``operating_point`` goes; the pipeline
   computes the gains of every band in it before the first sample (``Pipeline.prefill_gains``).
+- optional ``sentinel_hypotheses()`` -> hypotheses of changes outside any bank (the
+  turbofan: a step in either spool's acceleration, either sign): the pipeline runs them
+  beside the bank and declares ``unexplained`` when one fits best (``detect._cusum``).
 - optional ``dynamics_classes(p)`` -> (M,) int: rows of one class have the same
   prediction from the same state and input (their parameters differ only in what the
   outputs see); the compiled pipeline loop predicts such rows once (``dynamics_classes``

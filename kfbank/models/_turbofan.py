@@ -394,6 +394,15 @@ class Turbofan:
             hs.append(Hypothesis(f"health:{sc}:-2%", "health", sc, -2.0, "%"))
         return tuple(hs)
 
+    def sentinel_hypotheses(self) -> tuple[Hypothesis, ...]:
+        """Changes outside any bank of this engine, each a step in one spool's acceleration
+        (a power extraction or a bleed switched on, a rub: what ``kfbank msd`` names later),
+        of either sign: the pipeline runs them beside the bank, sized from the data (1 to
+        20 times these 50 rpm/s), and declares ``unexplained`` when one fits best (a health
+        direction sized down would otherwise absorb them)."""
+        return tuple(Hypothesis(f"unexplained:d({s})/dt:{tag}", "state_offset", s, sign * 50.0, "rpm/s")
+                     for s in ("N1", "N2") for sign, tag in ((1, "+"), (-1, "-")))
+
     def digest(self) -> str:
         """Digest of the model definition: data files, noise profile, sensor lag."""
         h = hashlib.sha256(self._raw_digest.encode())

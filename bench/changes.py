@@ -1,0 +1,110 @@
+"""Changes of other sizes and at other times than the bank's, on recordings of the
+independent stand (tests/independent_engine: another implementation of ENGINE.md, no
+kfbank code): is each declared once, as the right hypothesis (a sensor and its sign, the
+flowmeter and its sign, the health scaler)?
+
+Sets (75 s runs at 67 Hz, the change at a random time between 35 and 50 s, seeded):
+
+- random: changes of random kind, size and time (sensor biases of 2.5 to 12 sigma,
+  flowmeter biases of 0.25 to 2 % of take-off fuel flow, health changes of -1 to -4 %),
+  40 per seed, seeds 7, 8, 9 (quick: 10 of seed 7);
+- grid: every health scaler at -1, -1.5 and -3 %, flowmeter biases of +-0.5 and +-1 %
+  (quick: -1 % on every scaler);
+- large: sensor biases of 15, 25 and 40 sigma and of 2.5 sigma on each sensor, random
+  sign (quick: 40 sigma).
+
+A run counts as wrong unless it gives exactly one event, to the right hypothesis. The
+peer is the target: none wrong. Ends with one JSON line.
+"""
+import sys
+import time
+
+import numpy as np
+
+from _common import ROOT, args, emit, row
+
+sys.path.insert(0, str(ROOT / "tests"))  # the independent stand lives with the tests
+from independent_engine import stand_run  # noqa: E402
+
+from kfbank import Turbofan  # noqa: E402
+from kfbank._pipeline import Pipeline  # noqa: E402
+
+DT = 0.015
+TAKEOFF_WF = 2.877  # lbm/s, take-off fuel flow (the flowmeter hypotheses' 2 % is 0.0575)
+SIGMA = dict(N1=2.6, N2=7.3, P25=0.066, T25=1.5, Ps3=0.62, T3=3.0, T5=3.1, Fn=55.0)  # ENGINE.md noise
+SCALERS = ("fan_eta fan_flow booster_eta booster_flow hpc_eta hpc_flow hpt_eta hpt_flow lpt_eta "
+           "lpt_flow").split()
+
+
+def judge(engine, by_name, change, seed):
+    kind, target, size, t_on = change
+    us, ys = stand_run(75.0, DT, seed, change=change)
+    k = np.arange(len(us))
+    blk = Pipeline(engine, engine.default_hypotheses()).run(k, k * DT, us.reshape(-1, 1), ys)
+    got = [(d.to, round(d.t_detect - t_on, 2)) for _, d in blk.detections]
+    h = by_name.get(got[0][0]) if len(got) == 1 else None
+    ok = h is not None and h.target == target and np.sign(h.size) == np.sign(size)
+    return ok, got
+
+
+def random_changes(seed, n):
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        kind = str(rng.choice(["sensor", "flowmeter", "health"]))
+        if kind == "sensor":
+            tg = str(rng.choice(list(SIGMA)))
+            size = float(rng.choice([-1, 1]) * rng.uniform(2.5, 12) * SIGMA[tg])
+        elif kind == "flowmeter":
+            tg, size = "Wf", float(rng.choice([-1, 1]) * rng.uniform(0.25, 2.0) / 100 * TAKEOFF_WF)
+        else:
+            tg, size = str(rng.choice(SCALERS)), float(-rng.uniform(1.0, 4.0))
+        yield kind, tg, size, int(rng.integers(1, 10**6)), float(np.round(rng.uniform(35, 50), 2))
+
+
+def grid_changes(quick):
+    rng = np.random.default_rng(1)
+    cases = [("health", s, size) for size in ([-1.0] if quick else [-1.0, -1.5, -3.0]) for s in SCALERS]
+    cases += [] if quick else [("flowmeter", "Wf", p / 100 * TAKEOFF_WF) for p in (0.5, -0.5, 1.0, -1.0)]
+    for kind, tg, size in cases:
+        yield kind, tg, size, int(rng.integers(1, 10**6)), float(np.round(rng.uniform(35, 50), 2))
+
+
+def large_changes(quick):
+    rng = np.random.default_rng(3)
+    for k in ([40] if quick else [15, 25, 40, 2.5]):
+        for tg in SIGMA:
+            size = float(rng.choice([-1, 1]) * k * SIGMA[tg])
+            yield "sensor", tg, size, int(rng.integers(1, 10**6)), float(np.round(rng.uniform(35, 50), 2))
+
+
+def main():
+    a = args(__doc__)
+    engine = Turbofan()
+    by_name = {h.name: h for h in engine.default_hypotheses()}
+    print("changes of other sizes, independent stand" + (" (quick)" if a.quick else ""))
+    print(f"  {'figure':<44} {'kfbank':>22}   {'peer':<26} verdict")
+    t0 = time.time()
+    sets = {f"random seed {seed}": random_changes(seed, 10 if a.quick else 40)
+            for seed in ([7] if a.quick else [7, 8, 9])}
+    sets["grid"] = grid_changes(a.quick)
+    sets["large"] = large_changes(a.quick)
+    figures, wrong_all = {}, []
+    for name, changes in sets.items():
+        wrong = n = 0
+        for kind, tg, size, seed, t_on in changes:
+            ok, got = judge(engine, by_name, (kind, tg, size, t_on), seed)
+            n += 1
+            if not ok:
+                wrong += 1
+                wrong_all.append(f"{kind} {tg} {size:+.4g} at {t_on} s (seed {seed}): {got}")
+        figures[name] = {"runs": n, "wrong": wrong}
+        row(f"{name}: declared wrong", f"{wrong} of {n}", "target 0", "meets target" if wrong == 0
+            else "MISSES target")
+    for w in wrong_all:
+        print(f"    wrong: {w}")
+    print(f"  ({time.time() - t0:.0f} s)")
+    emit("changes", {"sets": figures, "wrong": wrong_all, "quick": a.quick})
+
+
+if __name__ == "__main__":
+    main()
