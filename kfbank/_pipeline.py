@@ -102,7 +102,11 @@ class Pipeline:
         # one fits best the change is declared unexplained
         hypotheses = tuple(hypotheses)
         sent = tuple(getattr(model, "sentinel_hypotheses", tuple)()) if self.config.sentinels else ()
+        # (not one the bank already holds: a change the user has modelled, e.g. the step
+        # `kfbank msd` found, is declared as that hypothesis, not as unexplained)
         names = {h.name for h in hypotheses}
+        held = {(h.kind, h.target, np.sign(h.size)) for h in hypotheses}
+        sent = tuple(h for h in sent if (h.kind, h.target, np.sign(h.size)) not in held or h.name in names)
         hypotheses += tuple(h for h in sent if h.name not in names)
         sent_names = {h.name for h in sent}
         self.bank = Bank(model, hypotheses, self.config.dt, self.config.bank)
