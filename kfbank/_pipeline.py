@@ -33,15 +33,14 @@ from .models._hypotheses import Hypothesis
 __all__ = ["Block", "Pipeline", "PipelineConfig", "PipelineResult"]
 
 # hypothesis kinds the detector sizes as alternatives, each within (lo, hi) times its
-# hypothesis' size: a sensor bias of any size is that fault; a health change from 0.75 to
-# twice the bank's (-1.5 % to -4 % where it holds -2 %; at its own size a -3.2 % HPC
-# efficiency change was isolated as the HPT's, a -3.7 % fan efficiency change as the
-# LPT's; from 0.9 up, 2 of 10 changes of -1.5 % were isolated as a Ps3 bias and as the fan's
-# efficiency, 5 of 10 of -1.25 %), not smaller: a health direction sized down absorbs
-# changes outside the bank (from 0.5, a -1 % change was isolated right in 19 of 20 runs,
-# but the hidden spool power extraction was declared an HPC efficiency change, then
-# unexplained). Flowmeter biases keep their sizes (a spool power extraction fits one
-# for about a second).
+# hypothesis' size: a sensor bias of any size is that fault; a health change from half to
+# twice the bank's (-1 % to -4 % where it holds -2 %: at its own size a -3.2 % HPC
+# efficiency change was isolated as the HPT's; from 0.9 up, 6 of 10 changes of -1 % were
+# isolated wrong); a flowmeter bias from 0.2 to 2 times (0.4 % to 4 % of take-off fuel flow;
+# at 2 % fixed, biases below about 0.65 % were taken for a T5 bias). Ranges this low need
+# the sentinels: a direction sized down absorbs changes outside the bank (with health from
+# 0.5 and no sentinels, the hidden spool power extraction was declared an HPC efficiency
+# change, then unexplained). docs/method.md, "Sizing the alternatives" and "Sentinels".
 SIZABLE = {"sensor_bias": (0.05, 20.0), "health": (0.5, 2.0), "input_bias": (0.2, 2.0)}
 SENTINEL_RANGE = (1.0, 20.0)  # the model's sentinels (changes outside the bank): from their own size up
 MAX_GAP = 10_000  # samples predicted across at most; a longer gap restarts the filters
