@@ -58,6 +58,17 @@ class PipelineConfig:
     bank: BankConfig = field(default_factory=BankConfig)
 
 
+def _sentinels(model, hypotheses: tuple[Hypothesis, ...]) -> tuple[Hypothesis, ...]:
+    """The model's sentinels for this bank: each one the bank holds by name (it runs as a
+    sentinel), and each one of a kind, target and sign the bank does not hold (a change the
+    user has modelled, e.g. the step `kfbank msd` found given as --hypotheses, is declared
+    as that hypothesis, not as unexplained)."""
+    names = {h.name for h in hypotheses}
+    held = {(h.kind, h.target, np.sign(h.size)) for h in hypotheses}
+    return tuple(h for h in getattr(model, "sentinel_hypotheses", tuple)()
+                 if h.name in names or (h.kind, h.target, np.sign(h.size)) not in held)
+
+
 class PipelineResult(NamedTuple):
     """record: the /bank record; detection: an event or None; status: "processed",
     "duplicate" or "late"; z: (m,) normalized innovations of the model in force."""
@@ -100,14 +111,10 @@ class Pipeline:
         # step in a spool's acceleration) run as the last filters of the bank, sized; when
         # one fits best the change is declared unexplained
         hypotheses = tuple(hypotheses)
-        sent = tuple(getattr(model, "sentinel_hypotheses", tuple)()) if self.config.sentinels else ()
-        # (not one the bank already holds: a change the user has modelled, e.g. the step
-        # `kfbank msd` found, is declared as that hypothesis, not as unexplained)
-        names = {h.name for h in hypotheses}
-        held = {(h.kind, h.target, np.sign(h.size)) for h in hypotheses}
-        sent = tuple(h for h in sent if (h.kind, h.target, np.sign(h.size)) not in held or h.name in names)
-        hypotheses += tuple(h for h in sent if h.name not in names)
+        sent = _sentinels(model, hypotheses) if self.config.sentinels else ()
         sent_names = {h.name for h in sent}
+        have = {h.name for h in hypotheses}
+        hypotheses += tuple(h for h in sent if h.name not in have)
         self.bank = Bank(model, hypotheses, self.config.dt, self.config.bank)
         is_sent = [h.name in sent_names for h in self.bank.hypotheses]
         self.detector = Detector(self.bank.names, self.config.dt,

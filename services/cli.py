@@ -72,7 +72,7 @@ def _cmd_replay(args) -> int:
     from .replay import replay, report_text
 
     rep = replay(args.file, hypotheses=args.hypotheses, false_alarms_per_hour=args.false_alarms_per_hour,
-                 rrd=args.rrd, model=args.model)
+                 rrd=args.rrd, model=args.model, sentinels=False if args.no_sentinels else None)
     if args.report:
         try:
             Path(args.report).write_text(json.dumps(rep, indent=1) + "\n")
@@ -89,7 +89,7 @@ def _node_config(args):
         args.config, stand=args.stand, listen=tuple(args.listen) if args.listen else None,
         connect=tuple(args.connect) if args.connect else None, record_dir=args.record, rerun=args.rerun,
         hypotheses=args.hypotheses, false_alarms_per_hour=args.false_alarms_per_hour, model=args.model,
-        multicast=True if args.multicast else None)
+        multicast=True if args.multicast else None, sentinels=False if args.no_sentinels else None)
 
 
 def _cmd_node(args) -> int:
@@ -197,6 +197,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--model", help=MODEL_HELP)
     s.add_argument("--false-alarms-per-hour", type=float, default=None,
                    help="false-alarm rate the threshold is set for (default: the recording node's, else 0.1/h)")
+    s.add_argument("--no-sentinels", action="store_true",
+                   help="do not run the model's sentinels (changes outside the bank are then declared as the "
+                        "closest hypothesis, not \"unexplained\"); default: as the recording node ran, else on")
     s.set_defaults(func=_cmd_replay)
 
     s = sub.add_parser("node", help="the long-running daemon: zenoh in, detections out, MCAP and Rerun")
@@ -209,6 +212,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--hypotheses", help="hypothesis file (.toml or .json)")
     s.add_argument("--model", help=MODEL_HELP)
     s.add_argument("--false-alarms-per-hour", type=float, help="false-alarm rate (default 0.1/h)")
+    s.add_argument("--no-sentinels", action="store_true",
+                   help="do not run the model's sentinels (changes outside the bank are then declared as the "
+                        "closest hypothesis, not \"unexplained\")")
     s.add_argument("--print-config", action="store_true", help="print the effective config and exit")
     s.set_defaults(func=_cmd_node)
 

@@ -7,6 +7,7 @@ connect = []
 multicast = false
 dt = 0.015
 false_alarms_per_hour = 0.1
+sentinels = true           # run the model's sentinels: changes outside the bank are declared "unexplained"
 hypotheses = ""            # file (.toml/.json); empty: the 29 of the reference engine
 model = ""                 # model file (kfbank msd's model.json); empty: the reference engine
 record_dir = "recordings/live"   # empty: no recording
@@ -41,6 +42,7 @@ class NodeConfig:
     multicast: bool = False
     dt: float = 0.015
     false_alarms_per_hour: float = 0.1
+    sentinels: bool = True
     hypotheses: str = ""
     model: str = ""
     record_dir: str = ""
@@ -58,6 +60,8 @@ class NodeConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
                 raise ConfigError(f"{name} must be a positive number, got {v!r}")
+        if not isinstance(self.sentinels, bool):
+            raise ConfigError(f"sentinels must be true or false, got {self.sentinels!r}")
         if not isinstance(self.queue_size, int) or self.queue_size < 1:
             raise ConfigError(f"queue_size must be a positive integer, got {self.queue_size!r}")
         for name in ("listen", "connect"):

@@ -50,7 +50,8 @@ class Node:
         self.engine = load_model(cfg.model) if cfg.model else Turbofan()
         self.hyps = load_hypotheses(cfg.hypotheses) if cfg.hypotheses else self.engine.default_hypotheses()
         self.pipe = Pipeline(self.engine, self.hyps,
-                             PipelineConfig(dt=cfg.dt, false_alarms_per_hour=cfg.false_alarms_per_hour),
+                             PipelineConfig(dt=cfg.dt, false_alarms_per_hour=cfg.false_alarms_per_hour,
+                                            sentinels=cfg.sentinels),
                              stand=cfg.stand)
         self.inputs = tuple(c.name for c in self.engine.inputs)
         self.outputs = tuple(c.name for c in self.engine.outputs)

@@ -27,12 +27,13 @@ __all__ = ["replay"]
 
 
 def _node_settings(path) -> dict:
-    """dt, false-alarm rate and hypotheses of the node that wrote a recording, if it did."""
+    """dt, false-alarm rate, sentinels and hypotheses of the node that wrote a recording, if it did."""
     meta = read_metadata(path).get("kfbank", {})
     if meta.get("source") != "kfbank node":
         return {}
     cfg = json.loads(meta.get("config", "{}"))
-    out = {"dt": cfg.get("dt"), "false_alarms_per_hour": cfg.get("false_alarms_per_hour")}
+    out = {"dt": cfg.get("dt"), "false_alarms_per_hour": cfg.get("false_alarms_per_hour"),
+           "sentinels": cfg.get("sentinels")}
     if "hypotheses" in meta:
         out["hypotheses"] = hypotheses_from_data(json.loads(meta["hypotheses"]), f"{path} metadata")
     return out
@@ -40,13 +41,14 @@ def _node_settings(path) -> dict:
 
 def replay(path: str | Path, *, hypotheses: str | Path | None = None, false_alarms_per_hour: float | None = None,
            dt: float | None = None, progress: bool | None = None, bank_sink=None, rrd: str | Path | None = None,
-           model: str | Path | None = None) -> dict:
+           model: str | Path | None = None, sentinels: bool | None = None) -> dict:
     """Replay a recording; returns the report ``{"detections": [...], "metrics": {...}}``.
 
     A recording written by ``kfbank node`` is replayed with that node's sample time,
-    false-alarm rate and hypotheses unless others are given, so replay reproduces the
-    node's detections. ``model``: a model file (``kfbank msd``'s model.json) instead of the
-    reference engine."""
+    false-alarm rate, sentinels and hypotheses unless others are given, so replay
+    reproduces the node's detections. ``model``: a model file (``kfbank msd``'s model.json)
+    instead of the reference engine. ``sentinels``: run the model's sentinels (changes
+    outside the bank declared "unexplained"; default on)."""
     engine = load_model(model) if model else Turbofan()
     node = _node_settings(path)
     if hypotheses:
@@ -56,6 +58,8 @@ def replay(path: str | Path, *, hypotheses: str | Path | None = None, false_alar
     if false_alarms_per_hour is None:
         false_alarms_per_hour = node.get("false_alarms_per_hour") or 0.1
     dt = dt if dt is not None else node.get("dt")
+    if sentinels is None:
+        sentinels = node.get("sentinels") is not False
     inputs = tuple(c.name for c in engine.inputs)
     outputs = tuple(c.name for c in engine.outputs)
     truth, rejects, n_raw, n = [], [], 0, 0
@@ -80,7 +84,7 @@ def replay(path: str | Path, *, hypotheses: str | Path | None = None, false_alar
                     continue  # the sample time is the median spacing of the first DT_SAMPLES
             if pipe is None and pending:
                 pipe, dash, bank_sink = _start(engine, hyps, pending, dt, false_alarms_per_hour, rrd, bank_sink,
-                                               outputs)
+                                               outputs, sentinels)
                 dt = pipe.config.dt
                 bar = Progress(f"replay {Path(path).name}", enabled=progress)
             for part in pending:
@@ -97,7 +101,7 @@ def replay(path: str | Path, *, hypotheses: str | Path | None = None, false_alar
         dash.close()
     metrics = {"samples": n, "rejected": len(rejects), "dt": dt, **pipe.counts,
                "threshold": pipe.detector.h, "false_alarm_rate_per_hour_set": false_alarms_per_hour,
-               "gains": pipe.gains}
+               "sentinels": sentinels, "gains": pipe.gains}
     if truth:
         metrics.update(evaluate(detections, truth, hyps, decoded.t_first, decoded.t_last))
     return {"detections": detections, "metrics": metrics, "hypotheses": list(pipe.bank.names),
@@ -170,7 +174,7 @@ class _decode_ahead:
         self._thread.join()
 
 
-def _start(engine, hyps, pending, dt, false_alarms_per_hour, rrd, bank_sink, outputs):
+def _start(engine, hyps, pending, dt, false_alarms_per_hour, rrd, bank_sink, outputs, sentinels):
     """The pipeline for a recording, its sample time (given, or the median spacing of the
     first samples) and stand from its first decoded blocks; the dashboard sink with
     ``rrd``. Returns (pipeline, dashboard or None, the bank sink)."""
@@ -179,7 +183,8 @@ def _start(engine, hyps, pending, dt, false_alarms_per_hour, rrd, bank_sink, out
         dts = np.sort(np.diff(ts))
         dt = round(float(dts[len(dts) // 2]), 9) if dts.size else 0.015
     stand = next((p.stand for p in pending if p.stand is not None), None)
-    pipe = Pipeline(engine, hyps, PipelineConfig(dt=dt, false_alarms_per_hour=false_alarms_per_hour), stand=stand)
+    pipe = Pipeline(engine, hyps, PipelineConfig(dt=dt, false_alarms_per_hour=false_alarms_per_hour,
+                                                 sentinels=sentinels), stand=stand)
     pipe.prefill_gains()  # every band's gains at once, before the first sample
     dash = None
     if rrd is not None:

@@ -9,7 +9,7 @@ import pytest
 from kfbank import ConfigError
 from kfbank.detect import Detector, threshold_for_rate
 
-from conftest import ROOT
+from conftest import ROOT, run_cli
 
 
 def test_threshold_from_a_false_alarm_rate():
@@ -107,11 +107,11 @@ def test_each_scenario_gives_the_right_events_in_time(name):
     rep = replay(ROOT / "recordings" / f"{name}.mcap")
     got = [(d["from"], d["to"]) for d in rep["detections"]]
     assert got == [(a, b) for a, b, _ in EXPECT[name]], rep["detections"]
+    # the threshold is the whole bank's: its 29 hypotheses and the engine's 4 sentinels
+    assert len(rep["hypotheses"]) == 33 and rep["metrics"]["sentinels"] is True
     for d, (_, _, t_true) in zip(rep["detections"], EXPECT[name]):
         assert 0 <= d["t_detect"] - t_true < 0.5, d  # a fraction of a second
         assert d["t_onset"] <= d["t_detect"] and d["delay_s"] == pytest.approx(d["t_detect"] - d["t_onset"])
-        # the threshold of the whole bank: its 29 hypotheses and the engine's 4 sentinels
-        assert len(rep["hypotheses"]) == 33
         assert d["threshold"] == pytest.approx(threshold_for_rate(0.1, 0.015, 33))
     m = rep["metrics"]
     assert m["processed"] == m["samples"] == 16001 or name == "nominal-cycle"
@@ -168,6 +168,31 @@ def test_a_change_outside_the_bank_is_declared_once_as_unexplained():
     d = rep["detections"][0]
     assert 0 <= d["t_detect"] - 47.31 < 3.0 and abs(d["t_onset"] - 47.31) < 0.2, d
     assert rep["metrics"]["isolated"] == 1 and rep["metrics"]["false_alarms"] == 0
+
+
+def test_without_sentinels_the_change_outside_the_bank_is_declared_as_a_hypothesis(tmp_path):
+    """`kfbank replay --no-sentinels`: the bank is the 29 without the model's sentinels, the
+    report says so, and the hidden power extraction is declared as the hypothesis closest
+    to it (an HPC efficiency change), not as unexplained; the node's config takes the same
+    switch."""
+    import json
+    import tomllib
+
+    r = run_cli("replay", str(ROOT / "recordings" / "hidden-power-extraction.mcap"), "--no-sentinels",
+                "--report", str(tmp_path / "r.json"), timeout=300)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((tmp_path / "r.json").read_text())
+    assert len(rep["hypotheses"]) == 29 and not any(n.startswith("unexplained") for n in rep["hypotheses"])
+    assert rep["metrics"]["sentinels"] is False
+    first = rep["detections"][0]
+    assert first["from"] == "nominal" and first["to"].startswith("health:"), rep["detections"]
+    assert rep["metrics"]["isolated"] == 0
+
+    r = run_cli("node", "--print-config", "--no-sentinels", timeout=120)
+    assert r.returncode == 0 and tomllib.loads(r.stdout)["sentinels"] is False, r.stderr
+    (tmp_path / "bad.toml").write_text('sentinels = "off"\n')
+    r = run_cli("node", "--config", str(tmp_path / "bad.toml"), timeout=120)
+    assert r.returncode == 2 and "sentinels must be true or false, got 'off'" in r.stderr, r.stderr
 
 
 def test_the_end_of_an_unexplained_change_is_declared():
