@@ -11,9 +11,13 @@ Sets (75 s runs at 67 Hz, the change at a random time between 35 and 50 s, seede
 - grid: every health scaler at -1, -1.5 and -3 %, flowmeter biases of +-0.5 and +-1 %
   (quick: -1 % on every scaler);
 - large: sensor biases of 15, 25 and 40 sigma and of 2.5 sigma on each sensor, random
-  sign (quick: 40 sigma).
+  sign (quick: 40 sigma);
+- spool: steps in d(N1)/dt and d(N2)/dt, outside the bank, of 40, 60, 100 and 150 rpm/s,
+  each sign (quick: 60 rpm/s), to be declared "unexplained" (the sentinels').
 
-A run counts as wrong unless it gives exactly one event, to the right hypothesis. The
+Sensor noise and take-off fuel flow are the reference engine's (`Turbofan.sensor_sigma`,
+`takeoff_fuel_flow`). A run counts as wrong unless it gives exactly one event, to the
+right hypothesis; the delays of the right ones are printed (median and largest). The
 peer is the target: none wrong. Ends with one JSON line.
 """
 import sys
@@ -30,18 +34,25 @@ from kfbank import Turbofan  # noqa: E402
 from kfbank._pipeline import Pipeline  # noqa: E402
 
 DT = 0.015
-TAKEOFF_WF = 2.877  # lbm/s, take-off fuel flow (the flowmeter hypotheses' 2 % is 0.0575)
-SIGMA = dict(N1=2.6, N2=7.3, P25=0.066, T25=1.5, Ps3=0.62, T3=3.0, T5=3.1, Fn=55.0)  # ENGINE.md noise
+TAKEOFF_WF = Turbofan().takeoff_fuel_flow  # lbm/s (the flowmeter hypotheses' 2 % is 2 % of it)
+SIGMA = Turbofan().sensor_sigma  # ENGINE.md's sensor noise, one sigma per output
 SCALERS = ("fan_eta fan_flow booster_eta booster_flow hpc_eta hpc_flow hpt_eta hpt_flow lpt_eta "
            "lpt_flow").split()
 
 
 def judge(engine, by_name, change, seed):
+    """(right, [(declared, delay s)]) for one run; kind "spool" is a step in the spool's
+    acceleration (target 0: N1, 1: N2), to be declared unexplained."""
     kind, target, size, t_on = change
-    us, ys = stand_run(75.0, DT, seed, change=change)
+    if kind == "spool":
+        us, ys = stand_run(75.0, DT, seed, effects=[("step", target, size, t_on)])
+    else:
+        us, ys = stand_run(75.0, DT, seed, change=change)
     k = np.arange(len(us))
     blk = Pipeline(engine, engine.default_hypotheses()).run(k, k * DT, us.reshape(-1, 1), ys)
     got = [(d.to, round(d.t_detect - t_on, 2)) for _, d in blk.detections]
+    if kind == "spool":
+        return [g for g, _ in got] == ["unexplained"], got
     h = by_name.get(got[0][0]) if len(got) == 1 else None
     ok = h is not None and h.target == target and np.sign(h.size) == np.sign(size)
     return ok, got
@@ -77,6 +88,15 @@ def large_changes(quick):
             yield "sensor", tg, size, int(rng.integers(1, 10**6)), float(np.round(rng.uniform(35, 50), 2))
 
 
+def spool_steps(quick):
+    rng = np.random.default_rng(5)
+    for size in ([60] if quick else [40, 60, 100, 150]):
+        for spool in (0, 1):
+            for sign in (1, -1):
+                yield "spool", spool, float(sign * size), int(rng.integers(1, 10**6)), float(
+                    np.round(rng.uniform(35, 50), 2))
+
+
 def main():
     a = args(__doc__)
     engine = Turbofan()
@@ -88,18 +108,25 @@ def main():
             for seed in ([7] if a.quick else [7, 8, 9])}
     sets["grid"] = grid_changes(a.quick)
     sets["large"] = large_changes(a.quick)
+    sets["spool"] = spool_steps(a.quick)
     figures, wrong_all = {}, []
     for name, changes in sets.items():
         wrong = n = 0
+        delays = []
         for kind, tg, size, seed, t_on in changes:
             ok, got = judge(engine, by_name, (kind, tg, size, t_on), seed)
             n += 1
-            if not ok:
+            if ok:
+                delays.append(got[0][1])
+            else:
                 wrong += 1
                 wrong_all.append(f"{kind} {tg} {size:+.4g} at {t_on} s (seed {seed}): {got}")
-        figures[name] = {"runs": n, "wrong": wrong}
+        figures[name] = {"runs": n, "wrong": wrong, "delay_s_median": float(np.median(delays)) if delays else None,
+                         "delay_s_max": max(delays, default=None)}
         row(f"{name}: declared wrong", f"{wrong} of {n}", "target 0", "meets target" if wrong == 0
             else "MISSES target")
+        if delays:
+            print(f"    delay of the right ones: median {np.median(delays):.2f} s, largest {max(delays):.2f} s")
     for w in wrong_all:
         print(f"    wrong: {w}")
     print(f"  ({time.time() - t0:.0f} s)")
