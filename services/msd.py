@@ -95,9 +95,15 @@ def run_msd(path, out_dir, *, alpha: float = 1e-6, criterion: str = "f", grid_s:
                          + (f" from {oe['t_change']:.2f} s" if oe.get("t_change") is not None else ""))
         la = e.get("look_alike")
         if la:
-            lines.append(f"  - closest look-alike: `{la['term']}` in `{la['equation']}` ({la['coefficient']:.4g} "
-                         f"{la['unit']}), fits worse by {la['delta_chi2']:.1f} in chi-square"
-                         + (" (the data hardly tell them apart)" if la["delta_chi2"] < 10 else ""))
+            head = (f"  - closest look-alike: `{la['term']}` in `{la['equation']}` ({la['coefficient']:.4g} "
+                    f"{la['unit']}), ")
+            if la.get("own_state_prior") is not None:
+                lines.append(head + f"fits better by {-la['delta_chi2']:.1f} in chi-square, less than the "
+                             f"{la['own_state_prior']:.1f} a polynomial in another state than the equation's own "
+                             "must win by (the data hardly tell them apart)")
+            else:
+                lines.append(head + f"fits worse by {la['delta_chi2']:.1f} in chi-square"
+                             + (" (the data hardly tell them apart)" if la["delta_chi2"] < 10 else ""))
     for nm in rep["not_in_model"]:
         lines += ["", f"Not written to `model.json`: `{nm['term']}` in `{nm['equation']}` ({nm['reason']})."]
     if found:

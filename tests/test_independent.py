@@ -94,7 +94,11 @@ def test_a_spool_step_outside_the_bank_is_declared_once_as_unexplained(tmp_path,
     ([("lag", "Ps3", 0.2)], 3, ("Ps3", "lag", 0.2, None)),  # a pressure line: no lag in the model
     ([("lag", "Wf", 0.12)], 6, ("Wf", "lag", 0.12, None)),  # the fuel burned lags the flowmeter's reading
     ([("scale", "N2", -0.004, 90.1)], 6, ("N2", "scale", -0.004, 90.1)),  # N2 reads 0.4 % low from 90.1 s
-])
+    # 30 rpm/s (N1 - 3500 rpm) / 1000 rpm (Wf - 1.2 lbm/s) / 0.5 lbm/s: N2*Wf fits better
+    # by 2.2 in chi-square, less than the own-state prior (msd OWN_STATE_PRIOR)
+    ([("poly", 0, lambda n1, n2, wf: 30.0 * (n1 - 3500.0) / 1000.0 * (wf - 1.2) / 0.5)], 2,
+     ("d(N1)/dt", "poly", 0.06, None, "N1*Wf")),
+], ids=["N1-step", "hpc-eta-ramp", "T3-lag", "Fn-drift", "Ps3-lag", "Wf-lag", "N2-scale", "N1xWf"])
 def test_msd_names_an_effect_hidden_in_an_independent_recording(tmp_path, effects, seed, want):
     """`kfbank msd` on an independent stand's recording (its own integrator, valve, noise
     and writer) with one effect the reference engine does not have: that effect alone,
@@ -114,7 +118,12 @@ def test_msd_names_an_effect_hidden_in_an_independent_recording(tmp_path, effect
     assert e["ci95"][0] <= want[2] <= e["ci95"][1], e
     if want[3] is not None:
         assert abs(e["t_change"] - want[3]) < 1.0, e
-    assert any(g["after"] < 0.8 * g["before"] for g in rep["gap"].values()), rep["gap"]
+    if len(want) > 4:
+        assert e["term"] == want[4], e
+    # a polynomial of the state is slow: the filter's innovations hardly show it (N1 2.93 ->
+    # 2.84, 2.6 being noise), the open-loop simulation does
+    pre = "output_error_" if want[1] == "poly" else ""
+    assert any(g[pre + "after"] < 0.8 * g[pre + "before"] for g in rep["gap"].values()), rep["gap"]
 
 
 @pytest.mark.parametrize("effects, ratio, want", [

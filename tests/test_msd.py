@@ -780,3 +780,21 @@ def test_the_augmented_model_closes_the_loop_as_a_model(tmp_path):
     # the base model: where the missing term grows, a look-alike health change, then (the
     # data fitting it no better) unexplained
     assert base_rep["detections"] and base_rep["detections"][-1]["to"] == "unexplained", base_rep["detections"]
+
+
+def test_the_own_state_prior_counts_state_equations_whose_polynomial_uses_another_state_only():
+    """A polynomial in d(N1)/dt in N2 (and Wf) but not N1 carries the own-state prior once;
+    one in N1, one in an input alone and an output's polynomial carry none."""
+    from collections import namedtuple
+
+    from kfbank.msd._gap import OWN_STATE_PRIOR, _poly_prior
+
+    C = namedtuple("C", "kind equation poly")
+    states = ("N1", "N2", "T25_sensed")
+    cross = [C("poly", "d(N1)/dt", (("N2", 1), ("Wf", 1))), C("poly", "d(N1)/dt", (("N2", 1),)),
+             C("poly", "d(N1)/dt", (("Wf", 1),))]
+    assert _poly_prior(cross, states) == pytest.approx(OWN_STATE_PRIOR) and OWN_STATE_PRIOR == pytest.approx(5.99, abs=0.01)
+    assert _poly_prior(cross + [C("poly", "d(N1)/dt", (("N1", 1),))], states) == 0.0
+    assert _poly_prior([C("poly", "d(N2)/dt", (("Wf", 2),)), C("poly", "T5", (("N1", 1),)),
+                        C("step", "d(N2)/dt", ())], states) == 0.0
+    assert _poly_prior(cross + [C("poly", "d(N2)/dt", (("N1", 2),))], states) == pytest.approx(2 * OWN_STATE_PRIOR)

@@ -503,6 +503,31 @@ def _poly_families(cands, n_known) -> tuple[tuple[int, ...], ...]:
     return tuple(fams)
 
 
+# A spool's acceleration is first a function of its own speed: where the data hardly tell
+# a polynomial in the equation's own state from the same polynomial in another state (on an
+# operating line N1 and N2 move together: an independent stand's N1*Wf in d(N1)/dt was named
+# N2*Wf, which fitted better by 2.2 in chi-square), the own state's is named. Prior odds of
+# 20 to 1, in chi-square units (twice the log-likelihood ratio): the cross-state family must
+# fit better by more than this to be named.
+OWN_STATE_PRIOR = 2.0 * math.log(20.0)
+
+
+def _state_of(equation: str) -> str | None:
+    """X for a state equation "d(X)/dt", else None."""
+    return equation[2:-4] if equation.startswith("d(") and equation.endswith(")/dt") else None
+
+
+def _poly_prior(cands, states) -> float:
+    """OWN_STATE_PRIOR for each state equation whose polynomial terms among ``cands`` use
+    another state (of ``states``) and not the equation's own."""
+    used: dict[str, set] = {}
+    for c in cands:
+        if c.kind == "poly" and _state_of(c.equation) is not None:
+            used.setdefault(c.equation, set()).update(v for v, _ in c.poly)
+    return OWN_STATE_PRIOR * sum(1 for eq, vs in used.items()
+                                 if _state_of(eq) not in vs and vs & (set(states) - {_state_of(eq)}))
+
+
 def _segments(valid, k_fit, k_start=0):
     """(fit, validation) sample masks: the valid samples from ``k_start`` to ``k_fit``,
     and from ``k_fit`` on."""
@@ -1080,8 +1105,13 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
     polish = max_polish
     exact_done = False
     swap_budget = max_swaps
-    trial = None  # (found terms before an exchange, their filter's RSS + f_crit per term, the exchange, polish steps left)
+    trial = None  # (found terms before an exchange, their filter's RSS + f_crit per term + the
+    # own-state prior, the exchange, polish steps left)
     refused: set = set()
+    states = tuple(c.name for c in model.states)
+
+    def prior(kn):  # the own-state prior's cost of the found polynomials (OWN_STATE_PRIOR)
+        return _poly_prior([c for c, _ in kn], states)
     while known:
         kx = _Known(model, known, t, dt, y)
         bank, bidx, A, G, H, K, W, w, xs, valid = _run_filter(model, t, u, y, dt, kx)
@@ -1097,7 +1127,7 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
         coefs = np.array([th for _, th in known]) + corr
         if trial is not None:  # an exchange is kept only if the filter fits better with it
             prev_known, prev_score, key, tries = trial
-            if ww2 + f_crit * len(cs) < prev_score:
+            if ww2 + f_crit * len(cs) + prior(known) < prev_score:
                 trial = None
             elif tries > 0:  # its coefficients once more first (they were linearized)
                 trial = (prev_known, prev_score, key, tries - 1)
@@ -1127,7 +1157,7 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
                 sw = _swap(known, library, XtXs, Xtws, wtws, args, sigs, w, fit, grid_s, refused)
                 if sw is not None:
                     swap_budget -= 1
-                    trial = (known, ww2 - float(corr @ Xw2) + f_crit * len(known), sw[1], 1)
+                    trial = (known, ww2 - float(corr @ Xw2) + f_crit * len(known) + prior(known), sw[1], 1)
                     known = sw[0]
                     polish = max(polish, 2)
                     continue
@@ -1141,7 +1171,7 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
             known.pop(worst)
             exact_done = False
             continue
-        looks, better, poly_swaps = _look_alikes(known, library + excluded, args, sigs, w, fit, grid_s)
+        looks, better, poly_swaps = _look_alikes(known, library + excluded, args, sigs, w, fit, grid_s, states)
         better = {i: v for i, v in better.items()
                   if (id(cs[i]), id(v[0])) not in refused and (v[0].equation, v[0].kind) not in exclude}
         if better and swap_budget > 0:  # a rival that fits better once refined: the exchange, on trial
@@ -1150,7 +1180,7 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
             _set_shape(cj, shape, sigs)
             others = [kc for k, kc in enumerate(known) if k != i]
             swap_budget -= 1
-            trial = (known, _rss(w, fit, ar) + f_crit * len(known), (id(cs[i]), id(cj)), 1)
+            trial = (known, _rss(w, fit, ar) + f_crit * len(known) + prior(known), (id(cs[i]), id(cj)), 1)
             known = [(c, th_c + float(b[k])) for k, (c, th_c) in enumerate(others)] + [(cj, float(b[-1]))]
             exact_done = False
             polish = max(polish, 2)
@@ -1165,7 +1195,7 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
             _, fam, I, b = pswaps[eq]
             others = [kc for k, kc in enumerate(known) if k not in I]
             swap_budget -= 1
-            trial = (known, _rss(w, fit, ar) + f_crit * len(known), (eq, fam), 1)
+            trial = (known, _rss(w, fit, ar) + f_crit * len(known) + prior(known), (eq, fam), 1)
             known = ([(c, th_c + float(b[k])) for k, (c, th_c) in enumerate(others)]
                      + [(library[j], float(b[len(others) + q])) for q, j in enumerate(fam)])
             exact_done = False
@@ -1548,7 +1578,7 @@ def _refine_tau(c: _Cand, rss, grid_s: float, sigs=None) -> None:
     c.tau = float(r.x)
 
 
-def _look_alikes(known, library, args, sigs, w, fit, grid_s):
+def _look_alikes(known, library, args, sigs, w, fit, grid_s, states=()):
     """For each found term, the single candidate that would best take its place (its
     change time or knots refined; for a polynomial, the best other polynomial family,
     ``_poly_look_alikes``) and how much worse the data say it fits:
@@ -1562,7 +1592,7 @@ def _look_alikes(known, library, args, sigs, w, fit, grid_s):
     XtX, Xtw, wtw, _ = signatures(*args, *_pack(cs + library), sigs, w, fit)
     rss_keep, rivals = _best_rivals(known, library, XtX, Xtw, wtw)
     out, better = {}, {}
-    polys, poly_swaps = _poly_look_alikes(known, library, XtX, Xtw, wtw)
+    polys, poly_swaps = _poly_look_alikes(known, library, XtX, Xtw, wtw, states)
     for i, (c, _) in enumerate(known):
         if c.kind == "poly" and c.equation in polys:
             out[i] = polys[c.equation]
@@ -1578,7 +1608,7 @@ def _look_alikes(known, library, args, sigs, w, fit, grid_s):
     return out, better, poly_swaps
 
 
-def _poly_look_alikes(known, library, XtX, Xtw, wtw):
+def _poly_look_alikes(known, library, XtX, Xtw, wtw, states=()):
     """For each equation's found polynomial, the other polynomial family of the library in
     that equation (a term with its lower orders, ``_poly_families``) that would best take
     its place on the final run, and ``delta_chi2``, how much worse it fits: removing the
@@ -1586,9 +1616,11 @@ def _poly_look_alikes(known, library, XtX, Xtw, wtw):
     family is fitted to that with the other found terms. ``XtX``, ``Xtw``: cross products
     over the found terms followed by the library. An N1^3 and an N2^2 move together on an
     operating line: a few units of chi-square say the data hardly tell them apart.
-    Returns ({equation: look-alike}, {equation: (delta_chi2, the rival family as library
-    indices, the found polynomial's term indices, the others' corrections and the
-    rival's coefficients)})."""
+    The exchange offered is the family best by delta_chi2 plus its own-state prior
+    (``OWN_STATE_PRIOR``, ``_poly_prior``; the look-alike reported is the best fitting one).
+    Returns ({equation: look-alike}, {equation: (delta_chi2 plus the change of the prior,
+    the rival family as library indices, the found polynomial's term indices, the others'
+    corrections and the rival's coefficients)})."""
     nk = len(known)
     theta = np.array([th for _, th in known])
     rss_keep = wtw - float(np.linalg.solve(XtX[:nk, :nk], Xtw[:nk]) @ Xtw[:nk])
@@ -1600,7 +1632,8 @@ def _poly_look_alikes(known, library, XtX, Xtw, wtw):
         S = [k for k in range(nk) if k not in I]
         y_c = Xtw + XtX[:, I] @ theta[I]
         y_y = wtw + 2.0 * float(theta[I] @ Xtw[I]) + float(theta[I] @ XtX[np.ix_(I, I)] @ theta[I])
-        best = None
+        best = swap = None
+        cost = _poly_prior([known[i][0] for i in I], states)
         for fam in fams:
             if library[fam[0] - nk].equation != eq or found <= {tuple(sorted(library[j - nk].poly)) for j in fam}:
                 continue  # another equation's, or the found polynomial itself or one containing it
@@ -1612,14 +1645,20 @@ def _poly_look_alikes(known, library, XtX, Xtw, wtw):
             r = y_y - float(b @ y_c[idx])
             if best is None or r < best[0]:
                 best = (r, fam, b)
+            rp = r + _poly_prior([library[j - nk] for j in fam], states) - cost
+            if swap is None or rp < swap[0]:
+                swap = (rp, fam, b)
         if best is not None:
+            rp, fam, b = swap
+            swaps[eq] = (float(rp - rss_keep), tuple(j - nk for j in fam), I, b)
             r, fam, b = best
-            swaps[eq] = (float(r - rss_keep), tuple(j - nk for j in fam), I, b)
             cs = [library[j - nk] for j in fam]
             top = _poly_effects(cs, b[len(S):], np.zeros((len(cs), len(cs))))
             out[eq] = {"equation": eq, "kind": "poly", "term": " + ".join(e.term for e in top),
                        "coefficient": top[0].coefficient, "unit": top[0].unit, "t_change": None,
                        "expression": top[0].expression, "delta_chi2": float(r - rss_keep)}
+            if r < rss_keep and cost == 0.0 and _poly_prior(cs, states) > 0.0:
+                out[eq]["own_state_prior"] = OWN_STATE_PRIOR  # it fits better, by less than the prior
     return out, swaps
 
 
