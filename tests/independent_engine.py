@@ -74,7 +74,7 @@ def _health(name):
     return np.array([p["L"]["N1"], p["L"]["N2"]]), np.array([p["M"].get(o, 0.0) for o in OUT])
 
 
-def stand_run(T, dt, seed, change=None, effects=()):
+def stand_run(T, dt, seed, change=None, effects=(), profile=None):
     """A stand run of T seconds as another implementation of ENGINE.md would make it:
     dwell levels of fuel flow with a small excitation, the fuel valve (lag 0.1 s, rate
     limit 2.25 lbm/s^2) by Euler, the engine by the explicit midpoint rule on 5 substeps,
@@ -92,6 +92,8 @@ def stand_run(T, dt, seed, change=None, effects=()):
     ("wander", output, phi, ratio) adds coloured noise to the reading: AR(1) with
     coefficient phi, its standard deviation ratio times the sensor's white noise (its own
     random stream: the other effects' noise is as without it).
+    profile: the fuel command as breakpoints [(t s, lbm/s), ...], linear between them
+    (a slam: two breakpoints 0.05 s apart), instead of random dwell levels.
     Returns (Wf measured (K,), y (K, 8))."""
     rng = np.random.default_rng(seed)
     eng = IndependentEngine()
@@ -101,7 +103,10 @@ def stand_run(T, dt, seed, change=None, effects=()):
         levels.append((t0, rng.uniform(0.4, 1.6)))
         t0 += rng.uniform(12.0, 30.0)
     t = np.arange(K) * dt
-    cmd = np.array([[w for (ta, w) in levels if ta <= tk][-1] for tk in t])
+    if profile is not None:
+        cmd = np.interp(t, [a for a, _ in profile], [b for _, b in profile])
+    else:
+        cmd = np.array([[w for (ta, w) in levels if ta <= tk][-1] for tk in t])
     cmd += 0.02 * np.sin(2 * np.pi * 0.31 * t) + 0.015 * np.sin(2 * np.pi * 1.7 * t)
     kind, target, size, t_on = change if change else (None, None, 0.0, np.inf)
     L, Mh = _health(target) if kind == "health" else (np.zeros(2), np.zeros(8))

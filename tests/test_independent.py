@@ -27,6 +27,47 @@ def test_no_false_alarm_on_independent_nominal_running(tmp_path):
     assert rep["detections"] == []
 
 
+# ENGINE.md's test cycle, written out here (the stand shares no code with kfbank): idle
+# (0.32 lbm/s), a slam to take-off (2.866 lbm/s) at 30 s, the take-off hold, a chop to idle
+# at 120 s, then steps between power levels; a slam or chop moves the command in 0.05 s,
+# the stand's fuel valve follows at its rate limit
+CYCLE = [(0, 0.32), (30, 0.32), (30.05, 2.866), (120, 2.866), (120.05, 0.32), (150, 0.32), (152, 1.258),
+         (210, 1.258), (212, 1.705), (270, 1.705), (272, 2.092), (330, 2.092), (332, 2.561), (390, 2.561),
+         (392, 2.2), (450, 2.2), (452, 1.522), (510, 1.522), (512, 0.857), (570, 0.857), (572, 0.505),
+         (620, 0.505), (622, 0.32), (660, 0.32)]
+
+
+def test_no_false_alarm_over_the_test_cycle_with_slams_and_take_off(tmp_path):
+    """The whole 11 min cycle, idle to take-off and back (the other stand runs dwell levels
+    below 60 % of take-off fuel flow): no event."""
+    us, ys = stand_run(660.0, DT, seed=31, profile=CYCLE)
+    rep = _replay(tmp_path, us, ys, "cycle")
+    assert rep["metrics"]["processed"] == len(us)
+    assert rep["detections"] == []
+
+
+@pytest.mark.parametrize("change, target, sign, seed", [
+    (("health", "hpc_eta", -1.5, 31.0), "hpc_eta", -1, 701),  # during the slam to take-off
+    (("sensor", "Ps3", 3.72, 120.3), "Ps3", +1, 702),  # +6 sigma during the chop to idle
+    (("flowmeter", "Wf", 0.03, 30.2), "Wf", +1, 703),  # 1 % of take-off fuel flow, at the slam's start
+])
+def test_a_change_during_a_slam_or_chop_is_declared_once_right(tmp_path, change, target, sign, seed):
+    us, ys = stand_run(200.0, DT, seed=seed, change=change, profile=[p for p in CYCLE if p[0] <= 200])
+    rep = _replay(tmp_path, us, ys, "slam")
+    by = {h["name"]: h for h in _bank_hypotheses()}
+    assert len(rep["detections"]) == 1, rep["detections"]
+    d = rep["detections"][0]
+    h = by[d["to"]]
+    assert (h["target"], np.sign(h["size"])) == (target, sign), d
+    assert 0.0 <= d["t_detect"] - change[3] < 1.0, d
+
+
+def _bank_hypotheses():
+    from kfbank import Turbofan
+
+    return [{"name": h.name, "target": h.target, "size": h.size} for h in Turbofan().default_hypotheses()]
+
+
 @pytest.mark.parametrize("change, kind, target, sign, seed", [
     (("sensor", "T3", 12.0, 37.31), "sensor_bias", "T3", +1, 202),  # +4 sigma (the bank holds 5)
     (("sensor", "N2", -22.0, 41.77), "sensor_bias", "N2", -1, 202),  # -3 sigma
