@@ -43,10 +43,11 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
               x, band, u_prev, params, dt, mean_hold, width, hyst,
               slot_of, b_lo, K, W, logdet, sd, pidx, pms,
               di, df, g, onset, post, G, e, e_on, sz, prm,
-              ctr, resync, max_gap, dyn,
+              ctr, resync, resync_after, max_gap, dyn, zrun,
               keep, r_ll, r_nis, r_z, r_g, r_post, r_f, r_act, status, ev, need):
     """Samples k0 .. len(seqs) - 1; dyn (M,): the rows' dynamics classes (rows of a
-    class advance alike from the same state and input). Returns (k, code): DONE
+    class advance alike from the same state and input); zrun (M,): samples each row's
+    CUSUM has stayed at 0 (a row is resynced once that reaches resync_after). Returns (k, code): DONE
     (k = len), MISS at sample k (need = [pattern, band of every filter]), EVENT after
     sample k - 1 (ev filled),
     RESTART at sample k. State arrays are updated in place; ev (4,) = the detector's
@@ -180,9 +181,11 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
             ctr[_DROP] += 1
         code = advance(di, df, g, onset, post, G, e, e_on, sz, ll, wf, ms, ld, ts[k], prm, ev, lle)
         c = di[ACTIVE]
+        for q in range(M):
+            zrun[q] = zrun[q] + 1 if g[q] == 0.0 else 0
         if resync:  # restart every alternative whose CUSUM restarted from the model in force
             for q in range(M):  # (not the base model while another is in force: it sizes that one)
-                if q != c and g[q] == 0.0 and (q != base or c == base):
+                if q != c and zrun[q] >= resync_after and (q != base or c == base):
                     x[q, :] = x[c, :]
         ctr[C_LAST] = s
         ctr[_PROC] += 1

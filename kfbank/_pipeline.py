@@ -44,6 +44,11 @@ __all__ = ["Block", "Pipeline", "PipelineConfig", "PipelineResult"]
 SIZABLE = {"sensor_bias": (0.05, 20.0), "health": (0.5, 2.0), "input_bias": (0.2, 2.0)}
 SENTINEL_RANGE = (1.0, 20.0)  # the model's sentinels (changes outside the bank): from their own size up
 MAX_GAP = 10_000  # samples predicted across at most; a longer gap restarts the filters
+# an alternative is restarted from the model in force once its CUSUM has stayed at 0 for
+# this many samples in a row (see Pipeline._resync; at 1, a restart by noise one sample after
+# an HPC efficiency change misaligned its filter, and 2 of 30 such changes at 1.25 lbm/s
+# were isolated as the HPT's; at 2: 0 of 30)
+RESYNC_AFTER = 2
 STATUS = {F.S_PROCESSED: "processed", F.S_DUPLICATE: "duplicate", F.S_LATE: "late", F.S_STARTED: "processed"}
 
 
@@ -143,6 +148,7 @@ class Pipeline:
         self._ctr[F.C_LAST] = -1
         self._ev = np.zeros(4)
         self._need = np.zeros(1 + self.bank.M, np.int64)
+        self._zrun = np.full(self.bank.M, RESYNC_AFTER, np.int64)  # samples each CUSUM has stayed at 0
         self._solved_in_stream = 0  # gain-table entries the compiled loop stopped for (see ``gains``)
 
     def warm_up(self) -> None:
@@ -312,7 +318,7 @@ class Pipeline:
             self._tb, self.bank._scheduled, blk.seq, blk.t, blk.U, blk.Y, k,
             bs.x, bs.band, bs.u, self.bank.params, self.bank.dt, self.bank._mean_hold, cfg.band_width, cfg.hysteresis,
             tab.slot_of, tab.b_lo, tab.K, tab.W, tab.logdet, tab.sd, tab.pidx, tab.pms,
-            *self._det, self._prm, self._ctr, self.config.resync, MAX_GAP, self._dyn,
+            *self._det, self._prm, self._ctr, self.config.resync, RESYNC_AFTER, MAX_GAP, self._dyn, self._zrun,
             keep, blk.ll, blk.nis, blk.z, blk.g, blk.post, blk.f, blk.act, blk.status, self._ev, self._need)
         if code == F.MISS:  # solve the missing gains, redo the sample
             before = tab.used
@@ -346,6 +352,7 @@ class Pipeline:
         bs, out = self.bank.step(bs, u, y, mask)
         code = DK.detector_advance(*self._det, out.ll, np.ascontiguousarray(out.w), out.logdet, float(blk.t[k]),
                                    self._prm, self._ev)
+        self._zrun = np.where(self._det[2] == 0.0, self._zrun + 1, 0)
         if self.config.resync:
             bs = self._resync(bs)
         self._bs = bs
@@ -364,13 +371,15 @@ class Pipeline:
         hypothesizes a change from now on, so it starts where the in-force filter is,
         instead of from the biased estimate its wrong model carried so far (which would
         make it lose evidence to a static look-alike for a spool time constant after a
-        real change). Not the base model while another one is in force: the detector sizes
+        real change). Once the CUSUM has stayed at 0 for ``RESYNC_AFTER`` samples: a restart
+        by noise just after a change would otherwise throw away the alignment of the true
+        hypothesis' filter with it. Not the base model while another one is in force: the detector sizes
         the model in force from the difference of its innovations and the base filter's
         (``detect._cusum``), which holds for the base filter's own trajectory; a base filter
         restarted from the in-force estimate every sample would make a health change of
         another size than its hypothesis' look unexplained."""
         c = int(self._det[0][DK.ACTIVE])
-        sel = self._det[2] == 0.0
+        sel = self._zrun >= RESYNC_AFTER
         sel[c] = False
         base = int(self._prm[DK.P_BASE])
         if c != base:
