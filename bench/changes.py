@@ -34,8 +34,9 @@ from kfbank import Turbofan  # noqa: E402
 from kfbank._pipeline import Pipeline  # noqa: E402
 
 DT = 0.015
-TAKEOFF_WF = Turbofan().takeoff_fuel_flow  # lbm/s (the flowmeter hypotheses' 2 % is 2 % of it)
-SIGMA = Turbofan().sensor_sigma  # ENGINE.md's sensor noise, one sigma per output
+ENGINE = Turbofan()
+TAKEOFF_WF = ENGINE.takeoff_fuel_flow  # lbm/s (the flowmeter hypotheses' 2 % is 2 % of it)
+SIGMA = ENGINE.sensor_sigma  # ENGINE.md's sensor noise, one sigma per output
 SCALERS = ("fan_eta fan_flow booster_eta booster_flow hpc_eta hpc_flow hpt_eta hpt_flow lpt_eta "
            "lpt_flow").split()
 
@@ -99,7 +100,7 @@ def spool_steps(quick):
 
 def main():
     a = args(__doc__)
-    engine = Turbofan()
+    engine = ENGINE
     by_name = {h.name: h for h in engine.default_hypotheses()}
     print("changes of other sizes, independent stand" + (" (quick)" if a.quick else ""))
     print(f"  {'figure':<44} {'kfbank':>22}   {'peer':<26} verdict")

@@ -27,7 +27,7 @@ from .bank._kernels import cg_rows, hold_into, next_band_into, z_row
 from .detect._kernels import ACTIVE, NONE, P_BASE, SCALE, UNEXPL, V, advance
 from .models._compiled import h_into, op_into, predict_into, scratch_for
 
-__all__ = ["DONE", "EVENT", "MISS", "RESTART", "run_block", "C_LAST", "COUNTS"]
+__all__ = ["DONE", "EVENT", "MISS", "RESTART", "resync_rows", "run_block", "C_LAST", "COUNTS"]
 
 DONE, MISS, EVENT, RESTART = 0, 1, 2, 3
 # per-sample status
@@ -36,6 +36,22 @@ S_PROCESSED, S_DUPLICATE, S_LATE, S_SKIPPED, S_STARTED = 0, 1, 2, 3, 4  # starte
 C_LAST = 0
 COUNTS = ("processed", "duplicates", "late", "gaps", "gap_samples", "dropouts", "restarts", "detections")
 _PROC, _DUP, _LATE, _GAPS, _GAPN, _DROP, _RESTART, _DET = range(1, 9)
+
+
+@njit(cache=True, nogil=True)
+def resync_rows(g, zrun, c, base, resync_after, resync, sel):
+    """The resync rule, after the detector's step (the compiled loop and ``Pipeline``'s step
+    path both call it): zrun (M,) counts the samples each row's CUSUM g has stayed at 0;
+    with ``resync``, sel (M,) is set to the rows to restart from the model in force c,
+    those whose count has reached resync_after, not c itself, and not the base model while
+    another is in force (the detector sizes that one from the base filter's own
+    trajectory). Returns whether any row is selected."""
+    any_ = False
+    for q in range(g.shape[0]):
+        zrun[q] = zrun[q] + 1 if g[q] == 0.0 else 0
+        sel[q] = resync and q != c and zrun[q] >= resync_after and (q != base or c == base)
+        any_ = any_ or sel[q]
+    return any_
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -77,6 +93,7 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
     nu_s = np.empty(m)
     scratch = scratch_for(tb)
     base = int(prm[P_BASE])
+    sel = np.zeros(M, np.bool_)
     xu = np.empty((M, n))  # the distinct rows of a prediction (see below)
     xpu = np.empty((M, n))
     pu = np.empty_like(params)
@@ -181,11 +198,9 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
             ctr[_DROP] += 1
         code = advance(di, df, g, onset, post, G, e, e_on, sz, ll, wf, ms, ld, ts[k], prm, ev, lle)
         c = di[ACTIVE]
-        for q in range(M):
-            zrun[q] = zrun[q] + 1 if g[q] == 0.0 else 0
-        if resync:  # restart every alternative whose CUSUM restarted from the model in force
-            for q in range(M):  # (not the base model while another is in force: it sizes that one)
-                if q != c and zrun[q] >= resync_after and (q != base or c == base):
+        if resync_rows(g, zrun, c, base, resync_after, resync, sel):
+            for q in range(M):
+                if sel[q]:
                     x[q, :] = x[c, :]
         ctr[C_LAST] = s
         ctr[_PROC] += 1

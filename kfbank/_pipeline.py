@@ -63,15 +63,19 @@ class PipelineConfig:
     bank: BankConfig = field(default_factory=BankConfig)
 
 
-def _sentinels(model, hypotheses: tuple[Hypothesis, ...]) -> tuple[Hypothesis, ...]:
-    """The model's sentinels for this bank: each one the bank holds by name (it runs as a
-    sentinel), and each one of a kind, target and sign the bank does not hold (a change the
-    user has modelled, e.g. the step `kfbank msd` found given as --hypotheses, is declared
-    as that hypothesis, not as unexplained)."""
+def _with_sentinels(model, hypotheses: tuple[Hypothesis, ...]) -> tuple[tuple[Hypothesis, ...], list[bool]]:
+    """The bank's hypotheses followed by the model's sentinels it does not hold, and which
+    of them run as sentinels: each sentinel the bank holds by name (it runs as one), and
+    each one of a kind, target and sign the bank does not hold (a change the user has
+    modelled, e.g. the step `kfbank msd` found given as --hypotheses, is declared as that
+    hypothesis, not as unexplained)."""
     names = {h.name for h in hypotheses}
     held = {(h.kind, h.target, np.sign(h.size)) for h in hypotheses}
-    return tuple(h for h in getattr(model, "sentinel_hypotheses", tuple)()
-                 if h.name in names or (h.kind, h.target, np.sign(h.size)) not in held)
+    sent = [h for h in getattr(model, "sentinel_hypotheses", tuple)()
+            if h.name in names or (h.kind, h.target, np.sign(h.size)) not in held]
+    is_sent = {h.name for h in sent}
+    out = hypotheses + tuple(h for h in sent if h.name not in names)
+    return out, [h.name in is_sent for h in out]
 
 
 class PipelineResult(NamedTuple):
@@ -116,12 +120,11 @@ class Pipeline:
         # step in a spool's acceleration) run as the last filters of the bank, sized; when
         # one fits best the change is declared unexplained
         hypotheses = tuple(hypotheses)
-        sent = _sentinels(model, hypotheses) if self.config.sentinels else ()
-        sent_names = {h.name for h in sent}
-        have = {h.name for h in hypotheses}
-        hypotheses += tuple(h for h in sent if h.name not in have)
+        if self.config.sentinels:
+            hypotheses, is_sent = _with_sentinels(model, hypotheses)
+        else:
+            is_sent = [False] * len(hypotheses)
         self.bank = Bank(model, hypotheses, self.config.dt, self.config.bank)
-        is_sent = [h.name in sent_names for h in self.bank.hypotheses]
         self.detector = Detector(self.bank.names, self.config.dt,
                                  false_alarms_per_hour=self.config.false_alarms_per_hour,
                                  initial=self.config.initial, stand=stand, settle_s=self.config.settle_s,
@@ -352,9 +355,7 @@ class Pipeline:
         bs, out = self.bank.step(bs, u, y, mask)
         code = DK.detector_advance(*self._det, out.ll, np.ascontiguousarray(out.w), out.logdet, float(blk.t[k]),
                                    self._prm, self._ev)
-        self._zrun = np.where(self._det[2] == 0.0, self._zrun + 1, 0)
-        if self.config.resync:
-            bs = self._resync(bs)
+        bs = self._resync(bs)
         self._bs = bs
         self._ctr[F.C_LAST] = s
         self._count("processed")
@@ -377,14 +378,13 @@ class Pipeline:
         the model in force from the difference of its innovations and the base filter's
         (``detect._cusum``), which holds for the base filter's own trajectory; a base filter
         restarted from the in-force estimate every sample would make a health change of
-        another size than its hypothesis' look unexplained."""
+        another size than its hypothesis' look unexplained. The rule is ``_fused.resync_rows``,
+        which the compiled loop calls too; it also counts each CUSUM's samples at 0, so this
+        runs after every step, with resync on or off."""
         c = int(self._det[0][DK.ACTIVE])
-        sel = self._zrun >= RESYNC_AFTER
-        sel[c] = False
-        base = int(self._prm[DK.P_BASE])
-        if c != base:
-            sel[base] = False
-        if not sel.any():
+        sel = np.zeros(self.bank.M, bool)
+        if not F.resync_rows(self._det[2], self._zrun, c, int(self._prm[DK.P_BASE]), RESYNC_AFTER,
+                             self.config.resync, sel):
             return st
         x = st.x.copy()
         x[sel] = st.x[c]

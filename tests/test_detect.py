@@ -157,6 +157,40 @@ def test_a_change_of_another_size_than_its_hypothesis_gives_one_event(kind, targ
     assert blk.f[-1, 0] == pytest.approx(true / ref, rel=0.15)  # the size, as a scale of the hypothesis'
 
 
+def test_a_restart_by_noise_just_after_a_change_keeps_the_true_filter_aligned(monkeypatch):
+    """An HPC efficiency change at 1.25 lbm/s (bench/detection.py's run of seed 3): noise
+    restarts the true alternative's CUSUM one sample after the change. Resynced there
+    (RESYNC_AFTER = 1), its filter starts from the nominal estimate, which has absorbed
+    part of the change, and the HPT's efficiency is declared; resynced only at the second
+    sample at 0 in a row (the pipeline's rule), the HPC's, once, in the compiled loop and
+    the step path alike."""
+    import kfbank._pipeline as P
+    from kfbank import Turbofan
+    from kfbank.sim import FUEL_VALVE, Change, simulate
+
+    eng = Turbofan()
+    hyps = eng.default_hypotheses()
+    j = [h.name for h in hyps].index("health:hpc_eta:-2%")
+    dt, wf, t_on = 0.015, 1.25, 6.0
+    K = int(round((t_on + 3.0) / dt)) + 1
+    rng = np.random.default_rng([j, 103, 125])
+    cmd = wf * (1 + 0.01 * np.sign(np.sin(2 * np.pi * 0.7 * np.arange(K) * dt + rng.uniform(0, 6))))[:, None]
+    run = simulate(eng, cmd, dt, changes=[Change(hyps[j], t_on)], actuator=FUEL_VALVE,
+                   seed=int(rng.integers(1 << 30)), x0=eng.equilibrium(wf))
+
+    def declared(fused):
+        blk = P.Pipeline(eng, hyps, fused=fused).run(np.arange(K), run.t, run.u[0], run.y[0])
+        return [(d.to, d.t_detect - t_on) for _, d in blk.detections]
+
+    assert P.RESYNC_AFTER == 2
+    for fused in (True, False):
+        got = declared(fused)
+        assert [to for to, _ in got] == ["health:hpc_eta:-2%"], got
+        assert 0 < got[0][1] < 0.5, got
+    monkeypatch.setattr(P, "RESYNC_AFTER", 1)  # the case the rule is for
+    assert declared(True)[0][0] == "health:hpt_eta:-2%"
+
+
 def test_a_change_outside_the_bank_is_declared_once_as_unexplained():
     """The hidden power extraction is in no hypothesis: one event, no chatter between
     catalogue hypotheses; the onset estimate is the change time."""

@@ -54,18 +54,18 @@ def test_no_false_alarm_over_the_test_cycle_with_slams_and_take_off(tmp_path):
 def test_a_change_during_a_slam_or_chop_is_declared_once_right(tmp_path, change, target, sign, seed):
     us, ys = stand_run(200.0, DT, seed=seed, change=change, profile=[p for p in CYCLE if p[0] <= 200])
     rep = _replay(tmp_path, us, ys, "slam")
-    by = {h["name"]: h for h in _bank_hypotheses()}
+    by = {h.name: h for h in _bank_hypotheses()}
     assert len(rep["detections"]) == 1, rep["detections"]
     d = rep["detections"][0]
     h = by[d["to"]]
-    assert (h["target"], np.sign(h["size"])) == (target, sign), d
+    assert (h.target, np.sign(h.size)) == (target, sign), d
     assert 0.0 <= d["t_detect"] - change[3] < 1.0, d
 
 
 def _bank_hypotheses():
     from kfbank import Turbofan
 
-    return [{"name": h.name, "target": h.target, "size": h.size} for h in Turbofan().default_hypotheses()]
+    return Turbofan().default_hypotheses()
 
 
 @pytest.mark.parametrize("change, kind, target, sign, seed", [

@@ -60,6 +60,43 @@ def test_teststand_to_node_to_subscriber_and_replay_agrees(tmp_path):
     assert replay(files[0])["detections"] == got
 
 
+def test_replay_of_a_node_recording_made_without_sentinels_runs_without_them(tmp_path):
+    """A node started with --no-sentinels records its setting; replaying its recording runs
+    the same 29 filters and gives its detections (the hidden power extraction declared as
+    the closest hypothesis); replayed with the sentinels asked for, the same file gives
+    "unexplained" instead."""
+    got, arrived = [], threading.Event()
+    with node(tmp_path, "--no-sentinels", stand=STAND) as (proc, ep, rec_dir):
+        sess = open_session(connect=[ep])
+        try:
+            def on_det(s):
+                got.append(json.loads(s.payload.to_bytes()))
+                arrived.set()
+
+            sess.declare_subscriber(f"kfbank/{STAND}/detections", on_det)
+            ts = Proc(["teststand", "--scenario", "hidden-power-extraction", "--stand", STAND, "--connect", ep,
+                       "--speed", "6", "--start", "40", "--stop", "52"])
+            try:
+                assert ts.p.wait(timeout=120) == 0, "".join(ts.all)
+            finally:
+                ts.stop()
+            assert arrived.wait(timeout=20), "no detection arrived"
+            n = sum(1 for t, _ in scenario_payloads("hidden-power-extraction", stand=STAND) if 40 <= t <= 52)
+            wait_for(lambda: query_json(sess, f"kfbank/{STAND}/status")["accepted"] >= n, 30,
+                     "node to process every sample")
+        finally:
+            sess.close()
+        assert proc.stop() == 0
+    assert got and got[0]["from"] == "nominal" and got[0]["to"].startswith("health:"), got
+    files = sorted(rec_dir.glob("*.mcap"))
+    rep = replay(files[0])
+    assert rep["metrics"]["sentinels"] is False and len(rep["hypotheses"]) == 29
+    assert rep["detections"] == got
+    with_sentinels = replay(files[0], sentinels=True)
+    assert len(with_sentinels["hypotheses"]) == 33
+    assert [d["to"] for d in with_sentinels["detections"]][:1] == ["unexplained"], with_sentinels["detections"]
+
+
 MALFORMED = [
     (b"{not json", "not JSON"),
     (b"[1, 2, 3]", "must be a JSON object"),
