@@ -18,9 +18,14 @@ from nodeutil import Proc, free_port, node, query_json, stand_publisher, wait_fo
 STAND = "t-1"
 
 
-def test_teststand_to_node_to_subscriber_and_replay_agrees(tmp_path):
+def _stand_through_node(tmp_path, scenario, start, stop, *node_args):
+    """The test stand plays ``scenario`` from ``start`` to ``stop`` s (6x real time) into a
+    node started with ``node_args``, a subscriber collecting its detections. Returns
+    (detections, the node's status once it has taken every sample, its hypotheses, the
+    recording directory); the node has stopped cleanly."""
     got, arrived = [], threading.Event()
-    with node(tmp_path, stand=STAND) as (proc, ep, rec_dir):
+    n = sum(1 for t, _ in scenario_payloads(scenario, stand=STAND) if start <= t <= stop)
+    with node(tmp_path, *node_args, stand=STAND) as (proc, ep, rec_dir):
         sess = open_session(connect=[ep])
         try:
             def on_det(s):
@@ -28,19 +33,24 @@ def test_teststand_to_node_to_subscriber_and_replay_agrees(tmp_path):
                 arrived.set()
 
             sess.declare_subscriber(f"kfbank/{STAND}/detections", on_det)
-            ts = Proc(["teststand", "--scenario", "fault-and-recover", "--stand", STAND, "--connect", ep,
-                       "--speed", "6", "--start", "75", "--stop", "90"])
+            ts = Proc(["teststand", "--scenario", scenario, "--stand", STAND, "--connect", ep,
+                       "--speed", "6", "--start", str(start), "--stop", str(stop)])
             try:
                 assert ts.p.wait(timeout=120) == 0, "".join(ts.all)
             finally:
                 ts.stop()
             assert arrived.wait(timeout=20), "no detection arrived"
-            status = wait_for(lambda: (s := query_json(sess, f"kfbank/{STAND}/status"))["accepted"] >= 1001 and s,
+            status = wait_for(lambda: (s := query_json(sess, f"kfbank/{STAND}/status"))["accepted"] >= n and s,
                               30, "node to process every sample")
             hyps = query_json(sess, f"kfbank/{STAND}/hypotheses")
         finally:
             sess.close()
         assert proc.stop() == 0
+    return got, status, hyps, rec_dir
+
+
+def test_teststand_to_node_to_subscriber_and_replay_agrees(tmp_path):
+    got, status, hyps, rec_dir = _stand_through_node(tmp_path, "fault-and-recover", 75, 90)
     assert [(d["from"], d["to"]) for d in got] == [("nominal", "sensor_bias:N2:+5sigma")]
     assert 80.17 <= got[0]["t_detect"] < 80.67 and got[0]["stand"] == STAND
     assert status["received"] == 1001 and status["rejected"] == 0 and status["hypotheses"] == 29
@@ -65,28 +75,8 @@ def test_replay_of_a_node_recording_made_without_sentinels_runs_without_them(tmp
     the same 29 filters and gives its detections (the hidden power extraction declared as
     the closest hypothesis); replayed with the sentinels asked for, the same file gives
     "unexplained" instead."""
-    got, arrived = [], threading.Event()
-    with node(tmp_path, "--no-sentinels", stand=STAND) as (proc, ep, rec_dir):
-        sess = open_session(connect=[ep])
-        try:
-            def on_det(s):
-                got.append(json.loads(s.payload.to_bytes()))
-                arrived.set()
-
-            sess.declare_subscriber(f"kfbank/{STAND}/detections", on_det)
-            ts = Proc(["teststand", "--scenario", "hidden-power-extraction", "--stand", STAND, "--connect", ep,
-                       "--speed", "6", "--start", "40", "--stop", "52"])
-            try:
-                assert ts.p.wait(timeout=120) == 0, "".join(ts.all)
-            finally:
-                ts.stop()
-            assert arrived.wait(timeout=20), "no detection arrived"
-            n = sum(1 for t, _ in scenario_payloads("hidden-power-extraction", stand=STAND) if 40 <= t <= 52)
-            wait_for(lambda: query_json(sess, f"kfbank/{STAND}/status")["accepted"] >= n, 30,
-                     "node to process every sample")
-        finally:
-            sess.close()
-        assert proc.stop() == 0
+    got, _status, _hyps, rec_dir = _stand_through_node(tmp_path, "hidden-power-extraction", 40, 52,
+                                                      "--no-sentinels")
     assert got and got[0]["from"] == "nominal" and got[0]["to"].startswith("health:"), got
     files = sorted(rec_dir.glob("*.mcap"))
     rep = replay(files[0])
