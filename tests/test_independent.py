@@ -144,11 +144,59 @@ def test_msd_names_an_effect_hidden_in_an_independent_recording(tmp_path, effect
     """`kfbank msd` on an independent stand's recording (its own integrator, valve, noise
     and writer) with one effect the reference engine does not have: that effect alone,
     its equation and kind, the truth inside its interval, the change time, the gap smaller."""
+    us, ys = stand_run(200.0, DT, seed=seed, effects=effects)
+    _msd_names(tmp_path, us, ys, want)
+
+
+@pytest.mark.parametrize("effects, seed, want", [
+    # on dwell levels below 60 % of take-off fuel flow this seed's N2*Wf was named N2^2 (N2
+    # and Wf move together there); the slam and take-off hold tell them apart
+    ([("poly", 1, lambda n1, n2, wf: 50.0 * (n2 - 12500.0) / 800.0 * (wf - 1.5) / 0.5)], 2,
+     ("d(N2)/dt", "poly", 0.125, None, "N2*Wf")),
+    # a cubic in N1 that the dwell levels' N1 range named as N1 and N1^2
+    ([("poly", 0, lambda n1, n2, wf: -10.0 * ((n1 - 4000.0) / 1000.0) ** 3)], 3,
+     ("d(N1)/dt", "poly", -1e-8, None, "N1^3")),
+], ids=["N2xWf", "N1-cubed"])
+def test_msd_names_a_polynomial_hidden_in_the_test_cycle(tmp_path, effects, seed, want):
+    """The same on the first 200 s of ENGINE.md's test cycle (idle, slam to take-off, hold,
+    chop, a step): the operating range that tells a polynomial from its look-alikes."""
+    us, ys = stand_run(200.0, DT, seed=seed, effects=effects, profile=[p for p in CYCLE if p[0] <= 200])
+    _msd_names(tmp_path, us, ys, want)
+
+
+def test_msd_names_an_effect_switched_on_late_beside_an_early_one(tmp_path):
+    """An N1 step at 161.7 s of 200 s, inside the usual validation segment (the last 30 %),
+    beside a Ps3 scale error from 95.3 s: the N1 disagreement starts late, the fit segment
+    reaches past it (msd ``_fit_end``), and both are named, each with its size and time;
+    the gap on the later validation segment shrinks."""
     import json
 
     from conftest import run_cli
 
-    us, ys = stand_run(200.0, DT, seed=seed, effects=effects)
+    us, ys = stand_run(200.0, DT, seed=7, effects=[("step", 0, 50.0, 161.7), ("scale", "Ps3", 0.006, 95.3)],
+                       profile=[p for p in CYCLE if p[0] <= 200])
+    path = tmp_path / "late.mcap"
+    write_mcap(path, us, ys, DT)
+    r = run_cli("msd", str(path), "--out", str(tmp_path / "out"), timeout=1200)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    got = sorted((e["equation"], e["kind"], e["coefficient"], e["ci95"], e["t_change"]) for e in rep["effects"])
+    assert [g[:2] for g in got] == [("Ps3", "scale"), ("d(N1)/dt", "step")], rep["effects"]
+    for (_eq, _kind, _c, ci, tc), (true, t_on) in zip(got, [(0.006, 95.3), (50.0, 161.7)]):
+        assert ci[0] <= true <= ci[1] and abs(tc - t_on) < 0.5, got
+    v = rep["validation"]
+    assert 160.0 <= v["late_disagreement"] < 161.7 and 161.7 < v["t_start"] <= 182.0, v
+    assert rep["gap"]["N1"]["after"] < 0.8 * rep["gap"]["N1"]["before"], rep["gap"]
+    assert "a channel first disagrees at 160.0 s" in (tmp_path / "out" / "report.md").read_text()
+
+
+def _msd_names(tmp_path, us, ys, want):
+    """`kfbank msd` on the recording of (us, ys) names one effect: want = (equation, kind,
+    true coefficient, change time or None[, term])."""
+    import json
+
+    from conftest import run_cli
+
     path = tmp_path / "effect.mcap"
     write_mcap(path, us, ys, DT)
     r = run_cli("msd", str(path), "--out", str(tmp_path / "out"), timeout=1200)

@@ -798,3 +798,26 @@ def test_the_own_state_prior_counts_state_equations_whose_polynomial_uses_anothe
     assert _poly_prior([C("poly", "d(N2)/dt", (("Wf", 2),)), C("poly", "T5", (("N1", 1),)),
                         C("step", "d(N2)/dt", ())], states) == 0.0
     assert _poly_prior(cross + [C("poly", "d(N2)/dt", (("N1", 2),))], states) == pytest.approx(2 * OWN_STATE_PRIOR)
+
+
+def test_the_fit_segment_reaches_past_a_disagreement_that_starts_late():
+    """``_fit_end``: a channel whose disagreement starts in the validation segment and lasts
+    to the end moves the fit's end halfway from there to the end (at most to 90 % of the
+    recording); a channel that disagreed in the fit segment already, a late window that
+    ends before the end, or none, does not."""
+    from kfbank.msd._gap import _fit_end
+
+    t = np.arange(20000) * 0.01  # 200 s: t[-1] = 199.99
+    k70 = 14000
+
+    def ch(*wins):
+        return {"windows": [{"t_start": a, "t_end": b, "rms_ratio": 2.0} for a, b in wins]}
+
+    assert _fit_end(t, {"channels": {}}, k70) == (k70, None)
+    assert _fit_end(t, {"channels": {"T3": ch((30, 35), (120, 125), (185, 199.99))}}, k70) == (k70, None)  # a lag
+    assert _fit_end(t, {"channels": {"P25": ch((160, 165))}}, k70) == (k70, None)  # over before the end
+    k, late = _fit_end(t, {"channels": {"T3": ch((30, 35)), "N1": ch((160, 199.99)), "T5": ch((165, 180)),
+                                        "N2": ch((175, 185), (190, 199.99))}}, k70)
+    assert late == 160.0 and t[k] == pytest.approx(180.0)
+    k, late = _fit_end(t, {"channels": {"N1": ch((195, 199.99))}}, k70)
+    assert late == 195.0 and k == 18000  # the last 10 % stays for validation

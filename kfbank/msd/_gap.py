@@ -765,6 +765,32 @@ def _disagreement(model, t, u, xs, w, valid) -> dict:
     return {"alpha": DISAGREE_ALPHA, "window_s": WINDOW_S, "bin_width": BIN_PCT, "channels": channels}
 
 
+LATE_MIN_VALIDATION = 0.1  # the validation segment keeps at least this part of the recording
+
+
+def _fit_end(t, disagreement, k_fit):
+    """The end of the fit segment (a sample index) and the time that moved it, or None.
+    The fit segment is the first ``fit_fraction`` of the recording; but a channel whose
+    disagreement starts after that and lasts to the end (an effect switched on late: a
+    spool step at 161.7 s of 200 s was not seen by the fit at all) moves it on to halfway
+    between the earliest such start and the end, keeping at least LATE_MIN_VALIDATION of
+    the recording for validation. Neither a channel that disagrees in the fit segment
+    already (a lag shows at every transient) nor a late window that ends before the end
+    (noise, or a transient: a 5 s window of P25 at 1.14 times its noise moved the fit of
+    an N1*Wf recording) moves it."""
+    t_fit = t[min(k_fit, len(t) - 1)]
+    late = [ch["windows"][0]["t_start"] for ch in disagreement.get("channels", {}).values()
+            if ch.get("windows") and ch["windows"][0]["t_start"] >= t_fit
+            and ch["windows"][-1]["t_end"] >= t[-1] - WINDOW_S]
+    if not late:
+        return k_fit, None
+    t_new = min(late)
+    t_end = 0.5 * (t_new + float(t[-1]))
+    k_max = int(len(t) * (1.0 - LATE_MIN_VALIDATION))
+    k_new = min(int(np.searchsorted(t, t_end)), k_max)
+    return max(k_fit, k_new), float(t_new)
+
+
 def _simulate(model, t, u, y, dt, known=None):
     """Output error: the model run open loop with the measured inputs (held as the bank
     holds them: the mean of the two ends of each interval) from its initial state at the
@@ -1024,6 +1050,7 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
             library = [c for c in library if (c.equation, c.kind) not in exclude]
             w_before = w
             disagreement = _disagreement(model, t, u, xs, w, valid)
+            k_fit, late = _fit_end(t, disagreement, k_fit)
         else:
             _refresh_signals(model, library + excluded, sigs, xs, u, dt, known)
         fit, val = _segments(valid, k_fit, k_start)
@@ -1219,7 +1246,8 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
                       "after": float(np.sqrt(np.mean((w_after[val, j] * sd) ** 2)))}
         worst = max(range(m), key=lambda j: gap[outs[j]]["before"] / max(gap[outs[j]]["after"], 1e-12))
         wp = _ljung_box(w_after[val, worst])
-    validation = {"t_start": float(t[k_fit]) if k_fit < N else None, "t_end": float(t[-1]), "whiteness_p": wp}
+    validation = {"t_start": float(t[k_fit]) if k_fit < N else None, "t_end": float(t[-1]), "whiteness_p": wp,
+                  "late_disagreement": late}
     # output error: the model simulated open loop with the measured inputs, before and
     # after the found terms are added, on the validation segment
     oe_before = _simulate(model, t, u, y, dt)
