@@ -23,9 +23,9 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .bank._kernels import cg_rows, hold_into, next_band_into, z_row
+from .bank._kernels import cg_rows, cg_state_row, hold_into, next_band_into, z_row
 from .detect._kernels import ACTIVE, NONE, P_BASE, SCALE, UNEXPL, V, advance
-from .models._compiled import h_into, op_into, predict_into, scratch_for
+from .models._compiled import h_post_into, h_pre_into, op_into, predict_into, scratch_for
 
 __all__ = ["DONE", "EVENT", "MISS", "RESTART", "resync_rows", "run_block", "C_LAST", "COUNTS"]
 
@@ -80,8 +80,11 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
     xb = xs.view(np.int64)  # its bits
     xp = np.empty((M, n))
     yhat = np.empty((M, m))
+    ypre = np.empty((M, m))  # the outputs before the sensors (h_pre_into)
+    ypre_u = np.empty((M, m))  # ... of the distinct rows
+    sig_u = np.empty(M)
     sig = np.empty(M)
-    xn = np.empty((M, n))
+    xn = np.empty((M, n))  # cg_rows' x_out: not written (want_x False; the states are updated after the detector)
     ll = np.empty(M)
     lle = np.empty((2, M))
     nis = np.empty(M)
@@ -90,7 +93,7 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
     ld = np.empty(M)
     slots = np.empty(M, np.int64)
     nb = np.empty(M, np.int64)
-    nu_s = np.empty(m)
+    innov = np.empty((M, m))  # every filter's innovations (cg_rows)
     scratch = scratch_for(tb)
     base = int(prm[P_BASE])
     sel = np.zeros(M, np.bool_)
@@ -160,18 +163,34 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
                 r = pos[q] if pos[q] >= 0 else pc
                 for i in range(n):
                     xp[q, i] = xpu[r, i]
+            for q in range(M):  # (the row of each in the distinct ones, for the outputs below)
+                if pos[q] < 0:
+                    pos[q] = pc
         ms = pms[pat]
         if present == 0:  # nothing measured: the prediction stands
-            xn[:, :] = xp
             ll[:] = 0.0
             nis[:] = 0.0
             ld[:] = 0.0
             nb[:] = band
         else:
             hold_into(uk, uk, False, Ub)
-            h_into(tb, xp, Ub, params, yhat)
+            # the outputs before the sensors, and the operating point, are the same bits
+            # for the rows that share a prediction: computed for the distinct rows only
+            if nq == M:
+                h_pre_into(tb, xp, Ub, params, ypre)
+                if scheduled:
+                    op_into(tb, xp, Ub, sig)
+            else:
+                h_pre_into(tb, xpu[:nq], Ub[:nq], pu[:nq], ypre_u[:nq])
+                for q in range(M):
+                    for j in range(m):
+                        ypre[q, j] = ypre_u[pos[q], j]
+                if scheduled:
+                    op_into(tb, xpu[:nq], Ub[:nq], sig_u[:nq])
+                    for q in range(M):
+                        sig[q] = sig_u[pos[q]]
+            h_post_into(tb, ypre, params, yhat)
             if scheduled:
-                op_into(tb, xp, Ub, sig)
                 next_band_into(band, sig, width, hyst, nb)
             else:
                 nb[:] = band
@@ -186,9 +205,8 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
                 need[0] = pat
                 need[1:] = nb
                 return k, MISS
-            cg_rows(xp, yhat, Y[k], pidx, pat, ms, slots, K, W, logdet, sd, xn, ll, nis, wf, z, ld, nu_s, False)
-        # commit the bank
-        x[:, :] = xn
+            cg_rows(xp, yhat, Y[k], pidx, pat, ms, slots, K, W, logdet, sd, xn, ll, nis, wf, z, ld, innov, False, False)
+        # commit the bank (the states after the detector's step: see below)
         band[:] = nb
         u_prev[:] = uk
         if gap > 0:
@@ -198,10 +216,18 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
             ctr[_DROP] += 1
         code = advance(di, df, g, onset, post, G, e, e_on, sz, ll, wf, ms, ld, ts[k], prm, ev, lle)
         c = di[ACTIVE]
-        if resync_rows(g, zrun, c, base, resync_after, resync, sel):
-            for q in range(M):
-                if sel[q]:
-                    x[q, :] = x[c, :]
+        # the filters' updated states, except those restarted from the model in force
+        # (the resync rule selects them from the detector's statistics): theirs is its
+        resync_rows(g, zrun, c, base, resync_after, resync, sel)
+        for q in range(M):
+            if not sel[q]:
+                if present == 0:
+                    x[q, :] = xp[q, :]
+                else:
+                    cg_state_row(q, slots[q], xp, K, ms, innov, x)
+        for q in range(M):
+            if sel[q]:
+                x[q, :] = x[c, :]
         ctr[C_LAST] = s
         ctr[_PROC] += 1
         status[k] = S_PROCESSED

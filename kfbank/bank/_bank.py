@@ -526,33 +526,39 @@ class GainTable:
         self.sd = np.ones((4, M, m))
 
     def ensure(self, bands: np.ndarray, pattern: int) -> None:
-        """Compute the entries of ``pattern`` for every band in ``bands`` not in the table."""
-        for b in np.unique(np.asarray(bands, np.int64)):
-            r = int(b) - self.b_lo
-            if 0 <= r < self.slot_of.shape[0] and self.slot_of[r, pattern] >= 0:
-                continue
-            self._add(int(b), int(pattern))
-
-    def _add(self, band: int, pattern: int) -> None:
+        """Compute the entries of ``pattern`` for every band in ``bands`` not in the table
+        (in ascending band order; the table grows once for all of them)."""
+        rows = self.slot_of.shape[0]
+        todo = [int(b) for b in np.unique(np.asarray(bands, np.int64))
+                if not (0 <= int(b) - self.b_lo < rows and self.slot_of[int(b) - self.b_lo, pattern] >= 0)]
+        if not todo:
+            return
         bank = self.bank
         mask = np.array([bool(pattern >> j & 1) for j in range(bank.m)])
-        g = bank._gains_for(np.full(bank.M, band, np.int64), mask)
-        rows = self.slot_of.shape[0]
-        if rows == 0 or not (self.b_lo <= band < self.b_lo + rows):  # widen the band range
-            lo = band if rows == 0 else min(self.b_lo, band)
-            hi = band + 1 if rows == 0 else max(self.b_lo + rows, band + 1)
+        gains = [bank._gains_for(np.full(bank.M, b, np.int64), mask) for b in todo]
+        lo, hi = todo[0], todo[-1] + 1
+        if rows:
+            lo, hi = min(lo, self.b_lo), max(hi, self.b_lo + rows)
+        if rows == 0 or lo < self.b_lo or hi > self.b_lo + rows:  # widen the band range
             table = np.full((hi - lo, self.slot_of.shape[1]), -1, np.int64)
             if rows:
                 table[self.b_lo - lo:self.b_lo - lo + rows] = self.slot_of
             self.slot_of, self.b_lo = table, lo
-        if self.used == self.K.shape[0]:  # grow the slots
-            grow = lambda a: np.concatenate([a, np.zeros_like(a)])  # noqa: E731
-            self.K, self.W, self.logdet = grow(self.K), grow(self.W), grow(self.logdet)
-            self.sd = np.concatenate([self.sd, np.ones_like(self.sd)])
-        s, ms = self.used, g.idx.size
-        self.K[s, :, :, :ms] = g.K
-        self.W[s, :, :ms, :ms] = g.W
-        self.logdet[s] = g.logdet
-        self.sd[s, :, :ms] = g.sd
-        self.slot_of[band - self.b_lo, pattern] = s
-        self.used += 1
+        if self.used + len(todo) > self.K.shape[0]:  # grow the slots: to what is needed, at least double
+            cap = max(self.used + len(todo), 2 * self.K.shape[0])
+            self.K, self.W, self.logdet, self.sd = (self._grown(a, cap, fill) for a, fill in
+                                                    ((self.K, 0.0), (self.W, 0.0), (self.logdet, 0.0), (self.sd, 1.0)))
+        for b, g in zip(todo, gains):
+            s, ms = self.used, g.idx.size
+            self.K[s, :, :, :ms] = g.K
+            self.W[s, :, :ms, :ms] = g.W
+            self.logdet[s] = g.logdet
+            self.sd[s, :, :ms] = g.sd
+            self.slot_of[b - self.b_lo, pattern] = s
+            self.used += 1
+
+    def _grown(self, a: np.ndarray, cap: int, fill: float) -> np.ndarray:
+        out = np.empty((cap,) + a.shape[1:])
+        out[:self.used] = a[:self.used]
+        out[self.used:] = fill
+        return out

@@ -75,48 +75,58 @@ def _cg_update(x_pred, yhat, y, idx, K, W, logdet, sd, x_out, ll, nis, w_out, z_
     M = x_pred.shape[0]
     Kt, Wt, sdt = K.reshape((1,) + K.shape), W.reshape((1,) + W.shape), sd.reshape((1,) + sd.shape)
     cg_rows(x_pred, yhat, y, idx.reshape((1, ms)), 0, ms, np.zeros(M, np.int64), Kt, Wt, logdet.reshape((1, M)), sdt,
-            x_out, ll, nis, w_out, z_full, np.empty(M), np.empty(ms), True)
+            x_out, ll, nis, w_out, z_full, np.empty(M), np.empty((M, ms)), True, True)
 
 
 @njit(cache=True, error_model="numpy")
-def cg_rows(x_pred, yhat, y, pidx, pat, ms, slots, K, W, logdet, sd, x_out, ll, nis, w_out, z_full, ld, nu, want_z):
+def cg_rows(x_pred, yhat, y, pidx, pat, ms, slots, K, W, logdet, sd, x_out, ll, nis, w_out, z_full, ld, nu, want_z,
+            want_x):
     """The constant-gain update of every filter m with the gains of its table slot
-    slots[m] (see ``cg_row``); ld (M,) receives each filter's log det S; z_full only if
-    want_z (the pipeline loop normalizes the in-force filter's alone, ``z_row``). (A
-    function of its own, not inlined into the pipeline loop: LLVM optimizes it 1.6x
-    better so.)"""
+    slots[m] (see ``cg_row``); ld (M,) receives each filter's log det S, nu (M, >= ms)
+    its innovations; the updated state x_out only if want_x (the pipeline loop updates
+    the states it keeps afterwards, ``cg_state_row``: a filter restarted from the model in
+    force after the detector's step needs none); z_full only if want_z (the pipeline loop
+    normalizes the in-force filter's alone, ``z_row``). (A function of its own, not
+    inlined into the pipeline loop: LLVM optimizes it 1.6x better so.)"""
     for m in range(x_pred.shape[0]):
         sl = slots[m]
         ld[m] = logdet[sl, m]
-        cg_row(m, sl, x_pred, yhat, y, pidx, pat, ms, K, W, ld[m], sd, x_out, ll, nis, w_out, z_full, nu, want_z)
+        cg_row(m, sl, x_pred, yhat, y, pidx, pat, ms, K, W, ld[m], sd, x_out, ll, nis, w_out, z_full, nu, want_z,
+               want_x)
 
 
 @njit(inline="always", error_model="numpy")
-def cg_row(m, sl, x_pred, yhat, y, pidx, pat, ms, K, W, ldm, sd, x_out, ll, nis, w_out, z_full, nu, want_z):
+def cg_row(m, sl, x_pred, yhat, y, pidx, pat, ms, K, W, ldm, sd, x_out, ll, nis, w_out, z_full, nu, want_z, want_x):
     """Filter m with the gains of table slot sl: K[sl, m] (n, >= ms), whitening
     W[sl, m] (>= ms, >= ms), log det S ldm and sqrt(diag S) sd[sl, m], over the ms channels
-    idx = pidx[pat, :ms]: nu = y[idx] - yhat[m, idx]; w = W nu; ll = log N(nu; 0, S);
-    x = x_pred + K nu; z = nu / sqrt(diag S) on the channels used (NaN elsewhere).
-    (Indices, not slices: a sliced index array costs 3x here.)"""
-    n = x_pred.shape[1]
+    idx = pidx[pat, :ms]: nu[m] = y[idx] - yhat[m, idx]; w = W nu; ll = log N(nu; 0, S);
+    x = x_pred + K nu (if want_x, ``cg_state_row``); z = nu / sqrt(diag S) on the channels
+    used (NaN elsewhere). (Indices, not slices: a sliced index array costs 3x here.)"""
     for a in range(ms):
-        nu[a] = y[pidx[pat, a]] - yhat[m, pidx[pat, a]]
+        nu[m, a] = y[pidx[pat, a]] - yhat[m, pidx[pat, a]]
     s2 = 0.0
     for a in range(ms):
         acc = 0.0
         for b in range(a + 1):  # W is lower triangular
-            acc += W[sl, m, a, b] * nu[b]
+            acc += W[sl, m, a, b] * nu[m, b]
         w_out[m, a] = acc
         s2 += acc * acc
     nis[m] = s2
     ll[m] = logpdf_white_row(s2, ldm, ms)
-    for i in range(n):
-        acc = x_pred[m, i]
-        for a in range(ms):
-            acc += K[sl, m, i, a] * nu[a]
-        x_out[m, i] = acc
+    if want_x:
+        cg_state_row(m, sl, x_pred, K, ms, nu, x_out)
     if want_z:
         z_row(m, sl, yhat, y, pidx, pat, ms, sd, z_full[m])
+
+
+@njit(inline="always", error_model="numpy")
+def cg_state_row(m, sl, x_pred, K, ms, nu, x_out):
+    """x_out[m] = x_pred[m] + K[sl, m] nu[m] over the ms channels used (``cg_row``)."""
+    for i in range(x_pred.shape[1]):
+        acc = x_pred[m, i]
+        for a in range(ms):
+            acc += K[sl, m, i, a] * nu[m, a]
+        x_out[m, i] = acc
 
 
 @njit(inline="always", error_model="numpy")

@@ -54,8 +54,31 @@ def predict_tb(x, u, p, dt, tb, out):
 
 
 @njit(inline="always")
-def h_tb(x, u, p, tb, out):
-    _affine_into(x, u, p, tb.C, tb.D, tb.Gy, tb.nu, tb.n, tb.nu + tb.n, out)
+def h_pre_tb(x, u, p, tb, out):
+    """The output map before the output biases: C x + D (u - input biases), summed as
+    ``_affine_into`` sums (reads the parameters the prediction reads, no others)."""
+    C, D, nu, n = tb.C, tb.D, tb.nu, tb.n
+    for m in range(x.shape[0]):
+        for i in range(C.shape[0]):
+            acc = 0.0
+            for j in range(n):
+                acc += C[i, j] * x[m, j]
+            for j in range(nu):
+                acc += D[i, j] * (u[m, j] - p[m, j])
+            out[m, i] = acc
+
+
+@njit(inline="always")
+def h_post_tb(pre, p, tb, out):
+    """out = ``h_pre_tb``'s sums continued over the output biases: the bits of
+    ``_affine_into``'s output map."""
+    G, off = tb.Gy, tb.nu + tb.n
+    for m in range(pre.shape[0]):
+        for i in range(G.shape[0]):
+            acc = pre[m, i]
+            for j in range(G.shape[1]):
+                acc += G[i, j] * p[m, off + j]
+            out[m, i] = acc
 
 
 class LinearModel:

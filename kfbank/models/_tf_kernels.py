@@ -125,8 +125,24 @@ def f_rows(x, u, p, tau, ref, smin, smax, knots, dk, flat, dflat):
 
 @njit(**_inl)
 def _h_into(x, u, p, ref, smin, smax, knots, dk, flat, dflat, out):
-    """Measured outputs: true outputs, the temperatures from their sensor states, plus
-    the sensor biases."""
+    """Measured outputs: true outputs, the temperatures from their sensor states
+    (``_h_pre_into``), plus the sensor biases (``_h_post_into``)."""
+    _h_pre_into(x, u, p, ref, smin, smax, knots, dk, flat, dflat, out)
+    _h_post_into(out, p, out)
+
+
+@njit(**_inl)
+def _h_post_into(pre, p, out):
+    """out = the outputs before the sensors ``pre`` plus each row's sensor biases."""
+    for m in range(pre.shape[0]):
+        for j in range(8):
+            out[m, j] = pre[m, j] + p[m, 11 + j]
+
+
+@njit(**_inl)
+def _h_pre_into(x, u, p, ref, smin, smax, knots, dk, flat, dflat, out):
+    """The outputs before the sensor biases: true outputs, the temperatures from their
+    sensor states. Reads the parameters the prediction reads, no others (p[:, :11])."""
     for m in range(x.shape[0]):
         s = _sigma(x[m, 0], ref, smin, smax)
         i = _knot(s, knots)
@@ -144,7 +160,7 @@ def _h_into(x, u, p, ref, smin, smax, knots, dk, flat, dflat, out):
                 y = x[m, 4]
             else:
                 y = _ytrue_d(d0, d1, dw, p, m, flat, dflat, i, w, j)
-            out[m, j] = y + p[m, 11 + j]
+            out[m, j] = y
 
 
 @njit(**_fast)
@@ -220,9 +236,14 @@ def predict_into(x, u, p, dt, tb, out):
 
 
 @njit(**_inl)
-def h_tb(x, u, p, tb, out):
+def h_pre_tb(x, u, p, tb, out):
     _tau, ref, smin, smax, knots, dk, flat, dflat = tb
-    _h_into(x, u, p, ref, smin, smax, knots, dk, flat, dflat, out)
+    _h_pre_into(x, u, p, ref, smin, smax, knots, dk, flat, dflat, out)
+
+
+@njit(**_inl)
+def h_post_tb(pre, p, tb, out):
+    _h_post_into(pre, p, out)
 
 
 @njit(**_inl)

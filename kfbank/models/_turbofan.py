@@ -330,9 +330,12 @@ class Turbofan:
 
     def initial_state(self, u: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Steady state at the measured input; speeds and temperatures from the readings
-        where present."""
+        where present (all present: the readings, no equilibrium to solve)."""
+        read = ((0, 0), (1, 1), (2, 3), (3, 5), (4, 6))
+        if all(np.isfinite(y[j]) for _, j in read):
+            return np.array([float(y[j]) for _, j in read])
         x = self.equilibrium(float(u[0]))
-        for i, j in ((0, 0), (1, 1), (2, 3), (3, 5), (4, 6)):
+        for i, j in read:
             if np.isfinite(y[j]):
                 x[i] = y[j]
         return x
