@@ -214,7 +214,7 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
             ctr[_GAPN] += gap
         if present < m:
             ctr[_DROP] += 1
-        code = advance(di, df, g, onset, post, G, e, e_on, sz, ll, wf, ms, ld, ts[k], prm, ev, lle)
+        code = advance(di, df, g, onset, post, G, e, e_on, sz, ll, wf, nis, ms, ld, ts[k], prm, ev, lle)
         c = di[ACTIVE]
         # the filters' updated states, except those restarted from the model in force
         # (the resync rule selects them from the detector's statistics): theirs is its

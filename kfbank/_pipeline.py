@@ -152,6 +152,7 @@ class Pipeline:
         self._ev = np.zeros(4)
         self._need = np.zeros(1 + self.bank.M, np.int64)
         self._zrun = np.full(self.bank.M, RESYNC_AFTER, np.int64)  # samples each CUSUM has stayed at 0
+        self._sel = np.zeros(self.bank.M, bool)  # the rows the step path restarts (``_resync``)
         self._solved_in_stream = 0  # gain-table entries the compiled loop stopped for (see ``gains``)
 
     def warm_up(self) -> None:
@@ -382,7 +383,7 @@ class Pipeline:
         which the compiled loop calls too; it also counts each CUSUM's samples at 0, so this
         runs after every step, with resync on or off."""
         c = int(self._det[0][DK.ACTIVE])
-        sel = np.zeros(self.bank.M, bool)
+        sel = self._sel
         if not F.resync_rows(self._det[2], self._zrun, c, int(self._prm[DK.P_BASE]), RESYNC_AFTER,
                              self.config.resync, sel):
             return st

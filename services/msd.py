@@ -136,7 +136,7 @@ def run_msd(path, out_dir, *, alpha: float = 1e-6, criterion: str = "f", grid_s:
                   f"whiteness of the residual (Ljung-Box p): {v['whiteness_p']:.3f}."]
     if v.get("late_disagreement") is not None:
         lines[-1] += (f" The fit segment reaches past the usual 70 % of the recording: a channel first "
-                      f"disagrees at {v['late_disagreement']:.1f} s.")
+                      f"disagrees at {v['late_disagreement']:.1f} s and goes on disagreeing to the end.")
     (out / "report.md").write_text("\n".join(lines) + "\n")
     write_plots(result, out / "plots")
     return rep

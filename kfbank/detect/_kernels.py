@@ -40,14 +40,20 @@ ALT_PRIOR = 1.0  # samples at a = 1 in an alternative's size estimate
 @njit(cache=True, error_model="numpy")
 def detector_advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, logdet, t, prm, ev):
     """One sample (see ``advance``); w (M, ms)."""
-    return advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, w.shape[1], logdet, t, prm, ev,
+    M, ms = w.shape
+    nis = np.zeros(M)
+    for k in range(M):
+        for a in range(ms):
+            nis[k] += w[k, a] * w[k, a]
+    return advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, nis, ms, logdet, t, prm, ev,
                    np.empty((2, ll.shape[0])))
 
 
 @njit(inline="always", error_model="numpy")
-def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, ms, logdet, t, prm, ev, lle):
-    """One sample: ll (M,) log-likelihoods, w[:, :ms] whitened innovations, logdet (M,);
-    lle (2, M) work space. Returns the declared index j, ``NONE`` or ``UNEXPLAINED``; on a
+def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, nis, ms, logdet, t, prm, ev, lle):
+    """One sample: ll (M,) log-likelihoods, w[:, :ms] whitened innovations, nis (M,)
+    their squared norms (summed over a = 0 .. ms - 1 in order); logdet (M,); lle (2, M)
+    work space. Returns the declared index j, ``NONE`` or ``UNEXPLAINED``; on a
     declaration ``ev`` = [from (index or UNEXPLAINED), onset time, llr] and the state is
     restarted (the declared model in force, re-armed, settling)."""
     M = ll.shape[0]
@@ -115,15 +121,10 @@ def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, ms, logdet, t, prm, e
             vc = 0.0
             v_on = t
             vbb = vbd = vdd = vk0 = 0.0
-        # each hypothesis at its own size; the in-force one too when it is sized (that it
-        # fits again at a re-estimated size is no news)
+        # each hypothesis at its own size (its nis, as the bank computed it); the in-force
+        # one too when it is sized (that it fits again at a re-estimated size is no news)
         for k in range(M):
-            nis_k = zz_c
-            if k != c or c != b:
-                nis_k = 0.0
-                for a in range(ms):
-                    nis_k += w[k, a] * w[k, a]
-            x = e[k] - (k1 * nis_k - k0)
+            x = e[k] - (k1 * nis[k] - k0)
             if x <= 0.0:
                 x = 0.0
                 e_on[k] = t
