@@ -28,7 +28,9 @@ Conventions (one shape per quantity):
 - optional ``dynamics_classes(p)`` -> (M,) int: rows of one class have the same
   prediction from the same state and input (their parameters differ only in what the
   outputs see); the compiled pipeline loop predicts such rows once (``dynamics_classes``
-  builds it from the parameter columns the prediction reads).
+  builds it from the parameter columns the prediction reads), and computes their outputs
+  before the output-only parameters once too (``models._compiled.h_pre_into``, which must
+  read no parameter outside those columns).
 """
 from __future__ import annotations
 
