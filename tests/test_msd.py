@@ -821,3 +821,31 @@ def test_the_fit_segment_reaches_past_a_disagreement_that_starts_late():
     assert late == 160.0 and t[k] == pytest.approx(180.0)
     k, late = _fit_end(t, {"channels": {"N1": ch((195, 199.99))}}, k70)
     assert late == 195.0 and k == 18000  # the last 10 % stays for validation
+
+
+def test_the_compiled_filter_loop_equals_the_step_by_step_one():
+    """msd's nominal filter over a recording (``_run_filter``) in ``_fastfilter``'s
+    compiled loop: the bits of the loop over ``Bank.step``, without found terms and with
+    steps and ramps in the spool equations and an output offset, over dropouts; a term
+    whose rate depends on the state is left to the step-by-step loop."""
+    from kfbank.msd import _gap
+
+    r = _sim([], seed=5, duration=40.0)
+    t, u, y = r.t, r.u[0], r.y[0].copy()
+    y[np.random.default_rng(5).random(y.shape) < 0.02] = np.nan  # channel dropouts
+    model = Turbofan()
+    kn = _gap._Known(model, [], t, 0.015, y)
+    kn.g_time[800:, 1] = 60.0  # a step in d(N2)/dt from sample 800
+    kn.g_time[1500:, 0] = 0.05 * np.arange(len(t) - 1500)  # a ramp in d(N1)/dt
+    kn.dy[1200:, 7] = 40.0  # an Fn offset
+    kn.active = kn.g_time.any(axis=1)
+    for known in (None, kn):
+        assert _gap._compiled_ok(model, u, 0.015, known)
+        fast = _gap._run_filter(model, t, u, y, 0.015, known, compiled=True)
+        slow = _gap._run_filter(model, t, u, y, 0.015, known, compiled=False)
+        for i, name in enumerate(("bank", "bidx", "A", "G", "H", "K", "W", "w", "xs", "valid")):
+            if name != "bank":
+                np.testing.assert_array_equal(fast[i], slow[i], err_msg=name)
+        assert 0.8 * len(t) < fast[9].sum() < 0.9 * len(t)  # samples with a dropout are left out (0.98^8 = 85 %)
+    kn.state_terms = [(np.zeros(5), "poly", [])]
+    assert not _gap._compiled_ok(model, u, 0.015, kn)

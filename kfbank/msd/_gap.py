@@ -37,6 +37,7 @@ from ..models._augmented import bspline3
 from ..models._discretize import zoh
 from ..models._hypotheses import Hypothesis
 from ..models._protocol import rk4_predict
+from . import _fastfilter
 from ._regress import CRITERIA, _partialled, ar_fit, best_subset, entry_penalty, stepwise
 from ._sensitivity import (RAMP, SIGNAL, SIGSTEP, STEP, VEC, forcing_series, prewhiten, prewhitened_mask, signatures,
                            signatures_split)
@@ -121,28 +122,44 @@ class _Cand:
     values: dict = field(default_factory=dict, repr=False)  # spline: the variables on the latest filter run
 
 
-def _run_filter(model, t, u, y, dt, known=None):
+def _compiled_ok(model, u, dt, known) -> bool:
+    """Whether ``_fastfilter`` runs this filter: the reference turbofan's kernels, every
+    input read, and found terms whose rates are given per interval (no state-dependent
+    term, no lagged input)."""
+    tables = getattr(model, "compiled", None)
+    return (tables is not None and type(tables(dt)).__name__ == "TurbofanTables" and bool(np.isfinite(u).all())
+            and (known is None or (not known.state_terms and not known.input_shift)))
+
+
+def _run_filter(model, t, u, y, dt, known=None, *, compiled: bool | None = None):
     """The nominal filter over the recording; ``known`` (``_Known``): effects already
-    found, entered as the model would have them (so the next round sees what is left)."""
+    found, entered as the model would have them (so the next round sees what is left).
+    ``compiled`` (default: where ``_compiled_ok``): the loop in ``_fastfilter`` (the same
+    bits, a test holds them equal), else sample by sample through ``Bank.step``."""
     bank = Bank(model, (Hypothesis("nominal", "nominal"),), dt)
     N, m = y.shape
-    st = bank.init(u[0], y[0])
-    band = np.zeros(N, np.int64)
-    w = np.zeros((N, m))
-    xs = np.zeros((N, len(model.states)))
-    valid = np.zeros(N, bool)
-    xs[0] = st.x[0]
-    band[0] = st.band[0]
-    for k in range(1, N):
-        kn = None
-        if known is not None:
-            kn = (known.increment(k, st.x, bank._hold(st, u[k])), known.dy[k])
-        st, out = bank.step(st, u[k], y[k], known=kn)
-        band[k] = st.band[0]
-        xs[k] = st.x[0]
-        if out.w.shape[1] == m:
-            w[k] = out.w[0]
-            valid[k] = True
+    if compiled is None:
+        compiled = _compiled_ok(model, u, dt, known)
+    if compiled:
+        band, w, xs, valid = _fastfilter.run_filter(model, bank, t, u, y, dt, known)
+    else:
+        st = bank.init(u[0], y[0])
+        band = np.zeros(N, np.int64)
+        w = np.zeros((N, m))
+        xs = np.zeros((N, len(model.states)))
+        valid = np.zeros(N, bool)
+        xs[0] = st.x[0]
+        band[0] = st.band[0]
+        for k in range(1, N):
+            kn = None
+            if known is not None:
+                kn = (known.increment(k, st.x, bank._hold(st, u[k])), known.dy[k])
+            st, out = bank.step(st, u[k], y[k], known=kn)
+            band[k] = st.band[0]
+            xs[k] = st.x[0]
+            if out.w.shape[1] == m:
+                w[k] = out.w[0]
+                valid[k] = True
     bands = sorted(set(band.tolist()))
     index = {b: i for i, b in enumerate(bands)}
     n = len(model.states)
