@@ -5,9 +5,11 @@ first-order low-pass, pole 0.9, like a test stand's signals), the candidate libr
 monomials of degree <= 2 in v of them with the constant (v = 9, 27, 44: 55, 406 and 1035
 candidates), y = four of them (unit coefficients) + noise at a signal-to-noise ratio in dB.
 
-- speed: kfbank's selection (AR prewhitening, one pass for the cross products, forward
-  stepwise on them at alpha = 1e-6) beside SysIdentPy FROLS (its error-reduction ratio
-  with its own order selection by AIC, on the same candidate matrix), abess
+- speed: kfbank's selection (``select``: one pass for the cross products, forward
+  stepwise on them at alpha = 1e-6, the AR of that selection's residuals, and only where
+  the noise is coloured a second pass and stepwise on the prewhitened data) beside
+  SysIdentPy FROLS (its error-reduction ratio with its own order selection by AIC, on
+  the same candidate matrix), abess
   (``abess.linear.LinearRegression``, support size by its default GIC) and a forward
   selection by statsmodels OLS p-values (alpha 0.05, the common recipe), same data, same
   run; medians of repeated runs.
@@ -27,7 +29,7 @@ from scipy.signal import lfilter
 
 from _common import args, emit, median_time, row, verdict
 
-from kfbank.msd._regress import ar_prewhiten, stepwise
+from kfbank.msd._regress import select, stepwise
 
 N = 20_000
 TRUE = (3, 10, 20, 40)  # x3, x1 x1 ... : indices into the library (all < 55)
@@ -55,8 +57,7 @@ def problem(v: int, snr_db: float, seed: int, ar: float = 0.0):
 
 
 def ours(X, y):
-    Xw, yw, _ = ar_prewhiten(X, y)
-    return set(stepwise(Xw.T @ Xw, Xw.T @ yw, float(yw @ yw), len(yw), alpha=1e-6).selected)
+    return set(select(X, y, alpha=1e-6)[0].selected)
 
 
 def frols(X, y):
@@ -122,23 +123,21 @@ def main():
             if name != "kfbank" and p > PEER_MAX[name][a.quick]:
                 continue  # see PEER_MAX
             speed[name][p] = median_time(lambda fn=fn: fn(X, y), reps if name == "kfbank" else 1)
-        # ours in parts: prewhitening (its own least-squares fit), the pass, the selection
-        Xw, yw, _ = ar_prewhiten(X, y)
-        t_pw = median_time(lambda: ar_prewhiten(X, y), reps)
-        XtX, Xty, yty = Xw.T @ Xw, Xw.T @ yw, float(yw @ yw)
-        t_pass = median_time(lambda: (Xw.T @ Xw, Xw.T @ yw), reps)
-        t_sel = median_time(lambda: stepwise(XtX, Xty, yty, len(yw), alpha=1e-6), reps)
-        split[p] = (t_pw, t_pass, t_sel)
+        # ours in parts: the pass, stepwise on its cross products, the number of passes
+        t_pass = median_time(lambda: (X.T @ X, X.T @ y), reps)
+        XtX, Xty, yty = X.T @ X, X.T @ y, float(y @ y)
+        t_sel = median_time(lambda: stepwise(XtX, Xty, yty, N, alpha=1e-6), reps)
+        split[p] = (t_pass, t_sel, 1 + (select(X, y, alpha=1e-6)[1].size > 0))
     print(f"  {'figure':<44} {'kfbank':>22}   {'peer / target':<26} verdict")
     for p in sorted(split):
         peers = ", ".join(f"{n} {speed[n][p]:.2f} s" for n in PEERS if n != "kfbank" and p in speed[n])
         row(f"{p} candidates, N = {N}: whole selection", f"{speed['kfbank'][p]:8.3f} s", peers, "")
-        t_pw, t_pass, t_sel = split[p]
-        row("  of which prewhitening / cross products / stepwise",
-            f"{t_pw:.3f} / {t_pass:.3f} / {t_sel:.3f} s", "", "")
+        t_pass, t_sel, passes = split[p]
+        row(f"  of which the pass / stepwise ({passes} pass{'es' if passes > 1 else ''})",
+            f"{t_pass:.3f} / {t_sel:.3f} s", "", "")
     p_big = max(split)
-    row(f"stepwise on the cross products, {p_big} candidates", f"{split[p_big][2]:8.3f} s", "target <= 0.3 s",
-        verdict(split[p_big][2], 0.3, False))
+    row(f"stepwise on the cross products, {p_big} candidates", f"{split[p_big][1]:8.3f} s", "target <= 0.3 s",
+        verdict(split[p_big][1], 0.3, False))
     row(f"whole selection, {p_big} candidates", f"{speed['kfbank'][p_big]:8.3f} s", "target <= 0.3 s",
         verdict(speed["kfbank"][p_big], 0.3, False))
 
@@ -172,7 +171,7 @@ def main():
     print(f"  ({time.time() - t0:.0f} s)")
     emit("msd", {"quick": a.quick, "N": N,
                  "seconds": {n: {str(p): t for p, t in d.items()} for n, d in speed.items()},
-                 "kfbank_split_s": {str(p): {"prewhiten": v[0], "cross_products": v[1], "stepwise": v[2]}
+                 "kfbank_split_s": {str(p): {"pass": v[0], "stepwise": v[1], "passes": v[2]}
                                     for p, v in split.items()},
                  "exact_recovery_pct": {n: {k: (None if math.isnan(v) else v) for k, v in d.items()}
                                         for n, d in recovery.items()},

@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .bank._kernels import cg_rows, cg_state_row, hold_into, next_band_into, z_row
+from .bank._kernels import cg_rows, cg_state_row, hold_into, next_band_into, pattern_of, z_row
 from .detect._kernels import ACTIVE, NONE, P_BASE, SCALE, UNEXPL, V, advance
 from .models._compiled import h_post_into, h_pre_into, op_into, predict_into, scratch_for
 
@@ -118,12 +118,7 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
             return k, RESTART
         for i in range(nu):  # no input, no prediction: hold the last input
             uk[i] = U[k, i] if np.isfinite(U[k, i]) else u_prev[i]
-        pat = 0
-        present = 0
-        for j in range(m):
-            if np.isfinite(Y[k, j]):
-                pat |= 1 << j
-                present += 1
+        pat, present = pattern_of(Y[k])
         # predict across a gap in seq (on copies: a cache miss redoes the sample)
         xs[:, :] = x
         gap = s - last - 1
@@ -192,6 +187,8 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
             h_post_into(tb, ypre, params, yhat)
             if scheduled:
                 next_band_into(band, sig, width, hyst, nb)
+                if c != base:  # the base filter on the band of the model in force (``Bank.step``'s follow)
+                    nb[base] = nb[c]
             else:
                 nb[:] = band
             miss = False

@@ -183,10 +183,7 @@ class Pipeline:
         rng = getattr(self.model, "operating_range", None)
         if self._table is None or not self.bank._scheduled or rng is None:
             return
-        lo, hi = self.bank.band_of(np.asarray(rng, float))
-        bands = np.arange(int(lo), int(hi) + 1)
-        self.bank.prefill(bands, np.ones(self.bank.m, bool))
-        self._table.ensure(bands, (1 << self.bank.m) - 1)
+        self._table.prefill_range(rng)
 
     # ---- state -----------------------------------------------------------------
     @property
@@ -353,7 +350,8 @@ class Pipeline:
             self._count("gap_samples", gap)
             for _ in range(gap):
                 bs = self.bank.predict(bs, bs.u)
-        bs, out = self.bank.step(bs, u, y, mask)
+        c, base = int(self._det[0][DK.ACTIVE]), int(self._prm[DK.P_BASE])
+        bs, out = self.bank.step(bs, u, y, mask, follow=(base, c) if c != base else None)
         code = DK.detector_advance(*self._det, out.ll, np.ascontiguousarray(out.w), out.logdet, float(blk.t[k]),
                                    self._prm, self._ev)
         bs = self._resync(bs)

@@ -94,6 +94,12 @@ def _bank_hypotheses():
     # model in force was being sized; see method.md, "A change in no hypothesis")
     (("sensor", "N2", 182.5, 38.7), "sensor_bias", "N2", +1, 310),
     (("sensor", "T5", -77.5, 40.55), "sensor_bias", "T5", -1, 315),
+    # 40 sigma, 8 times its hypothesis' size: declared right, then "unexplained" 29.7 s
+    # later, when the base filter's gain band switched 0.4 s apart from the in-force
+    # filter's during a spool-up and the sizing (linear in the difference of their
+    # innovations) multiplied the difference by 8; the base filter now takes the band of
+    # the model in force (``Bank.step``'s follow)
+    (("sensor", "P25", -2.64, 41.5), "sensor_bias", "P25", -1, 94129),
 ])
 def test_each_independent_change_is_declared_once_with_the_right_hypothesis(tmp_path, change, kind, target, sign,
                                                                             seed):

@@ -349,10 +349,12 @@ def test_selection_does_not_depend_on_the_units_of_data_or_candidates():
 
 def test_coloured_noise_is_prewhitened_before_selection():
     """Smooth regressors and AR(0.99) noise: plain least squares admits spurious terms
-    (its F tests assume white noise); after prewhitening the selection is exact."""
+    (its F tests assume white noise); ``select`` fits the noise's AR and its selection on
+    the prewhitened data is exact. Under white noise it fits no AR, and its selection is
+    plain stepwise's on the data's own cross products (one pass)."""
     from scipy.signal import lfilter
 
-    from kfbank.msd._regress import ar_prewhiten
+    from kfbank.msd._regress import select
 
     rng = np.random.default_rng(11)
     N, v = 20000, 6
@@ -364,14 +366,37 @@ def test_coloured_noise_is_prewhitened_before_selection():
     y = X @ beta + e * np.std(X @ beta) / np.std(e)
     plain = stepwise(X.T @ X, X.T @ y, float(y @ y), N)
     assert set(plain.selected) > {1, 8, 15}  # spurious terms without prewhitening
-    Xw, yw, ar = ar_prewhiten(X, y)
+    white, ar = select(X, y)
     assert ar[0] == pytest.approx(0.99, abs=0.1) or ar.sum() == pytest.approx(0.99, abs=0.05)
-    white = stepwise(Xw.T @ Xw, Xw.T @ yw, float(yw @ yw), len(yw))
-    assert sorted(white.selected) == [1, 8, 15]
-    # white noise: no AR term is fitted and the data pass unchanged
+    assert sorted(white.selected) == [1, 8, 15] and white.n_obs == N - ar.size
+    # white noise: no AR term is fitted and the selection is plain stepwise's
     y0 = X @ beta + rng.normal(size=N)
-    X0, y0w, ar0 = ar_prewhiten(X, y0)
-    assert ar0.size == 0 and X0 is X
+    res0, ar0 = select(X, y0)
+    plain0 = stepwise(X.T @ X, X.T @ y0, float(y0 @ y0), N)
+    assert ar0.size == 0 and res0.selected == plain0.selected and sorted(res0.selected) == [1, 8, 15]
+    np.testing.assert_array_equal(res0.coef, plain0.coef)
+
+
+def test_many_smooth_candidates_do_not_make_white_noise_look_coloured():
+    """1035 smooth candidates at N = 20,000 (the benchmark's largest library): the fit on
+    all of them leaves white noise with a fitted AR (it takes the noise's slow part);
+    ``select``'s residuals, those of its selection, show none, so it makes one pass."""
+    from scipy.signal import lfilter
+
+    from kfbank.msd._regress import ar_fit, select
+
+    rng = np.random.default_rng(5)
+    N, v = 20000, 44
+    Z = lfilter([1.0], [1.0, -0.9], rng.normal(size=(N, v)), axis=0)
+    Z = (Z - Z.mean(0)) / Z.std(0)
+    X = np.column_stack([np.ones(N)] + [Z[:, i] for i in range(v)]
+                        + [Z[:, i] * Z[:, j] for i in range(v) for j in range(i, v)])
+    assert X.shape[1] == 1035
+    y = X[:, 3] + X[:, 10] + rng.normal(size=N)
+    full = np.linalg.lstsq(X, y, rcond=None)[0]
+    assert ar_fit(y - X @ full).size > 0  # the fit on every candidate: white noise looks coloured
+    res, ar = select(X, y)
+    assert ar.size == 0 and sorted(res.selected) == [3, 10]
 
 
 def test_the_noise_colour_is_fitted_within_runs_of_valid_samples_only():
@@ -826,8 +851,9 @@ def test_the_fit_segment_reaches_past_a_disagreement_that_starts_late():
 def test_the_compiled_filter_loop_equals_the_step_by_step_one():
     """msd's nominal filter over a recording (``_run_filter``) in ``_fastfilter``'s
     compiled loop: the bits of the loop over ``Bank.step``, without found terms and with
-    steps and ramps in the spool equations and an output offset, over dropouts; a term
-    whose rate depends on the state is left to the step-by-step loop."""
+    steps and ramps in the spool equations and an output offset, over dropouts; the same
+    for the open-loop simulation (``_simulate``); a term whose rate depends on the state
+    is left to the step-by-step loops."""
     from kfbank.msd import _gap
 
     r = _sim([], seed=5, duration=40.0)
@@ -847,5 +873,41 @@ def test_the_compiled_filter_loop_equals_the_step_by_step_one():
             if name != "bank":
                 np.testing.assert_array_equal(fast[i], slow[i], err_msg=name)
         assert 0.8 * len(t) < fast[9].sum() < 0.9 * len(t)  # samples with a dropout are left out (0.98^8 = 85 %)
+        # the open-loop simulation too
+        np.testing.assert_array_equal(_gap._simulate(model, t, u, y, 0.015, known, compiled=True),
+                                      _gap._simulate(model, t, u, y, 0.015, known, compiled=False))
     kn.state_terms = [(np.zeros(5), "poly", [])]
     assert not _gap._compiled_ok(model, u, 0.015, kn)
+
+
+def test_a_change_time_is_refined_within_the_fit_segment_only():
+    """``_refine_tau`` keeps a change time at most ``_tau_max`` (TAU_MARGIN_S before the fit
+    segment's last sample): past it a step has no signature in the fit, and the fit was
+    singular (a step at 187.3 s of 200 s with the fit ending at 193.6 s). Inside the bound
+    it finds the minimum."""
+    from kfbank.msd._gap import STEP, TAU_MARGIN_S, _Cand, _refine_tau, _tau_max
+
+    t = np.arange(2000) * 0.1
+    fit = t < 150.0
+    t_max = _tau_max(t, fit)
+    assert t_max == pytest.approx(149.9 - TAU_MARGIN_S)
+    assert _tau_max(t, np.zeros_like(fit)) == np.inf
+
+    def cand(tau):
+        return _Cand("d(N2)/dt", "step", STEP, np.zeros(5), np.zeros(8), tau=tau)
+
+    c = cand(145.0)
+    seen = []
+
+    def rss():  # least at 152 s, beyond the fit segment
+        seen.append(c.tau)
+        return (c.tau - 152.0) ** 2
+
+    _refine_tau(c, rss, 10.0, t_max=t_max)
+    assert max(seen) <= t_max and c.tau == pytest.approx(t_max, abs=1e-2)
+    c = cand(130.0)
+    _refine_tau(c, lambda: (c.tau - 133.3) ** 2, 10.0, t_max=t_max)
+    assert c.tau == pytest.approx(133.3, abs=1e-2)
+    c = cand(160.0)  # a knot past the bound: held at it
+    _refine_tau(c, lambda: 0.0, 10.0, t_max=t_max)
+    assert c.tau == pytest.approx(t_max)

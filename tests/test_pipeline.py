@@ -240,3 +240,36 @@ def test_numba_caches_are_cleared_when_a_source_changes(tmp_path, monkeypatch):
     (tmp_path / "a.py").write_text("x = 3\n")  # another module changed
     _jitcache.refresh()
     assert not cache.exists()
+
+
+def test_the_base_filter_takes_the_band_of_the_model_in_force():
+    """While another model is in force, the base filter runs on that model's gain band
+    (``Bank.step``'s follow), in the compiled loop and in the step path alike: the
+    detector sizes the model in force by the difference of the two filters' innovations,
+    linear in the size only while their gains are the same. The case: a P25 bias of 40
+    sigma (8 times its hypothesis') on the independent stand, whose two filters' own
+    bands split for 0.4 s during a spool-up (it was then declared unexplained)."""
+    from independent_engine import stand_run
+
+    dt = 0.015
+    us, ys = stand_run(75.0, dt, 94129, change=("sensor", "P25", -2.64, 41.5))
+    U, k = us.reshape(-1, 1), np.arange(len(us))
+    runs = {}
+    for fused in (True, False):
+        pipe = Pipeline(ENGINE, ENGINE.default_hypotheses(), fused=fused)
+        base = pipe.bank.names.index("nominal")
+        apart, followed, dets, act = 0, 0, [], []
+        for a in range(0, len(k), 5):  # the bands looked at every 5 samples
+            blk = pipe.run(k[a:a + 5], k[a:a + 5] * dt, U[a:a + 5], ys[a:a + 5], keep=True)
+            dets += [d.to for _, d in blk.detections]
+            act.append(blk.act)
+            c = pipe.bank.names.index(pipe.active)
+            band = pipe.bstate.band
+            if c != base:
+                followed += 1
+                apart += band[base] != band[c]
+        runs[fused] = (dets, np.concatenate(act), followed, apart, pipe.bstate.x)
+        assert dets == ["sensor_bias:P25:-5sigma"], dets
+        assert followed > 350 and apart == 0  # the change at 41.5 s of 75
+    np.testing.assert_array_equal(runs[True][1], runs[False][1])
+    np.testing.assert_array_equal(runs[True][4], runs[False][4])

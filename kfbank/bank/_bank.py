@@ -422,14 +422,18 @@ class Bank:
         return zoh(Fx, Fu, self.dt)
 
     def step(self, state: BankState, u: np.ndarray, y: np.ndarray,
-             mask: np.ndarray | None = None, *, known: tuple[np.ndarray, np.ndarray] | None = None
-             ) -> tuple[BankState, StepOutput]:
+             mask: np.ndarray | None = None, *, known: tuple[np.ndarray, np.ndarray] | None = None,
+             follow: tuple[int, int] | None = None) -> tuple[BankState, StepOutput]:
         """One sample: predict over the interval, update with the channels present.
 
         ``u`` (nu,), ``y`` (m,) as measured; ``mask`` (m,) True where y is present
         (default: where y is finite). ``known``: (dx (n,), dy (m,)) effects known to be in
         the data and not in the model (the gap workflow's found terms), added to every
-        filter's predicted state over this interval and predicted outputs."""
+        filter's predicted state over this interval and predicted outputs. ``follow``:
+        (row, leader): in constant-gain mode row takes leader's gain-schedule band instead
+        of its own (the pipeline's base filter while another model is in force: the
+        detector sizes that model by the difference of the two filters' innovations, which
+        is linear in the size only while their gains are the same)."""
         u = np.array(u, float)
         y = np.asarray(y, float)
         mask = np.isfinite(y) if mask is None else np.asarray(mask, bool)
@@ -447,6 +451,9 @@ class Bank:
         if self._scheduled:
             band, changed = next_band(state.band, self.model.operating_point(xp, U),
                                       self.config.band_width, self.config.hysteresis)
+            if follow is not None:
+                band[follow[0]] = band[follow[1]]
+                changed = changed or band[follow[0]] != state.band[follow[0]]
         else:  # a model without a schedule has one band
             band, changed = state.band, False
         full = present == self.m
@@ -524,6 +531,16 @@ class GainTable:
         self.W = np.zeros((4, M, m, m))
         self.logdet = np.zeros((4, M))
         self.sd = np.ones((4, M, m))
+
+    def prefill_range(self, operating_range) -> None:
+        """Every band of ``operating_range`` (the model's range of the operating point),
+        every channel present, in the table before the first sample: ``Bank.prefill``
+        computes them together (the same entries as band by band), then one ``ensure``."""
+        bank = self.bank
+        lo, hi = bank.band_of(np.asarray(operating_range, float))
+        bands = np.arange(int(lo), int(hi) + 1)
+        bank.prefill(bands, np.ones(bank.m, bool))
+        self.ensure(bands, (1 << bank.m) - 1)
 
     def ensure(self, bands: np.ndarray, pattern: int) -> None:
         """Compute the entries of ``pattern`` for every band in ``bands`` not in the table

@@ -31,6 +31,19 @@ def inputs(u_prev, u, M, mean):
     return hold(u_prev, u, M, mean), hold(u, u, M, False)
 
 
+@njit(inline="always", error_model="numpy")
+def pattern_of(y):
+    """(the dropout pattern of the reading y, the number of channels present): bit j
+    set where channel j is finite (the gain table's index)."""
+    pat = 0
+    present = 0
+    for j in range(y.shape[0]):
+        if np.isfinite(y[j]):
+            pat |= 1 << j
+            present += 1
+    return pat, present
+
+
 @njit(cache=True, error_model="numpy")
 def next_band(band, sigma, width, hyst):
     """Gain-schedule band of every filter: kept while sigma stays within its band widened

@@ -1,51 +1,45 @@
-"""The gap workflow's nominal filter over a recording in one compiled loop (numba), for
-the reference turbofan and found terms whose rate over each interval is given beforehand
-(steps, ramps, health directions: ``_Known.g_time``) and output offsets (``_Known.dy``):
-the same arithmetic as ``_run_filter``'s loop over ``Bank.step`` (a test holds the two
-equal), without a Python call per sample. Terms whose rate depends on the state
-(polynomials, splines, lags, a lagged input) are not handled here (``_run_filter`` runs
-them sample by sample). On a 200 s recording: 0.02 s beside 3.6 s.
+"""The gap workflow's nominal filter over a recording (``run``) and its open-loop
+simulation (``simulate``), each in one compiled loop (numba), for the reference turbofan
+and found terms whose rate over each interval is given beforehand (steps, ramps, health
+directions: ``_Known.g_time``) and output offsets (``_Known.dy``): the same arithmetic as
+``_run_filter``'s loop over ``Bank.step`` and ``_simulate``'s loop over the model (a test
+holds them equal), without a Python call per sample. Terms whose rate depends on the
+state (polynomials, splines, lags, a lagged input) are not handled here (the Python loops
+run them sample by sample). The filter on a 200 s recording: 0.02 s beside 3.6 s.
 """
 from __future__ import annotations
 
 import numpy as np
 from numba import njit
 
-from ..bank._kernels import cg_rows, next_band_into
+from ..bank._kernels import cg_rows, next_band_into, pattern_of
 from ..models._tf_kernels import _f, h_post_tb, h_pre_tb, predict_tb
 
 DONE, MISS = 0, 1
 
 
 @njit(inline="always", error_model="numpy")
-def _rk4_one(x, wf, p, h, g, use_g, tb, k1, k2, k3, k4, z, out):
+def _rk4_one(x, wf, p, h, g, use_g, tb, kr, z, acc, out):
     """One RK4 step of h of row 0 of x (1, 5) with the burned-fuel reading wf, each stage's
-    rate plus g (5,) if use_g: ``rk4_predict``'s arithmetic (``x + (h / 2) k1`` ...)."""
+    rate plus g (5,) if use_g: ``rk4_predict``'s arithmetic (``x + (h / 2) k1`` ...,
+    then ``x + (h / 6) (k1 + 2 k2 + 2 k3 + k4)``, summed in that order)."""
     tau, ref, smin, smax, knots, dk, flat, dflat = tb
-    _f(x, 0, wf, p, 0, tau, ref, smin, smax, knots, dk, flat, dflat, k1, 0)
-    if use_g:
-        for i in range(5):
-            k1[0, i] += g[i]
     for i in range(5):
-        z[0, i] = x[0, i] + (h / 2) * k1[0, i]
-    _f(z, 0, wf, p, 0, tau, ref, smin, smax, knots, dk, flat, dflat, k2, 0)
-    if use_g:
+        z[0, i] = x[0, i]
+        acc[i] = 0.0
+    for stage in range(4):
+        _f(z, 0, wf, p, 0, tau, ref, smin, smax, knots, dk, flat, dflat, kr, 0)
+        if use_g:
+            for i in range(5):
+                kr[0, i] += g[i]
         for i in range(5):
-            k2[0, i] += g[i]
+            acc[i] += kr[0, i] if stage == 0 or stage == 3 else 2 * kr[0, i]
+        if stage < 3:
+            c = h if stage == 2 else h / 2
+            for i in range(5):
+                z[0, i] = x[0, i] + c * kr[0, i]
     for i in range(5):
-        z[0, i] = x[0, i] + (h / 2) * k2[0, i]
-    _f(z, 0, wf, p, 0, tau, ref, smin, smax, knots, dk, flat, dflat, k3, 0)
-    if use_g:
-        for i in range(5):
-            k3[0, i] += g[i]
-    for i in range(5):
-        z[0, i] = x[0, i] + h * k3[0, i]
-    _f(z, 0, wf, p, 0, tau, ref, smin, smax, knots, dk, flat, dflat, k4, 0)
-    if use_g:
-        for i in range(5):
-            k4[0, i] += g[i]
-    for i in range(5):
-        out[i] = x[0, i] + (h / 6) * (k1[0, i] + 2 * k2[0, i] + 2 * k3[0, i] + k4[0, i])
+        out[i] = x[0, i] + (h / 6) * acc[i]
 
 
 @njit(cache=True, error_model="numpy")
@@ -62,11 +56,9 @@ def run(tb, U, Y, k0, x, band, u_prev, p, dt, width, hyst, slot_of, b_lo, K, W, 
     xn = np.empty((1, 5))
     plain = np.empty(5)
     forced = np.empty(5)
-    k1 = np.empty((1, 5))
-    k2 = np.empty((1, 5))
-    k3 = np.empty((1, 5))
-    k4 = np.empty((1, 5))
+    kr = np.empty((1, 5))
     z = np.empty((1, 5))
+    acc = np.empty(5)
     scratch = np.empty((6, 16, 5))
     yhat = np.empty((1, m))
     ll = np.empty(1)
@@ -85,16 +77,11 @@ def run(tb, U, Y, k0, x, band, u_prev, p, dt, width, hyst, slot_of, b_lo, K, W, 
         uh[0, 0] = 0.5 * (u_prev[0] + u)
         predict_tb(x, uh, p, dt, tb, xp, scratch)
         if active[k]:  # the terms' change over the interval: RK4 with them minus RK4 without
-            _rk4_one(x, uh[0, 0], p, dt, g_time[k], True, tb, k1, k2, k3, k4, z, forced)
-            _rk4_one(x, uh[0, 0], p, dt, g_time[k], False, tb, k1, k2, k3, k4, z, plain)
+            _rk4_one(x, uh[0, 0], p, dt, g_time[k], True, tb, kr, z, acc, forced)
+            _rk4_one(x, uh[0, 0], p, dt, g_time[k], False, tb, kr, z, acc, plain)
             for i in range(5):
                 xp[0, i] = xp[0, i] + (forced[i] - plain[i])
-        pat = 0
-        present = 0
-        for j in range(m):
-            if np.isfinite(Y[k, j]):
-                pat |= 1 << j
-                present += 1
+        pat, present = pattern_of(Y[k])
         if present == 0:  # nothing measured: the prediction stands
             x[0, :] = xp[0, :]
         else:
@@ -126,10 +113,75 @@ def run(tb, U, Y, k0, x, band, u_prev, p, dt, width, hyst, slot_of, b_lo, K, W, 
     return N, DONE
 
 
+@njit(cache=True, error_model="numpy")
+def simulate(tb, U, x, p, dt, g_time, active, dy, out):
+    """``_simulate``'s open-loop run compiled: from x (1, 5) (updated in place) the model
+    with the inputs U (N, 1) held as the bank holds them (the mean of each interval's ends),
+    over an interval where ``active`` one RK4 step with the terms' rates g_time added (the
+    model's own prediction elsewhere), its outputs at every sample plus dy into out (N, m)."""
+    N, m = out.shape
+    uh = np.empty((1, 1))
+    xp = np.empty((1, 5))
+    forced = np.empty(5)
+    kr = np.empty((1, 5))
+    z = np.empty((1, 5))
+    acc = np.empty(5)
+    scratch = np.empty((6, 16, 5))
+    yhat = np.empty((1, m))
+    for k in range(N):
+        if k:
+            uh[0, 0] = 0.5 * (U[k - 1, 0] + U[k, 0])
+            if active[k]:
+                _rk4_one(x, uh[0, 0], p, dt, g_time[k], True, tb, kr, z, acc, forced)
+                x[0, :] = forced
+            else:
+                predict_tb(x, uh, p, dt, tb, xp, scratch)
+                x[0, :] = xp[0, :]
+        uh[0, 0] = U[k, 0]
+        _h_one(x, uh, p, tb, yhat)
+        for j in range(m):
+            out[k, j] = yhat[0, j] + dy[k, j]
+
+
 @njit(inline="always", error_model="numpy")
 def _h_one(xp, uh, p, tb, out):
     h_pre_tb(xp, uh, p, tb, out)
     h_post_tb(out, p, tb, out)
+
+
+def _term_arrays(known, N: int, m: int):
+    """(g_time (N, 5), active (N,), dy (N, m)) of the found terms ``known`` (zeros for None)."""
+    if known is None:
+        return np.zeros((N, 5)), np.zeros(N, bool), np.zeros((N, m))
+    return (np.ascontiguousarray(known.g_time, float), np.ascontiguousarray(known.active, bool),
+            np.ascontiguousarray(known.dy, float))
+
+
+def simulate_outputs(model, u, y, dt, known):
+    """``_simulate`` (the turbofan ``model`` open loop with the inputs u from its initial
+    state at the first sample, the found terms ``known`` without state-dependent ones, or
+    None) through the compiled ``simulate``: the outputs (N, m)."""
+    from ..models._hypotheses import Hypothesis
+
+    N, m = y.shape
+    p0 = np.ascontiguousarray(model.parameters(Hypothesis("nominal", "nominal"))[None], float)
+    x = np.array(model.initial_state(u[0], y[0]), float).reshape(1, -1)
+    out = np.empty((N, m))
+    simulate(model.compiled(dt), np.ascontiguousarray(u, float).reshape(N, -1), x, p0, float(dt),
+             *_term_arrays(known, N, m), out)
+    return out
+
+
+def filter_outputs(st, N: int, m: int):
+    """The arrays of a filter run over N samples (band (N,), w (N, m), xs (N, n), valid
+    (N,)), sample 0 from the initial state ``st`` (row 0)."""
+    band = np.zeros(N, np.int64)
+    w = np.zeros((N, m))
+    xs = np.zeros((N, st.x.shape[1]))
+    valid = np.zeros(N, bool)
+    xs[0] = st.x[0]
+    band[0] = st.band[0]
+    return band, w, xs, valid
 
 
 def run_filter(model, bank, t, u, y, dt, known):
@@ -141,24 +193,12 @@ def run_filter(model, bank, t, u, y, dt, known):
     N, m = y.shape
     st = bank.init(u[0], y[0])
     tab = GainTable(bank)
-    rng = model.operating_range
-    lo, hi = bank.band_of(np.asarray(rng, float))
-    bands = np.arange(int(lo), int(hi) + 1)
-    bank.prefill(bands, np.ones(m, bool))
-    tab.ensure(bands, (1 << m) - 1)
-    band = np.zeros(N, np.int64)
-    w = np.zeros((N, m))
-    xs = np.zeros((N, len(model.states)))
-    valid = np.zeros(N, bool)
-    xs[0] = st.x[0]
-    band[0] = st.band[0]
+    tab.prefill_range(model.operating_range)
+    band, w, xs, valid = filter_outputs(st, N, m)
     x = np.ascontiguousarray(st.x, float).copy()
     b = np.array(st.band, np.int64).copy()
     u_prev = np.array(st.u, float).reshape(1).copy()
-    if known is None:
-        g_time, active, dy = np.zeros((N, 5)), np.zeros(N, bool), np.zeros((N, m))
-    else:
-        g_time, active, dy = known.g_time, np.asarray(known.active, bool), known.dy
+    g_time, active, dy = _term_arrays(known, N, m)
     need = np.zeros(2, np.int64)
     U = np.ascontiguousarray(u, float)
     Y = np.ascontiguousarray(y, float)
@@ -166,8 +206,7 @@ def run_filter(model, bank, t, u, y, dt, known):
     while k < N:
         k, code = run(model.compiled(dt), U, Y, k, x, b, u_prev, np.ascontiguousarray(bank.params), float(dt),
                       bank.config.band_width, bank.config.hysteresis, tab.slot_of, tab.b_lo, tab.K, tab.W,
-                      tab.logdet, tab.sd, tab.pidx, tab.pms, np.ascontiguousarray(g_time, float), active,
-                      np.ascontiguousarray(dy, float), xs, band, w, valid, need)
+                      tab.logdet, tab.sd, tab.pidx, tab.pms, g_time, active, dy, xs, band, w, valid, need)
         if code == MISS:
             tab.ensure(np.array([need[1]]), int(need[0]))
     return band, w, xs, valid

@@ -34,6 +34,7 @@ from scipy.signal import lfilter, lfilter_zi, savgol_filter
 from .._errors import HypothesisError
 from ..bank import Bank
 from ..models._augmented import bspline3
+from ..models._compiled import TurbofanTables
 from ..models._discretize import zoh
 from ..models._hypotheses import Hypothesis
 from ..models._protocol import rk4_predict
@@ -127,7 +128,7 @@ def _compiled_ok(model, u, dt, known) -> bool:
     input read, and found terms whose rates are given per interval (no state-dependent
     term, no lagged input)."""
     tables = getattr(model, "compiled", None)
-    return (tables is not None and type(tables(dt)).__name__ == "TurbofanTables" and bool(np.isfinite(u).all())
+    return (tables is not None and isinstance(tables(dt), TurbofanTables) and bool(np.isfinite(u).all())
             and (known is None or (not known.state_terms and not known.input_shift)))
 
 
@@ -144,12 +145,7 @@ def _run_filter(model, t, u, y, dt, known=None, *, compiled: bool | None = None)
         band, w, xs, valid = _fastfilter.run_filter(model, bank, t, u, y, dt, known)
     else:
         st = bank.init(u[0], y[0])
-        band = np.zeros(N, np.int64)
-        w = np.zeros((N, m))
-        xs = np.zeros((N, len(model.states)))
-        valid = np.zeros(N, bool)
-        xs[0] = st.x[0]
-        band[0] = st.band[0]
+        band, w, xs, valid = _fastfilter.filter_outputs(st, N, m)
         for k in range(1, N):
             kn = None
             if known is not None:
@@ -808,10 +804,16 @@ def _fit_end(t, disagreement, k_fit):
     return max(k_fit, k_new), float(t_new)
 
 
-def _simulate(model, t, u, y, dt, known=None):
+def _simulate(model, t, u, y, dt, known=None, *, compiled: bool | None = None):
     """Output error: the model run open loop with the measured inputs (held as the bank
     holds them: the mean of the two ends of each interval) from its initial state at the
-    first sample; ``known`` (``_Known``) adds found terms. Returns the outputs (N, m)."""
+    first sample; ``known`` (``_Known``) adds found terms. Returns the outputs (N, m).
+    ``compiled`` (default: where ``_compiled_ok``): ``_fastfilter``'s loop, the same bits
+    (a test holds them equal)."""
+    if compiled is None:
+        compiled = _compiled_ok(model, u, dt, known)
+    if compiled:
+        return _fastfilter.simulate_outputs(model, u, y, dt, known)
     p0 = model.parameters(Hypothesis("nominal", "nominal"))[None]
     x = np.asarray(model.initial_state(u[0], y[0]), float)[None]
     out = np.empty_like(y)
@@ -1119,7 +1121,7 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
             return ww2 - float(beta @ Xw2), X2, Xw2
 
         for c in new:  # refine the change times of new steps and ramps around their knot
-            _refine_tau(c, lambda: refit(chosen)[0], grid_s, sigs)
+            _refine_tau(c, lambda: refit(chosen)[0], grid_s, sigs, _tau_max(t, fit))
         # drop new terms that no longer pass after refinement (one at a time)
         while new:
             rss, X2, Xw2 = refit(chosen)
@@ -1553,7 +1555,7 @@ def _refine_rival(known, i, cj, args, sigs, w, fit, grid_s):
         b = np.linalg.solve(X2[:q, :q], y_c)
         return y_y - float(b @ y_c), b
 
-    _refine_tau(cj, lambda: fit_swap()[0], grid_s, sigs)
+    _refine_tau(cj, lambda: fit_swap()[0], grid_s, sigs, _tau_max(args[0], fit))
     return fit_swap()
 
 
@@ -1603,12 +1605,23 @@ def _refine_knots(c: _Cand, rss, sigs) -> None:
     at(centre, half)
 
 
-def _refine_tau(c: _Cand, rss, grid_s: float, sigs=None) -> None:
+TAU_MARGIN_S = 1.0  # a refined change time leaves at least this much of the fit segment after it
+
+
+def _tau_max(t, fit) -> float:
+    """The latest change time a refinement may reach: TAU_MARGIN_S before the fit
+    segment's last sample (a step after it has no signature there, and its fit is
+    singular)."""
+    rows = np.flatnonzero(fit)
+    return float(t[rows[-1]]) - TAU_MARGIN_S if rows.size else math.inf
+
+
+def _refine_tau(c: _Cand, rss, grid_s: float, sigs=None, t_max: float = math.inf) -> None:
     """The change time of a step, ramp or timed scale candidate refined continuously: ``c.tau`` set to
     the minimizer of ``rss()`` (the sum of squares with c at its current tau) within
-    +-grid_s of the coarse knot (bounded scalar minimization); a spline's knots by
-    ``_refine_knots`` (``sigs``: the signal rows, its own rewritten). Other shapes:
-    unchanged."""
+    +-grid_s of the coarse knot and at most ``t_max`` (bounded scalar minimization); a
+    spline's knots by ``_refine_knots`` (``sigs``: the signal rows, its own rewritten).
+    Other shapes: unchanged."""
     if c.kind == "spline":
         _refine_knots(c, rss, sigs)
         return
@@ -1619,7 +1632,12 @@ def _refine_tau(c: _Cand, rss, grid_s: float, sigs=None) -> None:
         c.tau = float(tau)
         return rss()
 
-    r = minimize_scalar(rss_at, bounds=(c.tau - grid_s, c.tau + grid_s), method="bounded", options={"xatol": 1e-3})
+    hi = min(c.tau + grid_s, t_max)
+    lo = min(c.tau - grid_s, hi)
+    if hi <= lo:
+        c.tau = float(hi)
+        return
+    r = minimize_scalar(rss_at, bounds=(lo, hi), method="bounded", options={"xatol": 1e-3})
     c.tau = float(r.x)
 
 

@@ -10,7 +10,7 @@ import numpy as np
 from scipy import stats
 from scipy.linalg import solve_triangular
 
-__all__ = ["CRITERIA", "StepwiseResult", "ar_prewhiten", "best_subset", "entry_penalty", "stepwise"]
+__all__ = ["CRITERIA", "StepwiseResult", "best_subset", "entry_penalty", "select", "stepwise"]
 
 # selection criteria: "f" (a partial F test at level alpha, the default), "bic", "aic",
 # "pse" (the seed's prediction error, sigma^2 known) and "pse-holdout" (the prediction
@@ -273,8 +273,7 @@ def ar_fit(e: np.ndarray, max_order: int = 10, valid: np.ndarray | None = None) 
     n0 = int(ok.sum())
     if n0 == 0:
         return np.zeros(0)
-    e0 = e[ok]
-    best_bic, best = n0 * math.log(max(float(e0 @ e0), 1e-300) / n0), np.zeros(0)
+    best_bic, best = 0.0, np.zeros(0)
     idx = np.arange(N)
     run = idx - np.maximum.accumulate(np.where(ok, -1, idx))  # valid samples up to each, itself included
     for q in range(1, max_order + 1):
@@ -285,39 +284,47 @@ def ar_fit(e: np.ndarray, max_order: int = 10, valid: np.ndarray | None = None) 
         E = np.column_stack([e[rows - i - 1] for i in range(q)])
         a, *_ = np.linalg.lstsq(E, e[rows], rcond=None)
         r = e[rows] - E @ a
-        bic = nq * math.log(max(float(r @ r), 1e-300) / nq) + q * math.log(nq)
-        # compare on a common footing: scale the criterion of the shorter series
-        bic_n = bic * n0 / nq
-        if bic_n < best_bic:
-            best_bic, best = bic_n, a
+        white = float(e[rows] @ e[rows])
+        # BIC against white noise on the same rows (the q dropped ones would tilt it by
+        # their own size), scaled to the whole series so that orders compare
+        bic = (nq * math.log(max(float(r @ r), 1e-300) / max(white, 1e-300)) + q * math.log(nq)) * n0 / nq
+        if bic < best_bic:
+            best_bic, best = bic, a
     return best
 
 
-def ar_prewhiten(X: np.ndarray, y: np.ndarray, *, max_order: int = 10) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Feasible GLS for coloured noise (Cochrane-Orcutt with an AR(p) of the noise):
-    residuals of the least-squares fit on every candidate, an AR(p) fitted to them by
-    least squares with p chosen by BIC (up to ``max_order``), and X, y filtered by that
-    AR polynomial. Returns (X_white, y_white, ar) with ar the coefficients a_1..a_p
-    (e_t = sum a_i e_(t-i) + white); the first p rows are dropped. Under white noise p
-    is 0 and nothing changes. Needs more rows than candidates."""
-    X = np.asarray(X, float)
-    y = np.asarray(y, float)
-    N, p = X.shape
-    if N <= p + max_order + 1:
-        raise ValueError(f"prewhitening needs more rows ({N}) than candidates plus AR order ({p + max_order + 1})")
-    try:  # normal equations (one pass, Cholesky); least squares if X is rank deficient
-        L = np.linalg.cholesky(X.T @ X)
-        beta = np.linalg.solve(L.T, np.linalg.solve(L, X.T @ y))
-    except np.linalg.LinAlgError:
-        beta, *_ = np.linalg.lstsq(X, y, rcond=None)
-    e = y - X @ beta
-    best = ar_fit(e, max_order)
-    q = best.size
-    if q == 0:
-        return X, y, best
+def _ar_filter(X: np.ndarray, y: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """X and y filtered by the AR polynomial 1 - sum a_i z^-i; the first len(a) rows go."""
+    q, N = a.size, y.size
     Xw = X[q:].copy()
     yw = y[q:].copy()
     for i in range(q):
-        Xw -= best[i] * X[q - i - 1:N - i - 1]
-        yw -= best[i] * y[q - i - 1:N - i - 1]
-    return Xw, yw, best
+        Xw -= a[i] * X[q - i - 1:N - i - 1]
+        yw -= a[i] * y[q - i - 1:N - i - 1]
+    return Xw, yw
+
+
+def select(X: np.ndarray, y: np.ndarray, *, max_order: int = 10, **kw) -> tuple[StepwiseResult, np.ndarray]:
+    """``stepwise`` (``kw``: its options) on data whose noise may be coloured: feasible GLS
+    after Cochrane-Orcutt. The cross products (one pass over the data) and stepwise on
+    them; the AR(p) of that selection's residuals (``ar_fit``: least squares, p by BIC up
+    to ``max_order``). White (p = 0): that selection, one pass in all. Coloured: X and y
+    filtered by the AR polynomial (the first p rows dropped), a second pass and stepwise
+    on the prewhitened data. Returns (the selection, ar: a_1..a_p with e_t = sum a_i
+    e_(t-i) + white).
+
+    The residuals are those of the selection, not of the fit on every candidate: with
+    many smooth candidates (1035 at N = 20,000) that fit takes the noise's own slow part
+    with it and leaves white noise looking coloured."""
+    X = np.asarray(X, float)
+    y = np.asarray(y, float)
+    N, p = X.shape
+    if N <= max_order + 1:
+        raise ValueError(f"selection under coloured noise needs more than {max_order + 1} rows, got {N}")
+    res = stepwise(X.T @ X, X.T @ y, float(y @ y), N, **kw)
+    e = y - X[:, list(res.selected)] @ res.coef if res.selected else y
+    a = ar_fit(e, max_order)
+    if a.size == 0:
+        return res, a
+    Xw, yw = _ar_filter(X, y, a)
+    return stepwise(Xw.T @ Xw, Xw.T @ yw, float(yw @ yw), yw.size, **kw), a
