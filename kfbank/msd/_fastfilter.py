@@ -42,6 +42,15 @@ def _rk4_one(x, wf, p, h, g, use_g, tb, kr, z, acc, out):
         out[i] = x[0, i] + (h / 6) * acc[i]
 
 
+@njit(inline="always", error_model="numpy")
+def _work(m):
+    """The work arrays of ``run`` and ``simulate`` (m outputs): the held input, the
+    prediction, an RK4 step's result, its stage rate, point and sum, the model's scratch,
+    the outputs."""
+    return (np.empty((1, 1)), np.empty((1, 5)), np.empty(5), np.empty((1, 5)), np.empty((1, 5)), np.empty(5),
+            np.empty((6, 16, 5)), np.empty((1, m)))
+
+
 @njit(cache=True, error_model="numpy")
 def run(tb, U, Y, k0, x, band, u_prev, p, dt, width, hyst, slot_of, b_lo, K, W, logdet, sd, pidx, pms,
         g_time, active, dy, xs_out, band_out, w_out, valid, need):
@@ -51,16 +60,9 @@ def run(tb, U, Y, k0, x, band, u_prev, p, dt, width, hyst, slot_of, b_lo, K, W, 
     Returns (k, DONE) or (k, MISS) when the gains of (band, pattern) at sample k are not in
     the table (need = [pattern, band]; the sample is redone after Python adds them)."""
     N, m = Y.shape
-    uh = np.empty((1, 1))
-    xp = np.empty((1, 5))
+    uh, xp, forced, kr, z, acc, scratch, yhat = _work(m)
     xn = np.empty((1, 5))
     plain = np.empty(5)
-    forced = np.empty(5)
-    kr = np.empty((1, 5))
-    z = np.empty((1, 5))
-    acc = np.empty(5)
-    scratch = np.empty((6, 16, 5))
-    yhat = np.empty((1, m))
     ll = np.empty(1)
     nis = np.empty(1)
     wf = np.empty((1, m))
@@ -120,14 +122,7 @@ def simulate(tb, U, x, p, dt, g_time, active, dy, out):
     over an interval where ``active`` one RK4 step with the terms' rates g_time added (the
     model's own prediction elsewhere), its outputs at every sample plus dy into out (N, m)."""
     N, m = out.shape
-    uh = np.empty((1, 1))
-    xp = np.empty((1, 5))
-    forced = np.empty(5)
-    kr = np.empty((1, 5))
-    z = np.empty((1, 5))
-    acc = np.empty(5)
-    scratch = np.empty((6, 16, 5))
-    yhat = np.empty((1, m))
+    uh, xp, forced, kr, z, acc, scratch, yhat = _work(m)
     for k in range(N):
         if k:
             uh[0, 0] = 0.5 * (U[k - 1, 0] + U[k, 0])

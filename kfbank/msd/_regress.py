@@ -10,6 +10,8 @@ import numpy as np
 from scipy import stats
 from scipy.linalg import solve_triangular
 
+from ._sensitivity import prewhiten
+
 __all__ = ["CRITERIA", "StepwiseResult", "best_subset", "entry_penalty", "select", "stepwise"]
 
 # selection criteria: "f" (a partial F test at level alpha, the default), "bic", "aic",
@@ -293,17 +295,6 @@ def ar_fit(e: np.ndarray, max_order: int = 10, valid: np.ndarray | None = None) 
     return best
 
 
-def _ar_filter(X: np.ndarray, y: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """X and y filtered by the AR polynomial 1 - sum a_i z^-i; the first len(a) rows go."""
-    q, N = a.size, y.size
-    Xw = X[q:].copy()
-    yw = y[q:].copy()
-    for i in range(q):
-        Xw -= a[i] * X[q - i - 1:N - i - 1]
-        yw -= a[i] * y[q - i - 1:N - i - 1]
-    return Xw, yw
-
-
 def select(X: np.ndarray, y: np.ndarray, *, max_order: int = 10, **kw) -> tuple[StepwiseResult, np.ndarray]:
     """``stepwise`` (``kw``: its options) on data whose noise may be coloured: feasible GLS
     after Cochrane-Orcutt. The cross products (one pass over the data) and stepwise on
@@ -326,5 +317,7 @@ def select(X: np.ndarray, y: np.ndarray, *, max_order: int = 10, **kw) -> tuple[
     a = ar_fit(e, max_order)
     if a.size == 0:
         return res, a
-    Xw, yw = _ar_filter(X, y, a)
+    q = a.size  # every column through the same AR polynomial; the first q rows have no past
+    Xw = prewhiten(X, np.tile(a, (p, 1)))[q:]
+    yw = prewhiten(y[:, None], a[None, :])[q:, 0]
     return stepwise(Xw.T @ Xw, Xw.T @ yw, float(yw @ yw), yw.size, **kw), a
