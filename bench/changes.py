@@ -8,7 +8,7 @@ Sets (75 s runs at 67 Hz, the change at a random time between 35 and 50 s, seede
 - random: changes of random kind, size and time (sensor biases of 2.5 to 12 sigma,
   flowmeter biases of 0.25 to 2 % of take-off fuel flow, health changes of -1 to -4 %),
   40 per seed, seeds 7, 8, 9 (quick: 10 of seed 7);
-- grid: every health scaler at -1, -1.5 and -3 %, flowmeter biases of +-0.5 and +-1 %
+- grid: every health scaler at -1, -1.5, -3 and -6 %, flowmeter biases of +-0.5 and +-1 %
   (quick: -1 % on every scaler);
 - large: sensor biases of 15, 25 and 40 sigma and of 2.5 sigma on each sensor, random
   sign (quick: 40 sigma);
@@ -77,6 +77,7 @@ def grid_changes(quick):
     rng = np.random.default_rng(1)
     cases = [("health", s, size) for size in ([-1.0] if quick else [-1.0, -1.5, -3.0]) for s in SCALERS]
     cases += [] if quick else [("flowmeter", "Wf", p / 100 * TAKEOFF_WF) for p in (0.5, -0.5, 1.0, -1.0)]
+    cases += [] if quick else [("health", s, -6.0) for s in SCALERS]  # after the others: their seeds stay
     for kind, tg, size in cases:
         yield kind, tg, size, int(rng.integers(1, 10**6)), float(np.round(rng.uniform(35, 50), 2))
 

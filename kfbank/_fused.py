@@ -10,7 +10,9 @@ The loop returns to Python when it needs what only Python does:
 - ``MISS``: the gains of a (band, dropout pattern) are not in the table yet (the DARE is
   solved in Python, once per entry); the sample is redone;
 - ``EVENT``: the sample was processed and the detector declared (Python builds the event);
-- ``RESTART``: a gap in ``seq`` longer than the pipeline predicts across.
+- ``RESTART``: a gap in ``seq`` longer than the pipeline predicts across;
+- ``RECENTRE``: the sample was processed and the model in force is due to be re-centred at
+  its size estimate (``detect._kernels.recentre_due``; ``ev[0]`` the factor).
 
 It runs without the GIL (``nogil``): in the node its zenoh callback and recorder threads
 run beside it on the other core instead of waiting for it. Measured (session 11, 1 kHz
@@ -24,17 +26,17 @@ import numpy as np
 from numba import njit
 
 from .bank._kernels import cg_rows, cg_state_row, hold_into, next_band_into, pattern_of, z_row
-from .detect._kernels import ACTIVE, NONE, P_BASE, SCALE, UNEXPL, V, advance
+from .detect._kernels import ACTIVE, NONE, P_BASE, SCALE, UNEXPL, V, advance, recentre_due
 from .models._compiled import h_post_into, h_pre_into, op_into, predict_into, scratch_for
 
-__all__ = ["DONE", "EVENT", "MISS", "RESTART", "resync_rows", "run_block", "C_LAST", "COUNTS"]
+__all__ = ["DONE", "EVENT", "MISS", "RECENTRE", "RESTART", "resync_rows", "run_block", "C_LAST", "COUNTS"]
 
-DONE, MISS, EVENT, RESTART = 0, 1, 2, 3
+DONE, MISS, EVENT, RESTART, RECENTRE = 0, 1, 2, 3, 4
 # per-sample status
 S_PROCESSED, S_DUPLICATE, S_LATE, S_SKIPPED, S_STARTED = 0, 1, 2, 3, 4  # started: the filters (re)started
 # counters: [last seq, then the pipeline's counts in this order]
 C_LAST = 0
-COUNTS = ("processed", "duplicates", "late", "gaps", "gap_samples", "dropouts", "restarts", "detections")
+COUNTS = ("processed", "duplicates", "late", "gaps", "gap_samples", "dropouts", "restarts", "detections", "recentred")
 _PROC, _DUP, _LATE, _GAPS, _GAPN, _DROP, _RESTART, _DET = range(1, 9)
 
 
@@ -59,13 +61,14 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
               x, band, u_prev, params, dt, mean_hold, width, hyst,
               slot_of, b_lo, K, W, logdet, sd, pidx, pms,
               di, df, g, onset, post, G, e, e_on, sz, prm,
-              ctr, resync, resync_after, max_gap, dyn, zrun,
+              ctr, resync, resync_after, max_gap, dyn, zrun, rok,
               keep, r_ll, r_nis, r_z, r_g, r_post, r_f, r_act, status, ev, need):
     """Samples k0 .. len(seqs) - 1; dyn (M,): the rows' dynamics classes (rows of a
     class advance alike from the same state and input); zrun (M,): samples each row's
-    CUSUM has stayed at 0 (a row is resynced once that reaches resync_after). Returns (k, code): DONE
+    CUSUM has stayed at 0 (a row is resynced once that reaches resync_after); rok (M,): the
+    rows that may be re-centred in force (``recentre_due``). Returns (k, code): DONE
     (k = len), MISS at sample k (need = [pattern, band of every filter]), EVENT after
-    sample k - 1 (ev filled),
+    sample k - 1 (ev filled), RECENTRE after sample k - 1 (ev[0] the factor),
     RESTART at sample k. State arrays are updated in place; ev (4,) = the detector's
     event [from, onset, llr] and the declared code."""
     N = seqs.shape[0]
@@ -245,4 +248,8 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
             ev[3] = code
             ctr[_DET] += 1
             return k + 1, EVENT
+        a = recentre_due(di, df, rok, ts[k])
+        if a != 0.0:
+            ev[0] = a
+            return k + 1, RECENTRE
     return N, DONE

@@ -17,7 +17,7 @@ detector kernel; a test holds the two equal.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import NamedTuple, Sequence
 
 import numpy as np
@@ -34,14 +34,15 @@ __all__ = ["Block", "Pipeline", "PipelineConfig", "PipelineResult"]
 
 # hypothesis kinds the detector sizes as alternatives, each within (lo, hi) times its
 # hypothesis' size: a sensor bias of any size is that fault; a health change from half to
-# twice the bank's (-1 % to -4 % where it holds -2 %: at its own size a -3.2 % HPC
+# five times the bank's (-1 % to -10 % where it holds -2 %: at its own size a -3.2 % HPC
 # efficiency change was isolated as the HPT's; from 0.9 up, 6 of 10 changes of -1 % were
-# isolated wrong); a flowmeter bias from 0.2 to 2 times (0.4 % to 4 % of take-off fuel flow;
-# at 2 % fixed, biases below about 0.65 % were taken for a T5 bias). Ranges this low need
+# isolated wrong; up to 2 times, 5 of 10 changes of -6 % were, as the sensor they move at
+# once or as a spool step); a flowmeter bias from 0.2 to 5 times (0.4 % to 10 % of take-off
+# fuel flow; at 2 % fixed, biases below about 0.65 % were taken for a T5 bias). Ranges this low need
 # the sentinels: a direction sized down absorbs changes outside the bank (with health from
 # 0.5 and no sentinels, the hidden spool power extraction was declared an HPC efficiency
 # change, then unexplained). docs/method.md, "Sizing the alternatives" and "Sentinels".
-SIZABLE = {"sensor_bias": (0.05, 20.0), "health": (0.5, 2.0), "input_bias": (0.2, 2.0)}
+SIZABLE = {"sensor_bias": (0.05, 20.0), "health": (0.5, 5.0), "input_bias": (0.2, 5.0)}
 SENTINEL_RANGE = (1.0, 20.0)  # the model's sentinels (changes outside the bank): from their own size up
 MAX_GAP = 10_000  # samples predicted across at most; a longer gap restarts the filters
 # an alternative is restarted from the model in force once its CUSUM has stayed at 0 for
@@ -154,6 +155,15 @@ class Pipeline:
         self._zrun = np.full(self.bank.M, RESYNC_AFTER, np.int64)  # samples each CUSUM has stayed at 0
         self._sel = np.zeros(self.bank.M, bool)  # the rows the step path restarts (``_resync``)
         self._solved_in_stream = 0  # gain-table entries the compiled loop stopped for (see ``gains``)
+        # re-centring the model in force at its size estimate (``_recentre``): the rows that
+        # may be (the sized kinds: additive in their size, so their linearization and gains
+        # do not depend on it; not the base model, not a sentinel), each row's size as a
+        # multiple of its hypothesis' (1: as given) and the parameters as given
+        base = int(self._prm[DK.P_BASE])
+        self._rok = np.array([h.kind in SIZABLE and not x and j != base
+                              for j, (h, x) in enumerate(zip(self.bank.hypotheses, is_sent))], np.bool_)
+        self._mult = np.ones(self.bank.M)
+        self._params0 = self.bank.params.copy()
 
     def warm_up(self) -> None:
         """Compile (or load from numba's cache) every kernel the pipeline runs, on a
@@ -306,7 +316,7 @@ class Pipeline:
         if out is not None:
             blk.ll[k], blk.nis[k], blk.z[k] = out.ll, out.nis, out.z[c]
         blk.g[k], blk.post[k] = g, post
-        blk.f[k] = df[DK.SCALE], df[DK.V]
+        blk.f[k] = df[DK.SCALE] * self._mult[c], df[DK.V]
         blk.act[k] = c, di[DK.UNEXPL]
 
     def _event(self, blk: Block, k: int, code: int) -> None:
@@ -314,19 +324,26 @@ class Pipeline:
 
     def _run_fused(self, blk: Block, k: int, keep: bool) -> int:
         bs, tab = self._bs, self._table
+        k0 = k
         cfg = self.config.bank
         k, code = F.run_block(
             self._tb, self.bank._scheduled, blk.seq, blk.t, blk.U, blk.Y, k,
             bs.x, bs.band, bs.u, self.bank.params, self.bank.dt, self.bank._mean_hold, cfg.band_width, cfg.hysteresis,
             tab.slot_of, tab.b_lo, tab.K, tab.W, tab.logdet, tab.sd, tab.pidx, tab.pms,
             *self._det, self._prm, self._ctr, self.config.resync, RESYNC_AFTER, MAX_GAP, self._dyn, self._zrun,
-            keep, blk.ll, blk.nis, blk.z, blk.g, blk.post, blk.f, blk.act, blk.status, self._ev, self._need)
+            self._rok, keep, blk.ll, blk.nis, blk.z, blk.g, blk.post, blk.f, blk.act, blk.status, self._ev,
+            self._need)
+        if keep and k > k0:  # the scale records in the hypotheses' sizes (the loop's are the filters')
+            blk.f[k0:k, 0] *= self._mult[blk.act[k0:k, 0]]
         if code == F.MISS:  # solve the missing gains, redo the sample
             before = tab.used
             tab.ensure(self._need[1:], int(self._need[0]))
             self._solved_in_stream += tab.used - before
         elif code == F.EVENT:
             self._event(blk, k - 1, int(self._ev[3]))
+            self._restore()
+        elif code == F.RECENTRE:
+            self._recentre(float(self._ev[0]))
         return k
 
     def _step_general(self, blk: Block, k: int, keep: bool) -> None:
@@ -364,6 +381,46 @@ class Pipeline:
         if code != DK.NONE:
             self._count("detections")
             self._event(blk, k, code)
+            self._restore()
+        else:
+            a = DK.recentre_due(self._det[0], self._det[1], self._rok, float(blk.t[k]))
+            if a != 0.0:
+                self._recentre(a)
+
+    def _set_size(self, j: int, mult: float) -> None:
+        """Row j's filter at ``mult`` times its hypothesis' size."""
+        self._mult[j] = mult
+        if mult == 1.0:
+            self.bank.params[j] = self._params0[j]
+        else:
+            h = self.bank.hypotheses[j]
+            self.bank.params[j] = self.model.parameters(replace(h, size=h.size * mult))
+        classes = getattr(self.model, "dynamics_classes", None)
+        if classes is not None:
+            self._dyn[:] = classes(self.bank.params)
+
+    def _recentre(self, a: float) -> None:
+        """Move the model in force c to a times its filter's size (``detect._kernels.recentre_due``
+        says when): its parameters to that size; its state to the one a filter of that size
+        would have to first order, ``x_0 + a (x_c - x_0)`` (x_0 the base filter's; the
+        difference of the two is linear in the size as their innovations are); the
+        detector's sums rescaled to it (``recentre_state``). The gains stay: a sized kind's
+        change is additive, its linearization the same at any size."""
+        c, b = int(self._det[0][DK.ACTIVE]), int(self._prm[DK.P_BASE])
+        x = self._bs.x
+        x[c] = x[b] + a * (x[c] - x[b])
+        self._set_size(c, self._mult[c] * a)
+        DK.recentre_state(self._det[1], a)
+        self._count("recentred")
+
+    def _restore(self) -> None:
+        """After a declaration: every row but the new model in force back at its hypothesis'
+        size (an alternative is sized relative to it; the model in force keeps its own, also
+        when the change was declared unexplained and it stays the reference)."""
+        c = int(self._det[0][DK.ACTIVE])
+        for j in np.flatnonzero(self._mult != 1.0):
+            if j != c:
+                self._set_size(int(j), 1.0)
 
     def _resync(self, st: BankState) -> BankState:
         """Restart every alternative whose CUSUM restarted from the estimate of the model in

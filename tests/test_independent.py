@@ -100,6 +100,12 @@ def _bank_hypotheses():
     # innovations) multiplied the difference by 8; the base filter now takes the band of
     # the model in force (``Bank.step``'s follow)
     (("sensor", "P25", -2.64, 41.5), "sensor_bias", "P25", -1, 94129),
+    # -6 %, three times the bank's -2 %: with the health alternatives sized up to twice
+    # their size, isolated as a P25 bias, as a Ps3 bias and declared unexplained (a spool
+    # step fitted better than the fan's efficiency at -4 %); sized up to 5 times: right
+    (("health", "booster_flow", -6.0, 48.92), "health", "booster_flow", -1, 28689),
+    (("health", "hpt_flow", -6.0, 42.67), "health", "hpt_flow", -1, 621883),
+    (("health", "fan_eta", -6.0, 42.49), "health", "fan_eta", -1, 133802),
 ])
 def test_each_independent_change_is_declared_once_with_the_right_hypothesis(tmp_path, change, kind, target, sign,
                                                                             seed):

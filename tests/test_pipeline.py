@@ -273,3 +273,40 @@ def test_the_base_filter_takes_the_band_of_the_model_in_force():
         assert followed > 350 and apart == 0  # the change at 41.5 s of 75
     np.testing.assert_array_equal(runs[True][1], runs[False][1])
     np.testing.assert_array_equal(runs[True][4], runs[False][4])
+
+
+def test_the_model_in_force_is_recentred_at_its_size_estimate():
+    """A -6 % HPC flow change, three times the bank's -2 %: once it is in force and settled,
+    its filter is moved to its size estimate (``Pipeline._recentre``), in the compiled
+    loop and in the step path alike. The records' scale stays in the hypothesis' size
+    (about 3), the filter in force fits within noise to the end (the sized -2 % filter
+    misfitted at idle, 11 s later, and the change was declared unexplained), and it is
+    declared once."""
+    from independent_engine import stand_run
+
+    dt, t_on = 0.015, 42.08
+    us, ys = stand_run(75.0, dt, 861283, change=("health", "hpc_flow", -6.0, t_on))
+    U, k = us.reshape(-1, 1), np.arange(len(us))
+    runs = {}
+    for fused in (True, False):
+        pipe = Pipeline(ENGINE, ENGINE.default_hypotheses(), fused=fused)
+        blks = [pipe.run(k[a:a + 2000], k[a:a + 2000] * dt, U[a:a + 2000], ys[a:a + 2000], keep=True)
+                for a in range(0, len(k), 2000)]
+        cat = {f: np.concatenate([getattr(b, f) for b in blks]) for f in ("ll", "nis", "f", "act")}
+        dets = [d.to for b in blks for _, d in b.detections]
+        assert dets == ["health:hpc_flow:-2%"], dets
+        assert pipe.counts["recentred"] >= 1
+        c = pipe.bank.names.index("health:hpc_flow:-2%")
+        late = k * dt > t_on + 5.0
+        assert (cat["act"][late, 0] == c).all() and not cat["act"][late, 1].any()
+        assert np.all(np.abs(cat["f"][late, 0] - 3.0) < 0.3), cat["f"][late, 0].min()
+        # the filter in force, at its size: its normalized innovations' squared norm is about
+        # the number of outputs (8) on average over the run's second half, in every second of it
+        nis = cat["nis"][late, c]
+        per_s = nis[: len(nis) // 67 * 67].reshape(-1, 67).mean(axis=1)
+        assert per_s.max() < 16.0, per_s.max()
+        runs[fused] = cat, pipe.bstate.x, pipe.counts
+    for f in runs[True][0]:
+        np.testing.assert_array_equal(runs[True][0][f], runs[False][0][f], err_msg=f)
+    np.testing.assert_array_equal(runs[True][1], runs[False][1])
+    assert runs[True][2] == runs[False][2]

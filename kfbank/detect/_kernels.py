@@ -309,3 +309,44 @@ def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, nis, ms, logdet, t, p
     df[V_BB], df[V_BD], df[V_DD], df[V_K0] = 0.0, 0.0, 0.0, 0.0
     df[DECLARED_AT] = t
     return code
+
+
+# the model in force is re-centred at its size estimate once that is this far from its
+# filter's size (a factor; see ``recentre_due``)
+RECENTRE_AT = 1.5
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def recentre_due(di, df, ok, t):
+    """The factor by which to re-centre the model in force (0.0: none is due). Its size is
+    estimated along the difference of its filter's and the base filter's innovations,
+    ``nu_0 + a (nu_c - nu_0)``, linear in the size while both filters' trajectories are;
+    far from a = 1 that is an extrapolation (a -6 % HPC flow change in force as the bank's
+    -2 %, a = 3, fitted within noise until the engine went to idle, where the two filters'
+    trajectories part, then its misfit was declared "unexplained"; a filter at -6 % fitted
+    throughout). So once the model in force has settled (the detector's settling time after
+    its declaration, and armed) and its estimate is more
+    than ``RECENTRE_AT`` times from 1, its filter is moved to the estimate
+    (``Pipeline._recentre``). ``ok`` (M,): the rows that may be (changes additive in their
+    size: the sized kinds, not the base model and not a sentinel); not while unexplained."""
+    c = di[ACTIVE]
+    if not ok[c] or di[UNEXPL] != 0 or t < df[ARMED_AT] or t < df[Q_UNTIL]:
+        return 0.0
+    a = df[SCALE]
+    if a >= RECENTRE_AT or a * RECENTRE_AT <= 1.0:
+        return a
+    return 0.0
+
+
+@njit(cache=True, error_model="numpy")
+def recentre_state(df, a):
+    """The detector's sums for the model in force re-centred by the factor a: its filter now
+    has a times the size, so the difference d of its innovations from the base filter's is
+    a times what it was; the size fit's sums (``FIT_DD`` = sum |d|^2, ``FIT_BD`` = sum
+    w_b . d) and v's (``V_BD``, ``V_DD``) are rescaled to that, the estimate becomes 1 / a
+    of what it was (about 1) and v, the sized model's evidence of misfit, is unchanged."""
+    df[FIT_DD] *= a * a
+    df[FIT_BD] *= a
+    df[SCALE] /= a
+    df[V_BD] *= a
+    df[V_DD] *= a * a

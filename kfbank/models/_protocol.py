@@ -78,6 +78,9 @@ class Model(Protocol):
     def measurement_noise(self) -> np.ndarray: ...
 
     def parameters(self, hypothesis: "Hypothesis") -> np.ndarray: ...
+    # for the kinds the detector sizes (sensor_bias, input_bias, health: ``_pipeline.SIZABLE``)
+    # the change must be an offset proportional to ``hypothesis.size``: the pipeline
+    # re-centres a model in force at another size through ``parameters(replace(h, size=...))``
 
     def operating_point(self, x: np.ndarray, u: np.ndarray) -> np.ndarray: ...
 
