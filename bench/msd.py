@@ -5,9 +5,10 @@ first-order low-pass, pole 0.9, like a test stand's signals), the candidate libr
 monomials of degree <= 2 in v of them with the constant (v = 9, 27, 44: 55, 406 and 1035
 candidates), y = four of them (unit coefficients) + noise at a signal-to-noise ratio in dB.
 
-- speed: kfbank's selection (``select``: one pass for the cross products, forward
-  stepwise on them at alpha = 1e-6, the AR of that selection's residuals, and only where
-  the noise is coloured a second pass and stepwise on the prewhitened data) beside
+- speed: kfbank's selection (``select``: forward stepwise at alpha = 1e-6 on the data's
+  cross products, of which it forms the diagonal and the rows of the terms that enter;
+  the AR of that selection's residuals, and only where the noise is coloured stepwise
+  again on the prewhitened data) beside
   SysIdentPy FROLS (its error-reduction ratio with its own order selection by AIC, on
   the same candidate matrix), abess
   (``abess.linear.LinearRegression``, support size by its default GIC) and a forward
@@ -123,7 +124,8 @@ def main():
             if name != "kfbank" and p > PEER_MAX[name][a.quick]:
                 continue  # see PEER_MAX
             speed[name][p] = median_time(lambda fn=fn: fn(X, y), reps if name == "kfbank" else 1)
-        # ours in parts: the pass, stepwise on its cross products, the number of passes
+        # ours in parts: the whole X'X in one pass (for reference: select forms only the
+        # rows it reads), stepwise on it, the number of selections (2: coloured noise)
         t_pass = median_time(lambda: (X.T @ X, X.T @ y), reps)
         XtX, Xty, yty = X.T @ X, X.T @ y, float(y @ y)
         t_sel = median_time(lambda: stepwise(XtX, Xty, yty, N, alpha=1e-6), reps)
@@ -133,7 +135,7 @@ def main():
         peers = ", ".join(f"{n} {speed[n][p]:.2f} s" for n in PEERS if n != "kfbank" and p in speed[n])
         row(f"{p} candidates, N = {N}: whole selection", f"{speed['kfbank'][p]:8.3f} s", peers, "")
         t_pass, t_sel, passes = split[p]
-        row(f"  of which the pass / stepwise ({passes} pass{'es' if passes > 1 else ''})",
+        row(f"  the whole X'X (not formed) / stepwise on it ({passes} selection{'s' if passes > 1 else ''})",
             f"{t_pass:.3f} / {t_sel:.3f} s", "", "")
     p_big = max(split)
     row(f"stepwise on the cross products, {p_big} candidates", f"{split[p_big][1]:8.3f} s", "target <= 0.3 s",
@@ -171,7 +173,7 @@ def main():
     print(f"  ({time.time() - t0:.0f} s)")
     emit("msd", {"quick": a.quick, "N": N,
                  "seconds": {n: {str(p): t for p, t in d.items()} for n, d in speed.items()},
-                 "kfbank_split_s": {str(p): {"pass": v[0], "stepwise": v[1], "passes": v[2]}
+                 "kfbank_split_s": {str(p): {"whole_xtx": v[0], "stepwise": v[1], "selections": v[2]}
                                     for p, v in split.items()},
                  "exact_recovery_pct": {n: {k: (None if math.isnan(v) else v) for k, v in d.items()}
                                         for n, d in recovery.items()},

@@ -156,9 +156,10 @@ class Pipeline:
         self._sel = np.zeros(self.bank.M, bool)  # the rows the step path restarts (``_resync``)
         self._solved_in_stream = 0  # gain-table entries the compiled loop stopped for (see ``gains``)
         # re-centring the model in force at its size estimate (``_recentre``): the rows that
-        # may be (the sized kinds: additive in their size, so their linearization and gains
-        # do not depend on it; not the base model, not a sentinel), each row's size as a
-        # multiple of its hypothesis' (1: as given) and the parameters as given
+        # may be (the sized kinds, whose change is an offset proportional to their size; their
+        # gains stay looked up by operating point, not re-solved at the new size; not the base
+        # model, not a sentinel), each row's size as a multiple of its hypothesis' (1: as
+        # given) and the parameters as given
         base = int(self._prm[DK.P_BASE])
         self._rok = np.array([h.kind in SIZABLE and not x and j != base
                               for j, (h, x) in enumerate(zip(self.bank.hypotheses, is_sent))], np.bool_)
@@ -404,8 +405,10 @@ class Pipeline:
         says when): its parameters to that size; its state to the one a filter of that size
         would have to first order, ``x_0 + a (x_c - x_0)`` (x_0 the base filter's; the
         difference of the two is linear in the size as their innovations are); the
-        detector's sums rescaled to it (``recentre_state``). The gains stay: a sized kind's
-        change is additive, its linearization the same at any size."""
+        detector's sums rescaled to it (``recentre_state``). The gains stay as looked up by
+        the operating point: a sized kind's change is an offset proportional to its size, so
+        the gain table's entries solved so far (at the hypothesis' size) are kept, not
+        re-solved at the new one."""
         c, b = int(self._det[0][DK.ACTIVE]), int(self._prm[DK.P_BASE])
         x = self._bs.x
         x[c] = x[b] + a * (x[c] - x[b])

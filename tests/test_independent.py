@@ -123,6 +123,28 @@ def test_each_independent_change_is_declared_once_with_the_right_hypothesis(tmp_
     assert 0.0 <= d["t_detect"] - t_on < 1.5 and abs(d["t_onset"] - t_on) < 0.5, d
 
 
+def test_replay_reports_how_often_the_model_in_force_was_recentred(tmp_path):
+    """`kfbank replay --report`: a -6 % HPC flow change, three times the bank's -2 %, is
+    declared once as that hypothesis, and the report's metrics count the re-centring of
+    its filter at its size estimate (docs/cli.md); on nominal running the count is 0."""
+    import json
+
+    from conftest import run_cli
+
+    counts = {}
+    for name, change, seed in (("hpc-flow", ("health", "hpc_flow", -6.0, 42.08), 861283), ("nominal", None, 861283)):
+        us, ys = stand_run(75.0, DT, seed=seed, change=change)
+        write_mcap(tmp_path / f"{name}.mcap", us, ys, DT)
+        out = tmp_path / f"{name}.json"
+        r = run_cli("replay", str(tmp_path / f"{name}.mcap"), "--report", str(out), timeout=300)
+        assert r.returncode == 0, r.stderr
+        rep = json.loads(out.read_text())
+        assert rep["metrics"]["processed"] == len(us)
+        counts[name] = rep["metrics"]["recentred"], [d["to"] for d in rep["detections"]]
+    assert counts["hpc-flow"][1] == ["health:hpc_flow:-2%"] and counts["hpc-flow"][0] >= 1, counts
+    assert counts["nominal"] == (0, []), counts
+
+
 @pytest.mark.parametrize("effect, seed", [
     (("step", 1, -150.0, 41.3), 404),  # a power extraction on the HP spool
     (("step", 0, 80.0, 44.7), 405),  # before the sentinels: an N1 bias, then unexplained

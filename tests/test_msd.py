@@ -351,7 +351,8 @@ def test_coloured_noise_is_prewhitened_before_selection():
     """Smooth regressors and AR(0.99) noise: plain least squares admits spurious terms
     (its F tests assume white noise); ``select`` fits the noise's AR and its selection on
     the prewhitened data is exact. Under white noise it fits no AR, and its selection is
-    plain stepwise's on the data's own cross products (one pass)."""
+    plain stepwise's on the data's own cross products (``select`` forms only their rows it
+    reads, so its coefficients are those of the whole X'X to rounding)."""
     from scipy.signal import lfilter
 
     from kfbank.msd._regress import select
@@ -374,7 +375,77 @@ def test_coloured_noise_is_prewhitened_before_selection():
     res0, ar0 = select(X, y0)
     plain0 = stepwise(X.T @ X, X.T @ y0, float(y0 @ y0), N)
     assert ar0.size == 0 and res0.selected == plain0.selected and sorted(res0.selected) == [1, 8, 15]
-    np.testing.assert_array_equal(res0.coef, plain0.coef)
+    np.testing.assert_allclose(res0.coef, plain0.coef, rtol=1e-12)
+
+
+def test_selection_from_the_data_forms_only_the_rows_it_reads():
+    """``select``'s cross products (``Gram.of_data``): the diagonal, and the row of each term
+    that enters, formed as it enters. Forward stepwise with backward checks, with a
+    polynomial family among the moves, selects the same terms with the same coefficients
+    (to rounding), F-ratios and path as on the whole X'X, and forms only the rows of the
+    terms it entered (here 4 or 5 of 231)."""
+    from kfbank.msd._regress import Gram
+
+    rng = np.random.default_rng(21)
+    N, v = 5000, 20
+    Z = rng.normal(size=(N, v))
+    X = np.column_stack([np.ones(N)] + [Z[:, i] for i in range(v)]
+                        + [Z[:, i] * Z[:, j] for i in range(v) for j in range(i, v)])
+    assert X.shape[1] == 231
+    sq = 21 + sum(v - i for i in range(3))  # Z3^2: the squares and products of Z0, Z1, Z2 come first
+    y = 0.4 * X[:, 5] - 0.3 * X[:, 30] + 0.2 * X[:, sq] + 0.25 * X[:, 4] + rng.normal(size=N)
+    kw = dict(alpha=1e-6, groups=((4, sq),), required_by={4: frozenset({sq})})
+    whole = stepwise(X.T @ X, X.T @ y, float(y @ y), N, **kw)
+    g = Gram.of_data(X)
+    lazy = stepwise(g, X.T @ y, float(y @ y), N, **kw)
+    assert lazy.selected == whole.selected and sorted(whole.selected) == sorted([4, 5, 30, sq]), whole.selected
+    np.testing.assert_allclose(lazy.coef, whole.coef, rtol=1e-12)
+    np.testing.assert_allclose(lazy.f_ratio, whole.f_ratio, rtol=1e-9)
+    assert [r["selected"] for r in lazy.path] == [r["selected"] for r in whole.path]
+    np.testing.assert_allclose([r["rss"] for r in lazy.path], [r["rss"] for r in whole.path], rtol=1e-12)
+    entered = {j for r in whole.path for j in np.atleast_1d(r["added"])}
+    assert set(g._rows) == entered and len(entered) <= 5, (sorted(g._rows), entered)
+    np.testing.assert_allclose(g.block(sorted(entered)), (X.T @ X)[np.ix_(sorted(entered), sorted(entered))],
+                               rtol=1e-12)
+
+
+def test_the_noise_ar_is_least_squares_on_the_lagged_rows():
+    """``ar_fit`` solves each order from the cross products of its rows' lags; the answer
+    (order by BIC, coefficients) is that of a direct least squares on the lagged rows, for
+    white noise, AR(0.99), AR(2), MA(1), with and without gaps."""
+    import math
+
+    from scipy.signal import lfilter
+
+    from kfbank.msd._regress import ar_fit
+
+    def direct(e, max_order, ok):
+        n0, idx = int(ok.sum()), np.arange(e.size)
+        run = idx - np.maximum.accumulate(np.where(ok, -1, idx))
+        best_bic, best = 0.0, np.zeros(0)
+        for q in range(1, max_order + 1):
+            rows = np.flatnonzero(run > q)
+            E = np.column_stack([e[rows - i - 1] for i in range(q)])
+            a = np.linalg.lstsq(E, e[rows], rcond=None)[0]
+            r = e[rows] - E @ a
+            bic = (rows.size * math.log(float(r @ r) / float(e[rows] @ e[rows])) + q * math.log(rows.size)) \
+                * n0 / rows.size
+            if bic < best_bic:
+                best_bic, best = bic, a
+        return best
+
+    rng = np.random.default_rng(13)
+    orders = set()
+    for k in range(8):
+        w = rng.normal(size=20000)
+        e = [w, lfilter([1.0], [1.0, -0.99], w), lfilter([1.0], [1.0, -1.5, 0.7], w),
+             lfilter([1.0, 0.5], [1.0], w)][k % 4]
+        ok = np.ones(e.size, bool) if k < 4 else rng.random(e.size) > 0.05
+        want, got = direct(e, 10, ok), ar_fit(e, 10, valid=ok)
+        assert got.size == want.size, (k, got.size, want.size)
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
+        orders.add(got.size)
+    assert 0 in orders and len(orders) >= 3, orders  # white, and coloured of several orders
 
 
 def test_many_smooth_candidates_do_not_make_white_noise_look_coloured():
@@ -911,3 +982,37 @@ def test_a_change_time_is_refined_within_the_fit_segment_only():
     c = cand(160.0)  # a knot past the bound: held at it
     _refine_tau(c, lambda: 0.0, 10.0, t_max=t_max)
     assert c.tau == pytest.approx(t_max)
+
+
+def test_a_change_time_on_a_rough_profile_is_its_least_with_the_profile_interval():
+    """``_refine_tau`` on a rough sum of squares (local minima every 0.25 s, as a change
+    inside a spool transient gives): the scan of the window and the local search find the
+    least one (from three of these four knots a bounded search over the whole window
+    stops in a local minimum, 0.25 s off), and ``tau_profile`` holds the times whose sum
+    of squares is within 3.84 s2 of it (s2 = least / dof), computed here on a dense grid."""
+    from kfbank.msd._gap import STEP, _Cand, _refine_tau, _tau_interval
+
+    def rough(tau):
+        return 5000.0 + 10.0 * (tau - 120.3) ** 2 + 4.0 * np.cos(2 * np.pi * (tau - 120.35) / 0.25)
+
+    dense = np.arange(118.0, 123.0, 1e-4)
+    least = dense[np.argmin(rough(dense))]  # 120.2256
+    d = rough(dense) - rough(least)
+    under = dense[d <= 3.84 * rough(least) / 5000]
+    for knot in (115.0, 118.0, 122.0, 125.0):
+        c = _Cand("d(N1)/dt", "step", STEP, np.zeros(5), np.zeros(8), tau=knot)
+        _refine_tau(c, lambda: rough(c.tau), 10.0, dof=5000, step_s=0.03)
+        assert c.tau == pytest.approx(least, abs=2e-3), knot
+        lo, hi = c.tau_profile
+        assert under.min() - 0.03 <= lo <= under.min() and under.max() <= hi <= under.max() + 0.03, (lo, hi)
+        assert _tau_interval(c) == (round(lo, 3), round(hi, 3))  # no normal interval yet: the profile's
+        c.tau_se = 0.01  # with one from the final fit: the hull of the two
+        assert _tau_interval(c) == (round(lo, 3), round(hi, 3))
+        c.tau_se = 1.0
+        assert _tau_interval(c) == (round(c.tau - 1.96, 3), round(c.tau + 1.96, 3))
+    # a flat sum of squares (a change time the data do not tell): the interval is the whole
+    # window, walked on the coarse scan beyond a second from the least
+    c = _Cand("d(N1)/dt", "step", STEP, np.zeros(5), np.zeros(8), tau=120.0)
+    calls = []
+    _refine_tau(c, lambda: calls.append(c.tau) or 5000.0, 10.0, dof=5000, step_s=0.03)
+    assert c.tau_profile == (110.0, 130.0) and len(calls) < 250, (c.tau_profile, len(calls))

@@ -118,6 +118,7 @@ class _Cand:
     poly: tuple = ()  # poly: ((variable, Legendre degree), ...)
     tau_model: float = 0.0  # lag: the model's sensor time constant (s)
     tau_se: float | None = None  # a change time's standard error from the fit through the filter (``_exact_fit``)
+    tau_profile: tuple | None = None  # a change time's profile interval (``_refine_tau``)
     norm: dict = field(default_factory=dict)  # poly: variable -> (centre, half-range, unit)
     spline: tuple = ()  # spline: (variable, its five knots)
     values: dict = field(default_factory=dict, repr=False)  # spline: the variables on the latest filter run
@@ -1121,7 +1122,8 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
             return ww2 - float(beta @ Xw2), X2, Xw2
 
         for c in new:  # refine the change times of new steps and ramps around their knot
-            _refine_tau(c, lambda: refit(chosen)[0], grid_s, sigs, _tau_max(t, fit))
+            _refine_tau(c, lambda: refit(chosen)[0], grid_s, sigs, _tau_max(t, fit),
+                        dof=n_obs - len(chosen), step_s=2.0 * dt)
         # drop new terms that no longer pass after refinement (one at a time)
         while new:
             rss, X2, Xw2 = refit(chosen)
@@ -1499,10 +1501,18 @@ def _exact_fit(model, cs, theta, t, u, y, dt, fit, w, se, *, sigs=None, iters: i
 
 
 def _tau_interval(c) -> tuple[float, float] | None:
-    """A change time's 95 % interval (normal, from ``_exact_fit``'s joint covariance), or None."""
-    if c.tau_se is None:
+    """A change time's 95 % interval, or None: the hull of the normal one from
+    ``_exact_fit``'s joint covariance (the curvature at the final time) and the profile
+    interval of its refinement (``_refine_tau``: where the sum of squares is rough or flat,
+    the curvature says too little; a step of 40 rpm/s in d(N1)/dt at 120.4 s, inside a
+    spool-up on the independent stand, came out at 119.99 s, 119.915 .. 120.072 from the
+    curvature)."""
+    parts = [p for p in (c.tau_profile,) if p is not None]
+    if c.tau_se is not None:
+        parts.append((c.tau - 1.96 * c.tau_se, c.tau + 1.96 * c.tau_se))
+    if not parts:
         return None
-    return (round(c.tau - 1.96 * c.tau_se, 3), round(c.tau + 1.96 * c.tau_se, 3))
+    return (round(min(p[0] for p in parts), 3), round(max(p[1] for p in parts), 3))
 
 
 def _best_rivals(known, library, XtX, Xtw, wtw, refused=frozenset()):
@@ -1616,11 +1626,27 @@ def _tau_max(t, fit) -> float:
     return float(t[rows[-1]]) - TAU_MARGIN_S if rows.size else math.inf
 
 
-def _refine_tau(c: _Cand, rss, grid_s: float, sigs=None, t_max: float = math.inf) -> None:
+TAU_SCAN = 80  # intervals of the coarse scan of a change time's window (``_refine_tau``)
+TAU_PROFILE_BEYOND_S = 0.3  # the profile walk stops this far past the last time under the level
+TAU_PROFILE_FINE_S = 1.0  # ... in steps of step_s this far from the least, then on the coarse scan
+
+
+def _refine_tau(c: _Cand, rss, grid_s: float, sigs=None, t_max: float = math.inf, *,
+                dof: int | None = None, step_s: float = 0.03) -> None:
     """The change time of a step, ramp or timed scale candidate refined continuously: ``c.tau`` set to
     the minimizer of ``rss()`` (the sum of squares with c at its current tau) within
-    +-grid_s of the coarse knot and at most ``t_max`` (bounded scalar minimization); a
-    spline's knots by ``_refine_knots`` (``sigs``: the signal rows, its own rewritten).
+    +-grid_s of the coarse knot and at most ``t_max``: a scan of the window in ``TAU_SCAN``
+    intervals, a finer one in steps of ``step_s`` over the best point's two neighbours each
+    side, then a bounded scalar minimization between the best fine point's neighbours (the
+    sum of squares of a change inside a transient is rough, its local minima a tenth of a
+    second or so apart: a bounded search over the whole window found one 0.2 s from the
+    least); a spline's knots by ``_refine_knots`` (``sigs``: the signal rows, its own
+    rewritten). With ``dof`` (the fit's degrees of freedom), also the change time's
+    profile interval, ``c.tau_profile``: the times around the minimum whose sum of squares
+    is within 3.84 s2 of it (s2 = the minimum / dof; chi-square, one degree of freedom, 95 %),
+    walked out from it in steps of ``step_s`` to ``TAU_PROFILE_FINE_S``, then on the coarse
+    scan's points, until ``TAU_PROFILE_BEYOND_S`` past the last such time; each end is the
+    first time walked past that one (or the window's end).
     Other shapes: unchanged."""
     if c.kind == "spline":
         _refine_knots(c, rss, sigs)
@@ -1630,15 +1656,51 @@ def _refine_tau(c: _Cand, rss, grid_s: float, sigs=None, t_max: float = math.inf
 
     def rss_at(tau):
         c.tau = float(tau)
-        return rss()
+        try:
+            return rss()
+        except np.linalg.LinAlgError:  # no signature there (before the data, say)
+            return math.inf
 
     hi = min(c.tau + grid_s, t_max)
     lo = min(c.tau - grid_s, hi)
     if hi <= lo:
         c.tau = float(hi)
         return
-    r = minimize_scalar(rss_at, bounds=(lo, hi), method="bounded", options={"xatol": 1e-3})
-    c.tau = float(r.x)
+    coarse = np.linspace(lo, hi, TAU_SCAN + 1)
+    cvals = np.array([rss_at(g) for g in coarse])
+    i = int(np.argmin(cvals))
+    wide = 2.0 * (hi - lo) / TAU_SCAN
+    grid = np.arange(max(coarse[i] - wide, lo), min(coarse[i] + wide, hi) + 0.5 * step_s, step_s)
+    grid = np.minimum(grid, hi)
+    vals = np.array([rss_at(g) for g in grid])
+    i = int(np.argmin(vals))
+    r = minimize_scalar(rss_at, bounds=(grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]), method="bounded",
+                        options={"xatol": 1e-3})
+    best, fun = (float(r.x), float(r.fun)) if r.fun <= vals[i] else (float(grid[i]), float(vals[i]))
+    if dof is not None and dof > 0 and math.isfinite(fun):
+        level = fun + 3.84 * fun / dof
+        ends = []
+        for sign, bound in ((-1.0, lo), (1.0, hi)):
+            # fine steps out to TAU_PROFILE_FINE_S, then the coarse scan's points
+            fine = best + sign * step_s * np.arange(1, int(TAU_PROFILE_FINE_S / step_s) + 1)
+            far = coarse[sign * (coarse - best) > TAU_PROFILE_FINE_S]
+            far_v = cvals[sign * (coarse - best) > TAU_PROFILE_FINE_S]
+            if sign < 0:
+                far, far_v = far[::-1], far_v[::-1]
+            end, nxt = best, best + sign * step_s
+            for tau, v in [(x, None) for x in fine] + list(zip(far, far_v)):
+                if sign * (tau - bound) > 0 or abs(tau - end) > TAU_PROFILE_BEYOND_S:
+                    break
+                if (rss_at(tau) if v is None else v) <= level:
+                    end = tau
+                    nxt = None
+                elif nxt is None:
+                    nxt = tau  # the first time past the last one under the level
+            if nxt is None:  # under the level up to the window's end
+                nxt = bound
+            ends.append(float(min(max(nxt, lo), hi)))
+        c.tau_profile = (ends[0], ends[1])
+    c.tau = best
 
 
 def _look_alikes(known, library, args, sigs, w, fit, grid_s, states=()):

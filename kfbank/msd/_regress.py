@@ -1,6 +1,8 @@
 """Stepwise regression on the cross-product matrix (the seed's equation F-ratio and
-parameter F-ratio, AIC, BIC), forward with backward checks. The cost after one pass over
-the data is independent of the number of observations N."""
+parameter F-ratio, AIC, BIC), forward with backward checks. A step reads the matrix's
+diagonal and the rows of the terms in the model, so its cost is independent of the number
+of observations N: given X'X, after the one pass that formed it; given the data
+(``select``), the rows are formed as terms enter, one pass over the data each."""
 from __future__ import annotations
 
 import math
@@ -12,7 +14,7 @@ from scipy.linalg import solve_triangular
 
 from ._sensitivity import prewhiten
 
-__all__ = ["CRITERIA", "StepwiseResult", "best_subset", "entry_penalty", "select", "stepwise"]
+__all__ = ["CRITERIA", "Gram", "StepwiseResult", "best_subset", "entry_penalty", "select", "stepwise"]
 
 # selection criteria: "f" (a partial F test at level alpha, the default), "bic", "aic",
 # "pse" (the seed's prediction error, sigma^2 known) and "pse-holdout" (the prediction
@@ -75,13 +77,63 @@ def _partialled(XtX, Xty, sel):
 
 
 def _fit(XtX, Xty, idx):
-    A = XtX[np.ix_(idx, idx)]
+    A = XtX.block(idx) if isinstance(XtX, Gram) else XtX[np.ix_(idx, idx)]
     L = np.linalg.cholesky(A)
     beta = np.linalg.solve(L.T, np.linalg.solve(L, Xty[idx]))
     return beta, L
 
 
-def stepwise(XtX: np.ndarray, Xty: np.ndarray, yty: float, n_obs: int, *, alpha: float = 1e-6,
+class Gram:
+    """The cross products X'X as ``stepwise`` reads them: the diagonal, the rows of the
+    terms in the model and the blocks among them. ``Gram(XtX)`` reads a formed matrix;
+    ``Gram.of_data(X)`` forms only what is read: the diagonal (the columns' squared
+    norms), and a term's row, ``X' x_j``, when it is first read (one pass over the data;
+    kept). Forward selection of k of p candidates then costs O(N p k), not the O(N p^2) of
+    the whole matrix, the same to rounding (a test holds the selections equal)."""
+
+    def __init__(self, XtX: np.ndarray | None = None, *, X: np.ndarray | None = None) -> None:
+        self._M, self._X = XtX, X
+        self._rows: dict[int, np.ndarray] = {}
+        self.diag = (np.diag(XtX).copy() if XtX is not None
+                     else np.einsum("ij,ij->j", X, X))
+
+    @classmethod
+    def of_data(cls, X: np.ndarray) -> Gram:
+        return cls(X=X)
+
+    def rows(self, idx) -> np.ndarray:
+        """X'X[idx, :]."""
+        idx = list(idx)
+        if self._M is not None:
+            return self._M[idx, :]
+        new = [j for j in dict.fromkeys(idx) if j not in self._rows]
+        if new:
+            R = self._X[:, new].T @ self._X
+            for j, r in zip(new, R):
+                self._rows[j] = r
+        return np.stack([self._rows[j] for j in idx]) if idx else np.zeros((0, self.diag.size))
+
+    def block(self, idx) -> np.ndarray:
+        """X'X[idx, idx] (symmetric)."""
+        idx = list(idx)
+        if self._M is not None:
+            return self._M[np.ix_(idx, idx)]
+        B = self.rows(idx)[:, idx]
+        return 0.5 * (B + B.T)
+
+
+def _partialled_diag(G: Gram, Xty, sel):
+    """(d, c): the diagonal of ``_partialled``'s C and its c, from the rows of ``sel`` only
+    (what a forward step reads)."""
+    if not sel:
+        return G.diag.copy(), Xty
+    L = np.linalg.cholesky(G.block(sel))
+    Z = solve_triangular(L, G.rows(sel), lower=True)
+    z = solve_triangular(L, Xty[sel], lower=True)
+    return G.diag - np.einsum("ij,ij->j", Z, Z), Xty - Z.T @ z
+
+
+def stepwise(XtX: np.ndarray | Gram, Xty: np.ndarray, yty: float, n_obs: int, *, alpha: float = 1e-6,
              max_terms: int = 12, sigma2: float | None = None, include: tuple[int, ...] = (),
              groups: tuple[tuple[int, ...], ...] = (), required_by: dict | None = None, criterion: str = "f",
              holdout: tuple | None = None) -> StepwiseResult:
@@ -100,9 +152,11 @@ def stepwise(XtX: np.ndarray, Xty: np.ndarray, yty: float, n_obs: int, *, alpha:
     ``holdout``: (X'X, X'y, y'y, n) of rows held out of the fit; each path step then
     carries its held-out prediction error ``pse_holdout`` (RSS on those rows of the
     step's fit, over n), and ``criterion="pse-holdout"`` (which needs it) keeps the path's
-    terms up to its least held-out error."""
+    terms up to its least held-out error. ``XtX``: the matrix or a ``Gram``."""
     if criterion == "pse-holdout" and holdout is None:
         raise ValueError("criterion 'pse-holdout' needs the held-out cross products (holdout=...)")
+    if not isinstance(XtX, Gram):
+        XtX = Gram(np.asarray(XtX, float))
     sel: list[int] = list(include)
     rss = yty
     if sel:
@@ -110,14 +164,13 @@ def stepwise(XtX: np.ndarray, Xty: np.ndarray, yty: float, n_obs: int, *, alpha:
         rss = yty - float(beta @ Xty[sel])
     path = []
     f_crit = entry_penalty(criterion, alpha, n_obs, max_terms)
-    diag = np.diag(XtX).copy()
+    diag = XtX.diag
     moves = [tuple(g) for g in groups]
     for _ in range(max_terms - len(sel)):
         best, best_score, best_f, best_rss = None, math.inf, 0.0, rss
         # single terms, all at once: with C, c the cross products left after the selected
         # terms are partialled out, adding j lowers the RSS by c_j^2 / C_jj
-        C, c = _partialled(XtX, Xty, sel)
-        d = np.diag(C).copy()
+        d, c = _partialled_diag(XtX, Xty, sel)
         ok = d > 1e-12 * np.maximum(diag, 1e-300)
         ok[sel] = False
         cand = np.flatnonzero(ok)
@@ -268,7 +321,12 @@ def ar_fit(e: np.ndarray, max_order: int = 10, valid: np.ndarray | None = None) 
     white) by least squares, p chosen by BIC up to ``max_order`` (0 coefficients: white).
     ``valid`` (bool, like e): the samples of the series; a row of the order-p fit needs
     its sample and the p before it valid, so samples either side of a gap (a dropout, a
-    left-out stretch) are never taken for neighbours."""
+    left-out stretch) are never taken for neighbours.
+
+    Each order's least squares is solved from the cross products of its rows' lags (a
+    (p+1)^2 matrix; the lags of an AR(0.99) are conditioned to about 1e4, far from what
+    the normal equations would lose in double precision; a test holds the answer to a
+    direct least squares)."""
     e = np.asarray(e, float)
     N = e.size
     ok = np.ones(N, bool) if valid is None else np.asarray(valid, bool)
@@ -278,18 +336,26 @@ def ar_fit(e: np.ndarray, max_order: int = 10, valid: np.ndarray | None = None) 
     best_bic, best = 0.0, np.zeros(0)
     idx = np.arange(N)
     run = idx - np.maximum.accumulate(np.where(ok, -1, idx))  # valid samples up to each, itself included
+    # row t of lags: e_t, e_(t-1), ..., e_(t-max_order) (zeros before the start, never read:
+    # a row of order q has its q samples before it valid)
+    lags = np.lib.stride_tricks.sliding_window_view(np.concatenate([np.zeros(max_order), e]),
+                                                    max_order + 1)[:, ::-1]
     for q in range(1, max_order + 1):
         rows = np.flatnonzero(run > q)
         nq = rows.size
         if nq <= q:
             break
-        E = np.column_stack([e[rows - i - 1] for i in range(q)])
-        a, *_ = np.linalg.lstsq(E, e[rows], rcond=None)
-        r = e[rows] - E @ a
-        white = float(e[rows] @ e[rows])
+        W = lags[rows, :q + 1]
+        G = W.T @ W
+        white = float(G[0, 0])
+        try:
+            a = np.linalg.solve(G[1:, 1:], G[1:, 0])
+        except np.linalg.LinAlgError:
+            continue
+        rss = white - float(a @ G[1:, 0])
         # BIC against white noise on the same rows (the q dropped ones would tilt it by
         # their own size), scaled to the whole series so that orders compare
-        bic = (nq * math.log(max(float(r @ r), 1e-300) / max(white, 1e-300)) + q * math.log(nq)) * n0 / nq
+        bic = (nq * math.log(max(rss, 1e-300) / max(white, 1e-300)) + q * math.log(nq)) * n0 / nq
         if bic < best_bic:
             best_bic, best = bic, a
     return best
@@ -297,11 +363,11 @@ def ar_fit(e: np.ndarray, max_order: int = 10, valid: np.ndarray | None = None) 
 
 def select(X: np.ndarray, y: np.ndarray, *, max_order: int = 10, **kw) -> tuple[StepwiseResult, np.ndarray]:
     """``stepwise`` (``kw``: its options) on data whose noise may be coloured: feasible GLS
-    after Cochrane-Orcutt. The cross products (one pass over the data) and stepwise on
-    them; the AR(p) of that selection's residuals (``ar_fit``: least squares, p by BIC up
-    to ``max_order``). White (p = 0): that selection, one pass in all. Coloured: X and y
-    filtered by the AR polynomial (the first p rows dropped), a second pass and stepwise
-    on the prewhitened data. Returns (the selection, ar: a_1..a_p with e_t = sum a_i
+    after Cochrane-Orcutt. Stepwise on the data's cross products (``Gram.of_data``: the
+    rows of the terms that enter, formed as they do); the AR(p) of that selection's residuals (``ar_fit``: least squares, p by BIC up
+    to ``max_order``). White (p = 0): that selection. Coloured: X and y
+    filtered by the AR polynomial (the first p rows dropped) and stepwise on the
+    prewhitened data's. Returns (the selection, ar: a_1..a_p with e_t = sum a_i
     e_(t-i) + white).
 
     The residuals are those of the selection, not of the fit on every candidate: with
@@ -312,7 +378,7 @@ def select(X: np.ndarray, y: np.ndarray, *, max_order: int = 10, **kw) -> tuple[
     N, p = X.shape
     if N <= max_order + 1:
         raise ValueError(f"selection under coloured noise needs more than {max_order + 1} rows, got {N}")
-    res = stepwise(X.T @ X, X.T @ y, float(y @ y), N, **kw)
+    res = stepwise(Gram.of_data(X), X.T @ y, float(y @ y), N, **kw)
     e = y - X[:, list(res.selected)] @ res.coef if res.selected else y
     a = ar_fit(e, max_order)
     if a.size == 0:
@@ -320,4 +386,4 @@ def select(X: np.ndarray, y: np.ndarray, *, max_order: int = 10, **kw) -> tuple[
     q = a.size  # every column through the same AR polynomial; the first q rows have no past
     Xw = prewhiten(X, np.tile(a, (p, 1)))[q:]
     yw = prewhiten(y[:, None], a[None, :])[q:, 0]
-    return stepwise(Xw.T @ Xw, Xw.T @ yw, float(yw @ yw), yw.size, **kw), a
+    return stepwise(Gram.of_data(Xw), Xw.T @ yw, float(yw @ yw), yw.size, **kw), a
