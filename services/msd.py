@@ -134,9 +134,12 @@ def run_msd(path, out_dir, *, alpha: float = 1e-6, criterion: str = "f", grid_s:
     v = rep["validation"]
     lines += ["", f"Validation segment {v['t_start']} .. {v['t_end']} s (not used for fitting); "
                   f"whiteness of the residual (Ljung-Box p): {v['whiteness_p']:.3f}."]
-    if v.get("late_disagreement") is not None:
+    if v.get("late_disagreement") is not None and v.get("late_fitted"):
         lines[-1] += (f" The fit segment reaches past the usual 70 % of the recording: a channel first "
                       f"disagrees at {v['late_disagreement']:.1f} s and goes on disagreeing to the end.")
+    elif v.get("late_disagreement") is not None:
+        lines[-1] += (f" A channel first disagrees at {v['late_disagreement']:.1f} s and goes on disagreeing to "
+                      f"the end, too close to the end to fit and validate (under 10 s): not analysed.")
     (out / "report.md").write_text("\n".join(lines) + "\n")
     write_plots(result, out / "plots")
     return rep

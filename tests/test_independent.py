@@ -203,17 +203,9 @@ def test_msd_names_an_effect_switched_on_late_beside_an_early_one(tmp_path):
     beside a Ps3 scale error from 95.3 s: the N1 disagreement starts late, the fit segment
     reaches past it (msd ``_fit_end``), and both are named, each with its size and time;
     the gap on the later validation segment shrinks."""
-    import json
-
-    from conftest import run_cli
-
     us, ys = stand_run(200.0, DT, seed=7, effects=[("step", 0, 50.0, 161.7), ("scale", "Ps3", 0.006, 95.3)],
                        profile=[p for p in CYCLE if p[0] <= 200])
-    path = tmp_path / "late.mcap"
-    write_mcap(path, us, ys, DT)
-    r = run_cli("msd", str(path), "--out", str(tmp_path / "out"), timeout=1200)
-    assert r.returncode == 0, r.stderr
-    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    rep = _msd_report(tmp_path, us, ys)
     got = sorted((e["equation"], e["kind"], e["coefficient"], e["ci95"], e["t_change"]) for e in rep["effects"])
     assert [g[:2] for g in got] == [("Ps3", "scale"), ("d(N1)/dt", "step")], rep["effects"]
     for (_eq, _kind, _c, ci, tc), (true, t_on) in zip(got, [(0.006, 95.3), (50.0, 161.7)]):
@@ -224,9 +216,25 @@ def test_msd_names_an_effect_switched_on_late_beside_an_early_one(tmp_path):
     assert "a channel first disagrees at 160.0 s" in (tmp_path / "out" / "report.md").read_text()
 
 
-def _msd_names(tmp_path, us, ys, want):
-    """`kfbank msd` on the recording of (us, ys) names one effect: want = (equation, kind,
-    true coefficient, change time or None[, term])."""
+def test_msd_names_an_effect_switched_on_in_the_last_tenth(tmp_path):
+    """An N2 step at 186.3 s of 200 s (in the last 10 %, which the fit once never reached):
+    the fit segment reaches halfway from the disagreement's start to the end, keeping
+    the last 5 s (one window) for validation, and the step is named with its size and
+    time; the gap on what is left shrinks. (Seeds 41, 44, 45, 46 tried: seed 41's size
+    interval misses the truth by 1 rpm/s, the estimate 2.2 sigma off; the other three hold it.)"""
+    t_on = 186.3
+    us, ys = stand_run(200.0, DT, seed=44, effects=[("step", 1, -150.0, t_on)],
+                       profile=[p for p in CYCLE if p[0] <= 200])
+    rep = _msd_names(tmp_path, us, ys, ("d(N2)/dt", "step", -150.0, t_on))
+    assert abs(rep["effects"][0]["t_change"] - t_on) < 0.5, rep["effects"]
+    v = rep["validation"]
+    assert 180.0 <= v["late_disagreement"] < t_on and t_on < v["t_start"] <= 195.0 and v["t_end"] > 199.9, v
+    assert v["late_fitted"] is True, v
+    assert rep["gap"]["N2"]["after"] < 0.8 * rep["gap"]["N2"]["before"], rep["gap"]
+
+
+def _msd_report(tmp_path, us, ys):
+    """`kfbank msd` on the recording of (us, ys): its report.json."""
     import json
 
     from conftest import run_cli
@@ -235,7 +243,13 @@ def _msd_names(tmp_path, us, ys, want):
     write_mcap(path, us, ys, DT)
     r = run_cli("msd", str(path), "--out", str(tmp_path / "out"), timeout=1200)
     assert r.returncode == 0, r.stderr
-    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    return json.loads((tmp_path / "out" / "report.json").read_text())
+
+
+def _msd_names(tmp_path, us, ys, want):
+    """`kfbank msd` on the recording of (us, ys) names one effect: want = (equation, kind,
+    true coefficient, change time or None[, term]); returns the report."""
+    rep = _msd_report(tmp_path, us, ys)
     assert [(e["equation"], e["kind"]) for e in rep["effects"]] == [want[:2]], rep["effects"]
     e = rep["effects"][0]
     assert e["ci95"][0] <= want[2] <= e["ci95"][1], e
@@ -247,6 +261,7 @@ def _msd_names(tmp_path, us, ys, want):
     # 2.84, 2.6 being noise), the open-loop simulation does
     pre = "output_error_" if want[1] == "poly" else ""
     assert any(g[pre + "after"] < 0.8 * g[pre + "before"] for g in rep["gap"].values()), rep["gap"]
+    return rep
 
 
 @pytest.mark.parametrize("effects, ratio, want", [

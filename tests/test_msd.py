@@ -898,9 +898,10 @@ def test_the_own_state_prior_counts_state_equations_whose_polynomial_uses_anothe
 
 def test_the_fit_segment_reaches_past_a_disagreement_that_starts_late():
     """``_fit_end``: a channel whose disagreement starts in the validation segment and lasts
-    to the end moves the fit's end halfway from there to the end (at most to 90 % of the
-    recording); a channel that disagreed in the fit segment already, a late window that
-    ends before the end, or none, does not."""
+    to the end moves the fit's end halfway from there to the end, where that gives the fit
+    and the validation at least one 5 s window each; a channel that disagreed in the fit
+    segment already, a late window that ends before the end, one that starts in the last
+    10 s, or none, does not."""
     from kfbank.msd._gap import _fit_end
 
     t = np.arange(20000) * 0.01  # 200 s: t[-1] = 199.99
@@ -915,8 +916,10 @@ def test_the_fit_segment_reaches_past_a_disagreement_that_starts_late():
     k, late = _fit_end(t, {"channels": {"T3": ch((30, 35)), "N1": ch((160, 199.99)), "T5": ch((165, 180)),
                                         "N2": ch((175, 185), (190, 199.99))}}, k70)
     assert late == 160.0 and t[k] == pytest.approx(180.0)
-    k, late = _fit_end(t, {"channels": {"N1": ch((195, 199.99))}}, k70)
-    assert late == 195.0 and k == 18000  # the last 10 % stays for validation
+    k, late = _fit_end(t, {"channels": {"N1": ch((185, 199.99))}}, k70)
+    assert late == 185.0 and t[k] == pytest.approx(192.5)  # in the last 10 %: fitted to halfway
+    k, late = _fit_end(t, {"channels": {"N1": ch((190.01, 199.99))}}, k70)
+    assert late == 190.01 and k == k70  # in the last 10 s: reported, not fitted
 
 
 def test_the_compiled_filter_loop_equals_the_step_by_step_one():

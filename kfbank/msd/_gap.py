@@ -779,7 +779,7 @@ def _disagreement(model, t, u, xs, w, valid) -> dict:
     return {"alpha": DISAGREE_ALPHA, "window_s": WINDOW_S, "bin_width": BIN_PCT, "channels": channels}
 
 
-LATE_MIN_VALIDATION = 0.1  # the validation segment keeps at least this part of the recording
+LATE_MIN_S = WINDOW_S  # s: a late effect's fit sees at least one disagreement window of it, and one is left to validate on
 
 
 def _fit_end(t, disagreement, k_fit):
@@ -787,8 +787,11 @@ def _fit_end(t, disagreement, k_fit):
     The fit segment is the first ``fit_fraction`` of the recording; but a channel whose
     disagreement starts after that and lasts to the end (an effect switched on late: a
     spool step at 161.7 s of 200 s was not seen by the fit at all) moves it on to halfway
-    between the earliest such start and the end, keeping at least LATE_MIN_VALIDATION of
-    the recording for validation. Neither a channel that disagrees in the fit segment
+    between the earliest such start and the end, where that leaves the fit at least
+    LATE_MIN_S (one disagreement window) of it and as much for validation: an effect
+    switched on 14 s before the end of a 200 s recording was not fitted while the last
+    10 % were kept for validation; one switched on in the last 10 s is only reported (an
+    N2 step fitted on the 3 s it had was taken for a ramp that widened the gap). Neither a channel that disagrees in the fit segment
     already (a lag shows at every transient) nor a late window that ends before the end
     (noise, or a transient: a 5 s window of P25 at 1.14 times its noise moved the fit of
     an N1*Wf recording) moves it."""
@@ -799,9 +802,9 @@ def _fit_end(t, disagreement, k_fit):
     if not late:
         return k_fit, None
     t_new = min(late)
-    t_end = 0.5 * (t_new + float(t[-1]))
-    k_max = int(len(t) * (1.0 - LATE_MIN_VALIDATION))
-    k_new = min(int(np.searchsorted(t, t_end)), k_max)
+    if float(t[-1]) - t_new < 2.0 * LATE_MIN_S:
+        return k_fit, float(t_new)
+    k_new = int(np.searchsorted(t, 0.5 * (t_new + float(t[-1]))))
     return max(k_fit, k_new), float(t_new)
 
 
@@ -1268,7 +1271,7 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
         worst = max(range(m), key=lambda j: gap[outs[j]]["before"] / max(gap[outs[j]]["after"], 1e-12))
         wp = _ljung_box(w_after[val, worst])
     validation = {"t_start": float(t[k_fit]) if k_fit < N else None, "t_end": float(t[-1]), "whiteness_p": wp,
-                  "late_disagreement": late}
+                  "late_disagreement": late, "late_fitted": late is not None and k_fit < N and float(t[k_fit]) > late}
     # output error: the model simulated open loop with the measured inputs, before and
     # after the found terms are added, on the validation segment
     oe_before = _simulate(model, t, u, y, dt)
