@@ -791,10 +791,11 @@ def _fit_end(t, disagreement, k_fit):
     LATE_MIN_S (one disagreement window) of it and as much for validation: an effect
     switched on 14 s before the end of a 200 s recording was not fitted while the last
     10 % were kept for validation; one switched on in the last 10 s is only reported (an
-    N2 step fitted on the 3 s it had was taken for a ramp that widened the gap). Neither a channel that disagrees in the fit segment
-    already (a lag shows at every transient) nor a late window that ends before the end
-    (noise, or a transient: a 5 s window of P25 at 1.14 times its noise moved the fit of
-    an N1*Wf recording) moves it."""
+    N2 step fitted on the 3 s it had was taken for a ramp that widened the gap). Neither
+    a channel that disagrees in the fit segment already (a lag shows at every transient)
+    nor a late window that ends before the end (noise, or a transient: a 5 s window of P25
+    at 1.14 times its noise moved the fit of an N1*Wf recording) moves it; the start of
+    the earliest late one is returned either way."""
     t_fit = t[min(k_fit, len(t) - 1)]
     late = [ch["windows"][0]["t_start"] for ch in disagreement.get("channels", {}).values()
             if ch.get("windows") and ch["windows"][0]["t_start"] >= t_fit

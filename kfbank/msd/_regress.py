@@ -324,7 +324,7 @@ def ar_fit(e: np.ndarray, max_order: int = 10, valid: np.ndarray | None = None) 
     left-out stretch) are never taken for neighbours.
 
     Each order's least squares is solved from the cross products of its rows' lags (a
-    (p+1)^2 matrix; the lags of an AR(0.99) are conditioned to about 1e4, far from what
+    (p+1)^2 matrix; the 11 lags of an AR(0.99) are conditioned to about 2e3, far from what
     the normal equations would lose in double precision; a test holds the answer to a
     direct least squares)."""
     e = np.asarray(e, float)
