@@ -83,7 +83,9 @@ def stand_run(T, dt, seed, change=None, effects=(), profile=None):
     the reading's units, lbm/s, or percent).
     effects: what a model could be missing, each a tuple: ("step", spool, size, t_on) and
     ("ramp", spool, slope, t_on) add to d(N1)/dt (spool 0) or d(N2)/dt (spool 1) in rpm/s;
-    ("poly", spool, fn) adds fn(N1, N2, Wf) there; ("health_ramp", name, percent per s,
+    ("poly", spool, fn) adds fn(N1, N2, Wf) there; ("inertia", spool, factor): that spool's
+    rate from ENGINE.md's equations divided by 1 + factor (its time constants 1 + factor
+    times as long: a heavier rotor); ("health_ramp", name, percent per s,
     t_on); ("scale", output, factor, t_on) multiplies the reading by 1 + factor;
     ("drift", output, slope, t_on) adds slope * (t - t_on) to the reading (its units per s);
     ("lag", output, tau) gives a temperature sensor the time constant tau (s), any other
@@ -139,9 +141,12 @@ def stand_run(T, dt, seed, change=None, effects=(), profile=None):
                 L, Mh = ramp_dirs[e[1]]
                 dh = e[2] * (t[k] - e[3])
         polys = [e for e in effects if e[0] == "poly"]
+        inertia = [e for e in effects if e[0] == "inertia"]
 
         def deriv(zz, wf):
             d = eng.deriv(zz, wf)
+            for e in inertia:
+                d[e[1]] /= 1.0 + e[2]
             # the sensors lag the true temperature with their own time constants
             d[2:] = d[2:] * 0.7 / taus
             if dh:

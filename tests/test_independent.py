@@ -173,7 +173,9 @@ def test_a_spool_step_outside_the_bank_is_declared_once_as_unexplained(tmp_path,
     # by 2.2 in chi-square, less than the own-state prior (msd OWN_STATE_PRIOR)
     ([("poly", 0, lambda n1, n2, wf: 30.0 * (n1 - 3500.0) / 1000.0 * (wf - 1.2) / 0.5)], 2,
      ("d(N1)/dt", "poly", 0.06, None, "N1*Wf")),
-], ids=["N1-step", "hpc-eta-ramp", "T3-lag", "Fn-drift", "Ps3-lag", "Wf-lag", "N2-scale", "N1xWf"])
+    # a heavier fan rotor: the N1 spool's time constants 15 % longer than ENGINE.md's
+    ([("inertia", 0, 0.15)], 8, ("d(N1)/dt", "lag", 0.15, None, "lag(N1)")),
+], ids=["N1-step", "hpc-eta-ramp", "T3-lag", "Fn-drift", "Ps3-lag", "Wf-lag", "N2-scale", "N1xWf", "N1-inertia"])
 def test_msd_names_an_effect_hidden_in_an_independent_recording(tmp_path, effects, seed, want):
     """`kfbank msd` on an independent stand's recording (its own integrator, valve, noise
     and writer) with one effect the reference engine does not have: that effect alone,

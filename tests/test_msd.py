@@ -765,6 +765,46 @@ def test_a_lag_of_an_input_is_a_state_of_the_model_file():
     np.testing.assert_allclose((m.h(x + d, u, p) - m.h(x - d, u, p)) / 2e-4, Hx[:, :, 6], rtol=1e-6, atol=1e-6)
 
 
+def test_a_lag_of_a_spool_equation_divides_its_rate_in_the_model_file():
+    """A lag term on d(N1)/dt (the N1 spool's time constants 1 + c times the base's: its
+    inertia, or a lag its equation lacks): N1's rate and its row of the Jacobians are the
+    base's divided by 1 + c, the polynomial terms beside it added unscaled, everything
+    else as without it; two such terms multiply; c <= -1 and a state that is not the
+    model's are refused, naming the term."""
+    from kfbank import ConfigError
+    from kfbank.models import model_from_data
+
+    base = Turbofan()
+    poly = {"equation": "d(N1)/dt", "kind": "poly", "term": "N1*Wf", "coefficient": 0.12,
+            "monomials": [{"powers": {"N1": 1, "Wf": 1}, "coefficient": 0.12}]}
+    lag = [{"equation": "d(N1)/dt", "kind": "lag", "term": "lag(N1)", "coefficient": 0.1, "unit": "1"},
+           {"equation": "d(N1)/dt", "kind": "lag", "term": "lag(N1)", "coefficient": 0.05, "unit": "1"}]
+    m = model_from_data({"base": base.name, "terms": [poly] + lag})
+    m2 = model_from_data({"base": base.name, "terms": [poly]})
+    fac = 1.1 * 1.05
+    assert [c.name for c in m.states] == [c.name for c in base.states]
+    rng = np.random.default_rng(4)
+    x = np.tile(base.equilibrium(1.2), (3, 1)) + rng.normal(0, [30, 60, 5, 5, 5], (3, 5))
+    u = np.full((3, 1), 1.2) + rng.normal(0, 0.05, (3, 1))
+    p = np.zeros((3, 19))
+    f, f2, fb = m.f(x, u, p), m2.f(x, u, p), base.f(x, u, p)
+    pterm = f2[:, 0] - fb[:, 0]  # the polynomial's part of N1's rate
+    np.testing.assert_allclose(f[:, 0], fb[:, 0] / fac + pterm, rtol=1e-12)
+    np.testing.assert_array_equal(f[:, 1:], f2[:, 1:])
+    np.testing.assert_array_equal(m.h(x, u, p), m2.h(x, u, p))
+    Fx, Fu, Hx, Hu = m.jacobians(x, u, p)
+    Fxb, Fub, _, _ = base.jacobians(x, u, p)
+    Fx2, Fu2, Hx2, Hu2 = m2.jacobians(x, u, p)
+    np.testing.assert_allclose(Fx[:, 0], Fxb[:, 0] / fac + (Fx2[:, 0] - Fxb[:, 0]), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(Fu[:, 0], Fub[:, 0] / fac + (Fu2[:, 0] - Fub[:, 0]), rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(Fx[:, 1:], Fx2[:, 1:])
+    np.testing.assert_array_equal(Hx, Hx2)
+    with pytest.raises(ConfigError, match=r"term 1: the time constants of N2 scaled by 1 \+ -1 must stay positive"):
+        model_from_data({"base": base.name, "terms": [{"equation": "d(N2)/dt", "kind": "lag", "coefficient": -1.0}]})
+    with pytest.raises(ConfigError, match=r"term 1: a state equation's lag needs one of the model's states"):
+        model_from_data({"base": base.name, "terms": [{"equation": "d(N3)/dt", "kind": "lag", "coefficient": 0.1}]})
+
+
 def test_a_lag_of_a_sensor_the_base_reads_without_one_is_a_state_of_the_model_file():
     """A lag term on Ps3 (no lag in the base) gives the model a state Ps3_sensed that
     follows the true Ps3 with the time constant; the reading is that state plus the

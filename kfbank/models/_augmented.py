@@ -10,6 +10,7 @@
                 "coefficient": -60.0, "unit": "rpm/s", "variable": "N2",
                 "knots": [11800, 12100, 12400, 12700, 13000]},
                {"equation": "T5", "kind": "lag", "term": "lag(T5)", "coefficient": 0.3, "unit": "s"},
+               {"equation": "d(N1)/dt", "kind": "lag", "term": "lag(N1)", "coefficient": 0.15, "unit": "1"},
                {"equation": "Ps3", "kind": "scale", "term": "Ps3", "coefficient": 0.01, "unit": "1"},
                {"equation": "d(N2)/dt", "kind": "step", "t_change": 47.31, ...}],
      "hypotheses": [...]}
@@ -29,7 +30,11 @@ the engine's structure added,
   bias); of an input (``"equation": "Wf"``: fuel that reaches the burner later than the
   flowmeter reads it, a time constant the spool equations lack): the model gains a state
   ``<input>_lagged`` that lags the measured input with time constant ``coefficient`` s,
-  and the engine's equations take it in the input's place;
+  and the engine's equations take it in the input's place; of a state equation
+  (``"equation": "d(N1)/dt"``: a spool whose time constants are not the base's, its
+  inertia or a lag its equation lacks): the state's rate divided by ``1 + coefficient``
+  (its time constants ``1 + coefficient`` times the base's; the factors of several
+  multiply);
 - ``scale`` of an output: the measured value times ``1 + coefficient``;
 
 Steps and ramps in time (a change at t = 47.31 s of that recording), scale errors from a
@@ -101,12 +106,13 @@ class AugmentedModel:
         self._poly_x: list[tuple[int, np.ndarray, list]] = []  # (state row, coefficients, [(var kind, index, power)])
         self._poly_y: list[tuple[int, np.ndarray, list]] = []
         self._spline: list[tuple[int, float, str, int, tuple]] = []  # (state row, c, "x"|"u", index, (b, db))
-        self._lag: dict[int, float] = {}  # sensed state row -> factor tau / (tau + dtau)
+        self._lag: dict[int, float] = {}  # state row -> the factor of its rate: a sensed state's tau / (tau + dtau), a spool's 1 / (1 + c)
         self._scale = np.ones(len(outs))
         self.terms: list[dict] = []
         seen_poly = set()
         lag_sum: dict[int, float] = {}  # output -> the lag terms' coefficients (s), summed
         in_lag_sum: dict[int, float] = {}  # input -> likewise
+        state_lag: dict[int, float] = {}  # state row -> the factor of its time constants (lags of d(X)/dt)
         for i, t in enumerate(terms):
             where = f"{source}: term {i + 1}"
             if not isinstance(t, dict) or t.get("kind") not in STRUCTURAL + ("step", "ramp", "health"):
@@ -132,6 +138,16 @@ class AugmentedModel:
                 if not tau + coef > 0:
                     raise ConfigError(f"{where}: the time constant of {eq}, {tau:g} + {coef:g} s, must be positive")
                 in_lag_sum[j] = tau + float(coef)
+            elif t["kind"] == "lag" and isinstance(eq, str) and eq.startswith("d(") and eq.endswith(")/dt"):
+                x = eq[2:-4]
+                if x not in st:
+                    raise ConfigError(f"{where}: a state equation's lag needs one of the model's states "
+                                      f"({st}), got {eq!r}")
+                if not 1.0 + coef > 0:
+                    raise ConfigError(f"{where}: the time constants of {x} scaled by 1 + {coef:g} must stay "
+                                      "positive (coefficient > -1)")
+                row = st.index(x)
+                state_lag[row] = state_lag.get(row, 1.0) * (1.0 + float(coef))
             elif t["kind"] == "lag":
                 if eq not in outs:
                     raise ConfigError(f"{where}: a lag is a sensor's or an input's, equation must be an output "
@@ -162,6 +178,8 @@ class AugmentedModel:
             else:
                 self._out_lag.append((j, dtau))
                 self.sensor_taus[outs[j]] = dtau
+        for row, fac in state_lag.items():  # the state's rate (and its slopes) divided by the factor
+            self._lag[row] = self._lag.get(row, 1.0) / fac
         self._in_lag = sorted(in_lag_sum.items())
         self.input_taus = {ins[j]: tau for j, tau in self._in_lag}
         self.states = (tuple(base.states)

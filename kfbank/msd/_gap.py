@@ -190,7 +190,7 @@ def _nominal_rows(model, N):
                                                 (N, len(model.param_names))))
 
 
-def _sensed_rate(model, xs, u, i):
+def _model_rate(model, xs, u, i):
     return np.asarray(model.f(xs, u, _nominal_rows(model, len(xs))), float)[:, i]
 
 
@@ -355,6 +355,16 @@ def _candidates(model, bank, t, u, y, xs, grid_s):
                 cands.append(_Cand(eq, "spline", SIGNAL, e, zero_m, sig=len(signals) - 1,
                                    term=f"bspline3({name}; {kn[0]:.6g}, {kn[-1]:.6g})",
                                    unit=f"{units_x[states[i]]}/s", spline=(name, kn), values=values))
+    # a spool whose time constants are not the model's (its inertia, a lag the model
+    # lacks): its rate is (1 + theta) times the model's, theta times the model's rate
+    # along the filter's states added (zero at equilibrium: it shows in transients only),
+    # refreshed with the states of each run
+    for i in dyn:
+        signals.append(_model_rate(model, xs, u, i))
+        e = np.zeros(n)
+        e[i] = 1.0
+        cands.append(_Cand(f"d({states[i]})/dt", "spool_lag", SIGNAL, e, zero_m, sig=len(signals) - 1,
+                           term=f"lag({states[i]})", unit="1"))
     xp = uf = None  # the filter's predicted states and the held inputs, for the lag candidates
     yh = None  # the model's readings along them, for the scale candidates
     for j, o in enumerate(outs):
@@ -394,7 +404,7 @@ def _candidates(model, bank, t, u, y, xs, grid_s):
             ei = np.zeros(n)
             ei[i] = 1.0
             tau_o = _sensor_tau(model, o)
-            signals.append(tau_o * _sensed_rate(model, xs, u, i))
+            signals.append(tau_o * _model_rate(model, xs, u, i))
             cands.append(_Cand(o, "lag", SIGNAL, ei, zero_m, sig=len(signals) - 1, term=f"lag({o})", unit="1/s",
                                tau_model=tau_o))
     # a time constant between an input as measured and as the engine takes it (the
@@ -467,6 +477,12 @@ def _describe(c: _Cand, coef: float, se: float, f: float) -> Effect:
     if c.kind == "lag" and c.hvec.any():  # tau itself (s): the model has no lag on this sensor
         return Effect(c.equation, "lag", c.term, f"{c.equation} sensor lags its reading with a time constant of "
                       f"{coef:.3g} s (the model has none)", coef, "s", ci, f, None)
+    if c.kind == "spool_lag":  # theta (the rate is 1 + theta times the model's) -> its time constants' factor - 1
+        spool = c.equation[2:-4]
+        kap = [1.0 / (1.0 + v) - 1.0 if 1.0 + v > 0 else math.inf for v in (coef, *ci)]
+        lo, hi = sorted(kap[1:])
+        return Effect(c.equation, "lag", c.term, f"the {spool} spool's time constants {100 * kap[0]:+.3g} % off the "
+                      f"model's (its inertia, or a lag its equation lacks)", kap[0], "1", (lo, hi), f, None)
     if c.kind == "lag":  # kappa (1/s) -> the change of the time constant (s), monotone
         tau = c.tau_model
         dtau = [1.0 / (1.0 / tau + k) - tau if 1.0 / tau + k > 0 else math.inf for k in (coef, *ci)]
@@ -574,7 +590,9 @@ def _refresh_signals(model, library, sigs, xs, u, dt, known=()) -> None:
             sigs[c.sig] = -_lagged_rate(model, xp, uf, int(np.flatnonzero(c.hvec)[0]), dt, tau)
             c.values["signal"] = sigs[c.sig].copy()
         elif c.kind == "lag":
-            sigs[c.sig] = c.tau_model * _sensed_rate(model, xs, u, states.index(f"{c.equation}_sensed"))
+            sigs[c.sig] = c.tau_model * _model_rate(model, xs, u, states.index(f"{c.equation}_sensed"))
+        elif c.kind == "spool_lag":
+            sigs[c.sig] = _model_rate(model, xs, u, int(np.flatnonzero(c.fvec)[0]))
         elif c.kind == "scale" and c.shape == SIGNAL:  # (its timed ones share the row)
             if yh is None:
                 yh = _model_readings(model, xp, uf)
@@ -891,6 +909,8 @@ class _Known:
             elif c.kind == "lag":
                 self.state_terms.append((theta * c.fvec, "lag", (self.states.index(f"{c.equation}_sensed"),
                                                                  c.tau_model)))
+            elif c.kind == "spool_lag":  # theta times the model's own rate of the spool
+                self.state_terms.append((theta * c.fvec, "rate", int(np.flatnonzero(c.fvec)[0])))
             else:  # pragma: no cover - every candidate kind is one of the above
                 raise ValueError(f"cannot enter a {c.kind} term")
         self.active = self.g_time.any(axis=1) | bool(self.state_terms) | bool(self.input_shift)
@@ -900,6 +920,8 @@ class _Known:
         for coef, kind, spec in self.state_terms:
             if kind == "lag":  # y_true - x_s = tau times the model's rate of the sensed state
                 sig = spec[1] * fx[0, spec[0]]
+            elif kind == "rate":
+                sig = fx[0, spec]
             elif kind == "spline":
                 is_state, j, b = spec
                 sig = float(b((x if is_state else u)[0, j]))
@@ -1307,6 +1329,8 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
             largest = (e.equation, {"health": "health", "ramp": "health_ramp"}.get(e.kind, e.kind))
         elif e.kind == "lag" and e.equation in [c.name for c in model.inputs]:
             largest = (e.equation, "input_lag")
+        elif e.kind == "lag" and e.equation.startswith("d("):
+            largest = (e.equation, "spool_lag")
         else:
             largest = (e.equation, e.kind)
     return (GapReport(tuple(effects), gap, validation, path, len(library), series, disagreement, selection), score,
