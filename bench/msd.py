@@ -14,6 +14,8 @@ candidates), y = four of them (unit coefficients) + noise at a signal-to-noise r
   (``abess.linear.LinearRegression``, support size by its default GIC) and a forward
   selection by statsmodels OLS p-values (alpha 0.05, the common recipe), same data, same
   run; medians of repeated runs.
+- the residuals' AR (``ar_fit``, orders 1 to 10 by BIC) on 20,000 samples of AR(0.99)
+  noise, beside statsmodels ``ar_select_order`` (BIC, no trend), and the orders each chose.
 - exact recovery: the share of seeds in which the selected set is exactly the true one,
   against SNR (+5 to -20 dB, white noise) and under AR(0.99) noise (0 dB), 55 candidates.
 
@@ -30,7 +32,7 @@ from scipy.signal import lfilter
 
 from _common import args, emit, median_time, row, verdict
 
-from kfbank.msd._regress import select, stepwise
+from kfbank.msd._regress import ar_fit, select, stepwise
 
 N = 20_000
 TRUE = (3, 10, 20, 40)  # x3, x1 x1 ... : indices into the library (all < 55)
@@ -110,6 +112,14 @@ PEER_MAX = {"SysIdentPy FROLS": {False: 1035, True: 55}, "abess": {False: 55, Tr
 PEERS = {"kfbank": ours, "SysIdentPy FROLS": frols, "abess": abess_select, "statsmodels forward OLS": sm_forward}
 
 
+def sm_ar(e, max_order=10):
+    """statsmodels' order choice for the same AR (BIC, no trend): the order."""
+    from statsmodels.tsa.ar_model import ar_select_order
+
+    lags = ar_select_order(e, maxlag=max_order, ic="bic", trend="n").ar_lags
+    return max(lags) if lags else 0
+
+
 def main():
     a = args(__doc__)
     print("term-selection benchmark" + (" (quick)" if a.quick else ""))
@@ -142,6 +152,16 @@ def main():
         verdict(split[p_big][1], 0.3, False))
     row(f"whole selection, {p_big} candidates", f"{speed['kfbank'][p_big]:8.3f} s", "target <= 0.3 s",
         verdict(speed["kfbank"][p_big], 0.3, False))
+
+    # the noise AR that select fits to its residuals: the AR(0.99) of the recovery rows
+    e = lfilter([1.0], [1.0, -0.99], np.random.default_rng(7).standard_normal(N))
+    t_ar = median_time(lambda: ar_fit(e), reps)
+    t0_sm = time.perf_counter()
+    q_sm = sm_ar(e)  # once: 2 to 14 s here
+    t_sm = time.perf_counter() - t0_sm
+    q_ours = ar_fit(e).size
+    row(f"the residuals' AR (orders 1..10 by BIC), N = {N}", f"{t_ar:8.3f} s",
+        f"statsmodels ar_select_order {t_sm:.3f} s", f"AR({q_ours}) / its AR({q_sm})")
 
     seeds = 5 if a.quick else 20
     peer_seeds = 2 if a.quick else 10  # peers take 2 to 20 s a fit (FROLS the slowest)
@@ -177,6 +197,7 @@ def main():
                                     for p, v in split.items()},
                  "exact_recovery_pct": {n: {k: (None if math.isnan(v) else v) for k, v in d.items()}
                                         for n, d in recovery.items()},
+                 "ar_fit_s": {"kfbank": t_ar, "statsmodels": t_sm, "orders": [q_ours, q_sm]},
                  "seeds": seeds, "peer_seeds": peer_seeds})
 
 

@@ -235,6 +235,24 @@ def test_msd_names_an_effect_switched_on_in_the_last_tenth(tmp_path):
     assert rep["gap"]["N2"]["after"] < 0.8 * rep["gap"]["N2"]["before"], rep["gap"]
 
 
+def test_msd_reports_an_effect_switched_on_in_the_last_ten_seconds_and_fits_nothing_to_it(tmp_path):
+    """An N2 step at 192.0 s of 200 s: too little left to fit it and validate the fit (a
+    5 s window each), so the fit segment does not move (``late_fitted`` false), nothing is
+    named for it, and report.md says where the disagreement starts and that it was not
+    analysed (fitted on its 8 s, this step came out as a ramp that widened the gap)."""
+    t_on = 192.0
+    us, ys = stand_run(200.0, DT, seed=42, effects=[("step", 1, -150.0, t_on)],
+                       profile=[p for p in CYCLE if p[0] <= 200])
+    rep = _msd_report(tmp_path, us, ys)
+    v = rep["validation"]
+    assert v["late_fitted"] is False and 185.0 <= v["late_disagreement"] < t_on, v
+    assert v["t_start"] < 150.0, v  # the usual 70 %
+    assert rep["effects"] == [], rep["effects"]
+    md = (tmp_path / "out" / "report.md").read_text()
+    assert (f"A channel first disagrees at {v['late_disagreement']:.1f} s" in md
+            and "too close to the end to fit and validate (under 10 s): not analysed." in md), md
+
+
 def _msd_report(tmp_path, us, ys):
     """`kfbank msd` on the recording of (us, ys): its report.json."""
     import json

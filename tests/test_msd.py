@@ -1,6 +1,7 @@
 """The gap workflow on data in which the effect is hidden (simulator, seeded), and the
 stepwise regression against statsmodels."""
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -703,7 +704,7 @@ def test_the_model_file_loads_as_a_model_with_its_terms():
            ({**data, "terms": [{"equation": "d(N2)/dt", "kind": "poly", "coefficient": 1.0,
                                 "monomials": [{"powers": {"Q": 1}, "coefficient": 1.0}]}]}, "unknown variable 'Q'"),
            ({**data, "terms": [{"equation": "N1", "kind": "lag", "coefficient": -0.1}]}, "must be positive"),
-           ({**data, "terms": [{"equation": "d(N1)/dt", "kind": "lag", "coefficient": 0.1}]}, "must be an output"),
+           ({**data, "terms": [{"equation": "N1dot", "kind": "lag", "coefficient": 0.1}]}, "must be an output"),
            ({**data, "terms": [{"equation": "d(N1)/dt", "kind": "spline", "coefficient": 1.0, "variable": "N2",
                                 "knots": [1, 3, 2, 4, 5]}]}, "five increasing numbers"),
            ({**data, "terms": [{"equation": "d(N1)/dt", "kind": "spline", "coefficient": 1.0, "variable": "Q",
@@ -1059,3 +1060,11 @@ def test_a_change_time_on_a_rough_profile_is_its_least_with_the_profile_interval
     calls = []
     _refine_tau(c, lambda: calls.append(c.tau) or 5000.0, 10.0, dof=5000, step_s=0.03)
     assert c.tau_profile == (110.0, 130.0) and len(calls) < 250, (c.tau_profile, len(calls))
+    # a wide window (grid_s = 20: the coarse scan's points 0.5 s apart, more than
+    # TAU_PROFILE_BEYOND_S) and a broad bowl, under the level 2.77 s each side: the walk
+    # goes on along the coarse points and each end is the first one past the bowl's edge
+    c = _Cand("d(N1)/dt", "step", STEP, np.zeros(5), np.zeros(8), tau=118.0)
+    _refine_tau(c, lambda: 5000.0 + 0.5 * (c.tau - 120.3) ** 2, 20.0, dof=5000, step_s=0.03)
+    half = math.sqrt(3.84 * 2.0 * (5000.0 / 5000))
+    lo, hi = c.tau_profile
+    assert 120.3 - half - 0.5 <= lo < 120.3 - half and 120.3 + half < hi <= 120.3 + half + 0.5, (lo, hi)

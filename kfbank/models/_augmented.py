@@ -150,8 +150,8 @@ class AugmentedModel:
                 state_lag[row] = state_lag.get(row, 1.0) * (1.0 + float(coef))
             elif t["kind"] == "lag":
                 if eq not in outs:
-                    raise ConfigError(f"{where}: a lag is a sensor's or an input's, equation must be an output "
-                                      f"({outs}) or an input ({ins}), got {eq!r}")
+                    raise ConfigError(f"{where}: a lag is a sensor's, an input's or a state equation's, equation "
+                                      f"must be an output ({outs}), an input ({ins}) or d(<state>)/dt, got {eq!r}")
                 # lags add up: msd on a model file finds a further change of a sensor's time constant
                 j = outs.index(eq)
                 lagged = f"{eq}_sensed" in st and self.sensor_tau is not None  # the base's lagged sensor

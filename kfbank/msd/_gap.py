@@ -1673,8 +1673,8 @@ def _refine_tau(c: _Cand, rss, grid_s: float, sigs=None, t_max: float = math.inf
     profile interval, ``c.tau_profile``: the times around the minimum whose sum of squares
     is within 3.84 s2 of it (s2 = the minimum / dof; chi-square, one degree of freedom, 95 %),
     walked out from it in steps of ``step_s`` to ``TAU_PROFILE_FINE_S``, then on the coarse
-    scan's points, until ``TAU_PROFILE_BEYOND_S`` past the last such time; each end is the
-    first time walked past that one (or the window's end).
+    scan's points, until ``TAU_PROFILE_BEYOND_S`` (or a coarse step, where wider) past the
+    last such time; each end is the first time walked past that one (or the window's end).
     Other shapes: unchanged."""
     if c.kind == "spline":
         _refine_knots(c, rss, sigs)
@@ -1707,6 +1707,9 @@ def _refine_tau(c: _Cand, rss, grid_s: float, sigs=None, t_max: float = math.inf
     best, fun = (float(r.x), float(r.fun)) if r.fun <= vals[i] else (float(grid[i]), float(vals[i]))
     if dof is not None and dof > 0 and math.isfinite(fun):
         level = fun + 3.84 * fun / dof
+        # past the last time under the level, the walk goes on at least to the next coarse
+        # point (0.5 s apart at grid_s = 20: a fixed 0.3 s stopped it at the window's end)
+        beyond = max(TAU_PROFILE_BEYOND_S, (hi - lo) / TAU_SCAN + step_s)
         ends = []
         for sign, bound in ((-1.0, lo), (1.0, hi)):
             # fine steps out to TAU_PROFILE_FINE_S, then the coarse scan's points
@@ -1717,7 +1720,7 @@ def _refine_tau(c: _Cand, rss, grid_s: float, sigs=None, t_max: float = math.inf
                 far, far_v = far[::-1], far_v[::-1]
             end, nxt = best, best + sign * step_s
             for tau, v in [(x, None) for x in fine] + list(zip(far, far_v)):
-                if sign * (tau - bound) > 0 or abs(tau - end) > TAU_PROFILE_BEYOND_S:
+                if sign * (tau - bound) > 0 or abs(tau - end) > beyond:
                     break
                 if (rss_at(tau) if v is None else v) <= level:
                     end = tau

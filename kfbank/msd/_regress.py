@@ -70,10 +70,15 @@ def _partialled(XtX, Xty, sel):
     C = X'X - X'X_S (X_S'X_S)^-1 X_S'X, c = X'y - X'X_S beta_S."""
     if not sel:
         return XtX, Xty
-    L = np.linalg.cholesky(XtX[np.ix_(sel, sel)])
-    Z = solve_triangular(L, XtX[sel, :], lower=True)
-    z = solve_triangular(L, Xty[sel], lower=True)
+    Z, z = _whitened_rows(XtX[np.ix_(sel, sel)], XtX[sel, :], Xty[sel])
     return XtX - Z.T @ Z, Xty - Z.T @ z
+
+
+def _whitened_rows(block, rows, Xty_sel):
+    """(Z, z) = (L^-1 rows, L^-1 Xty_sel) with L the Cholesky factor of ``block``
+    (X_S'X_S): Z'Z is what partialling out the terms S takes from X'X, Z'z from X'y."""
+    L = np.linalg.cholesky(block)
+    return (solve_triangular(L, rows, lower=True), solve_triangular(L, Xty_sel, lower=True))
 
 
 def _fit(XtX, Xty, idx):
@@ -127,9 +132,7 @@ def _partialled_diag(G: Gram, Xty, sel):
     (what a forward step reads)."""
     if not sel:
         return G.diag.copy(), Xty
-    L = np.linalg.cholesky(G.block(sel))
-    Z = solve_triangular(L, G.rows(sel), lower=True)
-    z = solve_triangular(L, Xty[sel], lower=True)
+    Z, z = _whitened_rows(G.block(sel), G.rows(sel), Xty[sel])
     return G.diag - np.einsum("ij,ij->j", Z, Z), Xty - Z.T @ z
 
 
