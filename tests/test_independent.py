@@ -200,6 +200,42 @@ def test_msd_names_a_polynomial_hidden_in_the_test_cycle(tmp_path, effects, seed
     _msd_names(tmp_path, us, ys, want)
 
 
+def test_msd_names_a_local_bump_as_a_spline_with_its_place_and_depth(tmp_path):
+    """A bump the reference engine does not have and no candidate is: -60 rpm/s
+    exp(-((N2 - 13300)/250)^2) in d(N2)/dt, over the test cycle. It is named as a cubic
+    B-spline of N2 (one term, nothing else), centred within 100 rpm of the bump, its peak
+    (2/3 of the coefficient: the basis function's height) within 10 rpm/s of -60, and the
+    open-loop simulation's N2 error shrinks (the filter's innovations hardly show a slow
+    term). Seed 32 was the only one run; its look-alike, a spline of Wf, fits worse by
+    19.4 in chi-square."""
+    us, ys = stand_run(200.0, DT, seed=32, profile=[p for p in CYCLE if p[0] <= 200],
+                       effects=[("poly", 1, lambda n1, n2, wf: -60.0 * np.exp(-((n2 - 13300.0) / 250.0) ** 2))])
+    rep = _msd_report(tmp_path, us, ys)
+    assert [(e["equation"], e["kind"], e["variable"]) for e in rep["effects"]] == [("d(N2)/dt", "spline", "N2")], \
+        rep["effects"]
+    e = rep["effects"][0]
+    assert abs(e["knots"][2] - 13300.0) < 100.0 and abs(2.0 / 3.0 * e["coefficient"] + 60.0) < 10.0, e
+    g = rep["gap"]["N2"]
+    assert g["output_error_after"] < 0.8 * g["output_error_before"], g
+
+
+def test_msd_names_a_spool_time_constant_beside_a_sensor_scale_error(tmp_path):
+    """Two effects: the N2 spool's time constants 12 % longer than ENGINE.md's (a heavier
+    rotor) and T5 reading 0.8 % high from 71.4 s, over the test cycle. Both are named,
+    nothing else, each with the truth inside its interval, the scale's change time within
+    0.5 s; the T5 gap shrinks. Seed 11 was the only one run."""
+    us, ys = stand_run(200.0, DT, seed=11, profile=[p for p in CYCLE if p[0] <= 200],
+                       effects=[("inertia", 1, 0.12), ("scale", "T5", 0.008, 71.4)])
+    rep = _msd_report(tmp_path, us, ys)
+    got = {(e["equation"], e["kind"], e["term"]): e for e in rep["effects"]}
+    assert sorted(got) == [("T5", "scale", "step(t-71.40)*scale(T5)"), ("d(N2)/dt", "lag", "lag(N2)")], \
+        rep["effects"]
+    lag, scale = got[("d(N2)/dt", "lag", "lag(N2)")], got[("T5", "scale", "step(t-71.40)*scale(T5)")]
+    assert lag["ci95"][0] <= 0.12 <= lag["ci95"][1], lag
+    assert scale["ci95"][0] <= 0.008 <= scale["ci95"][1] and abs(scale["t_change"] - 71.4) < 0.5, scale
+    assert rep["gap"]["T5"]["after"] < 0.8 * rep["gap"]["T5"]["before"], rep["gap"]
+
+
 def test_msd_names_an_effect_switched_on_late_beside_an_early_one(tmp_path):
     """An N1 step at 161.7 s of 200 s, inside the usual validation segment (the last 30 %),
     beside a Ps3 scale error from 95.3 s: the N1 disagreement starts late, the fit segment
