@@ -275,7 +275,8 @@ def test_msd_reports_an_effect_switched_on_in_the_last_ten_seconds_and_fits_noth
     """An N2 step at 192.0 s of 200 s: too little left to fit it and validate the fit (a
     5 s window each), so the fit segment does not move (``late_fitted`` false), nothing is
     named for it, and report.md says where the disagreement starts and that it was not
-    analysed (fitted on its 8 s, this step came out as a ramp that widened the gap)."""
+    analysed (fitted on the 3 s of it a fit could have, this step came out as a ramp that
+    widened the gap)."""
     t_on = 192.0
     us, ys = stand_run(200.0, DT, seed=42, effects=[("step", 1, -150.0, t_on)],
                        profile=[p for p in CYCLE if p[0] <= 200])
