@@ -206,8 +206,9 @@ def test_msd_names_a_local_bump_as_a_spline_with_its_place_and_depth(tmp_path):
     B-spline of N2 (one term, nothing else), centred within 100 rpm of the bump, its peak
     (2/3 of the coefficient: the basis function's height) within 10 rpm/s of -60, and the
     open-loop simulation's N2 error shrinks (the filter's innovations hardly show a slow
-    term). Seed 32 was the only one run; its look-alike, a spline of Wf, fits worse by
-    19.4 in chi-square."""
+    term). Seed 32 was the only seed run over the cycle (its look-alike, a spline of Wf,
+    fits worse by 19.4 in chi-square); on dwell levels, seed 31 named it too (a spline of
+    N1 its look-alike, 6.9 worse)."""
     us, ys = stand_run(200.0, DT, seed=32, profile=[p for p in CYCLE if p[0] <= 200],
                        effects=[("poly", 1, lambda n1, n2, wf: -60.0 * np.exp(-((n2 - 13300.0) / 250.0) ** 2))])
     rep = _msd_report(tmp_path, us, ys)
