@@ -155,11 +155,10 @@ def main():
 
     # the noise AR that select fits to its residuals: the AR(0.99) of the recovery rows
     e = lfilter([1.0], [1.0, -0.99], np.random.default_rng(7).standard_normal(N))
-    t_ar = median_time(lambda: ar_fit(e), reps)
-    t0_sm = time.perf_counter()
-    q_sm = sm_ar(e)  # once: 2 to 14 s here
-    t_sm = time.perf_counter() - t0_sm
-    q_ours = ar_fit(e).size
+    orders = {}  # the orders chosen in the timed runs themselves
+    t_ar = median_time(lambda: orders.__setitem__("kfbank", ar_fit(e).size), reps)
+    t_sm = median_time(lambda: orders.__setitem__("statsmodels", sm_ar(e)), 1)  # once: 2 to 14 s here
+    q_ours, q_sm = orders["kfbank"], orders["statsmodels"]
     row(f"the residuals' AR (orders 1..10 by BIC), N = {N}", f"{t_ar:8.3f} s",
         f"statsmodels ar_select_order {t_sm:.3f} s", f"AR({q_ours}) / its AR({q_sm})")
 

@@ -1695,9 +1695,10 @@ def _refine_tau(c: _Cand, rss, grid_s: float, sigs=None, t_max: float = math.inf
         c.tau = float(hi)
         return
     coarse = np.linspace(lo, hi, TAU_SCAN + 1)
+    spacing = (hi - lo) / TAU_SCAN  # of the coarse scan
     cvals = np.array([rss_at(g) for g in coarse])
     i = int(np.argmin(cvals))
-    wide = 2.0 * (hi - lo) / TAU_SCAN
+    wide = 2.0 * spacing
     grid = np.arange(max(coarse[i] - wide, lo), min(coarse[i] + wide, hi) + 0.5 * step_s, step_s)
     grid = np.minimum(grid, hi)
     vals = np.array([rss_at(g) for g in grid])
@@ -1709,7 +1710,7 @@ def _refine_tau(c: _Cand, rss, grid_s: float, sigs=None, t_max: float = math.inf
         level = fun + 3.84 * fun / dof
         # past the last time under the level, the walk goes on at least to the next coarse
         # point (0.5 s apart at grid_s = 20: a fixed 0.3 s stopped it at the window's end)
-        beyond = max(TAU_PROFILE_BEYOND_S, (hi - lo) / TAU_SCAN + step_s)
+        beyond = max(TAU_PROFILE_BEYOND_S, spacing + step_s)
         ends = []
         for sign, bound in ((-1.0, lo), (1.0, hi)):
             # fine steps out to TAU_PROFILE_FINE_S, then the coarse scan's points
