@@ -10,7 +10,7 @@ import numpy as np
 from kfbank import ConfigError, KfbankError, Turbofan
 from kfbank._samples import RejectedPayload, decode_sample
 from kfbank.models import hypotheses_to_data, load_model, model_from_data
-from kfbank.msd import analyze, colour_factor, effect_hypotheses
+from kfbank.msd import WIDENED, analyze, colour_factor, effect_hypotheses
 
 from .recording import iter_messages
 
@@ -80,6 +80,13 @@ def run_msd(path, out_dir, *, alpha: float = 1e-6, criterion: str = "f", grid_s:
     rep["hypotheses_added"] = [h.name for h in found]
     (out / "report.json").write_text(json.dumps(rep, indent=1) + "\n")
     (out / "model.json").write_text(json.dumps(augmented, indent=1) + "\n")
+    (out / "report.md").write_text(report_md(rep, path))
+    write_plots(result, out / "plots")
+    return rep
+
+
+def report_md(rep: dict, path) -> str:
+    """report.md: the report (report.json's dict) in words."""
     lines = [f"# Gap report: {path}", ""]
     if not rep["effects"]:
         lines.append("No effect found: the model explains the data within noise.")
@@ -106,9 +113,9 @@ def run_msd(path, out_dir, *, alpha: float = 1e-6, criterion: str = "f", grid_s:
                              + (" (the data hardly tell them apart)" if la["delta_chi2"] < 10 else ""))
     for nm in rep["not_in_model"]:
         lines += ["", f"Not written to `model.json`: `{nm['term']}` in `{nm['equation']}` ({nm['reason']})."]
-    if found:
+    if rep["hypotheses_added"]:
         lines += ["", "Added to the bank in `model.json` (load it with `--hypotheses`): "
-                      + ", ".join(f"`{h.name}`" for h in found) + "."]
+                      + ", ".join(f"`{n}`" for n in rep["hypotheses_added"]) + "."]
     dis = rep["disagreement"]["channels"]
     if dis:
         lines += ["", f"Where the model disagrees with the data (innovations above the noise, "
@@ -140,9 +147,18 @@ def run_msd(path, out_dir, *, alpha: float = 1e-6, criterion: str = "f", grid_s:
     elif v.get("late_disagreement") is not None:
         lines[-1] += (f" A channel first disagrees at {v['late_disagreement']:.1f} s and goes on disagreeing to "
                       f"the end, too close to the end to fit and validate (under 10 s): not analysed.")
-    (out / "report.md").write_text("\n".join(lines) + "\n")
-    write_plots(result, out / "plots")
-    return rep
+    if v.get("refit_for"):
+        r = v["refit_for"]
+        lines[-1] += (f" The fit segment reaches past the usual 70 % of the recording: a first analysis found "
+                      f"`{r['term']}` in `{r['equation']}` at {r['t_change']:.2f} s, {r['fit_s']:.1f} s before the "
+                      f"end of its fit segment, and its terms (" + ", ".join(f"`{x}`" for x in r["first_found"])
+                      + f") widened the gap on the validation segment ({', '.join(r['widened'])}); the terms above "
+                      f"are from the fit on to halfway between that change and the end.")
+    if v.get("widened"):
+        lines[-1] += (f" **The terms found widen the gap on the validation segment** ({', '.join(v['widened'])}: "
+                      f"innovation rms more than {WIDENED:g} times the model's): they do not describe the data "
+                      f"there; see the table above.")
+    return "\n".join(lines) + "\n"
 
 
 def write_plots(result, directory: Path) -> list[Path]:

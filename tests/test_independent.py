@@ -291,6 +291,41 @@ def test_msd_reports_an_effect_switched_on_in_the_last_ten_seconds_and_fits_noth
             and "too close to the end to fit and validate (under 10 s): not analysed." in md), md
 
 
+def test_msd_names_a_step_shortly_before_the_fit_segments_end_a_step_not_a_ramp(tmp_path):
+    """An N2 step of -60 rpm/s at 134.1 s of 200 s on dwell levels (seed 501; fuel flow
+    0.95 lbm/s, where the spool's response builds up over seconds), 5.9 s before the end
+    of the fit segment (the first 70 %): it was named a ramp from 130.7 s, its rivals
+    ranked at their coarse change times, where a step between two knots loses to a ramp
+    from the knot before it. The same equation's other shape is now always refined
+    beside the best-ranked rival (msd ``_look_alikes``): a step, its size and time."""
+    us, ys = stand_run(200.0, DT, seed=501, effects=[("step", 1, -60.0, 134.1)])
+    rep = _msd_names(tmp_path, us, ys, ("d(N2)/dt", "step", -60.0, 134.1))
+    assert abs(rep["effects"][0]["t_change"] - 134.1) < 0.3, rep["effects"]
+    assert rep["validation"]["widened"] == [], rep["validation"]
+
+
+def test_msd_fits_again_on_more_where_a_change_found_near_the_fit_segments_end_widens_the_gap(tmp_path):
+    """An N1 step of +30 rpm/s at 134.6 s at idle on the test cycle (seed 502), 5.4 s
+    before the end of the fit segment: the first analysis names a ramp from 131.8 s that
+    widens the N1 innovation rms on the validation segment from 3.7 to 14.6 rpm. So the
+    analysis runs again with the fit on to halfway between that change and the end
+    (msd ``_near_fit_end``; ``validation.refit_for``), and what it names there narrows the
+    gap. (What it names is a fan efficiency step of +0.27 % at 134.54 s, not the N1 step:
+    at idle the two look alike, and this test does not claim the name.)"""
+    us, ys = stand_run(200.0, DT, seed=502, effects=[("step", 0, 30.0, 134.6)],
+                       profile=[p for p in CYCLE if p[0] <= 200])
+    rep = _msd_report(tmp_path, us, ys)
+    v = rep["validation"]
+    r = v["refit_for"]
+    assert r["equation"] == "d(N1)/dt" and 0.0 < r["fit_s"] < 20.0 and "N1" in r["widened"], v
+    assert abs(v["t_start"] - 0.5 * (r["t_change"] + v["t_end"])) < 0.1 and v["widened"] == [], v
+    assert rep["effects"] and all(abs(e["t_change"] - 134.6) < 0.5 for e in rep["effects"]), rep["effects"]
+    g = rep["gap"]["N1"]
+    assert g["after"] < g["before"] and g["output_error_after"] < 0.5 * g["output_error_before"], rep["gap"]
+    md = (tmp_path / "out" / "report.md").read_text()
+    assert f"a first analysis found `{r['term']}` in `d(N1)/dt`" in md and "widened the gap" in md, md
+
+
 def _msd_report(tmp_path, us, ys):
     """`kfbank msd` on the recording of (us, ys): its report.json."""
     import json

@@ -963,6 +963,53 @@ def test_the_fit_segment_reaches_past_a_disagreement_that_starts_late():
     assert late == 190.01 and k == k70  # in the last 10 s: reported, not fitted
 
 
+def test_a_change_found_near_the_fit_segments_end_moves_it_to_halfway_from_there():
+    """``_near_fit_end``: a found change less than 20 s before the fit segment's end (its
+    shape rests on what the fit saw of it) moves the fit on to halfway between the change
+    and the end of the recording, the one with the least fit after it deciding, where that
+    is further and leaves 10 s to fit and to validate; a change earlier, after the fit
+    segment, too close to the end, an untimed term or no term, does not."""
+    from kfbank.msd._gap import Effect, GapReport, _near_fit_end
+
+    def rep(*times, t_start=140.0):
+        effects = tuple(Effect("d(N1)/dt", "step" if tc is not None else "lag", "x", "x", 1.0, "u", (0.5, 1.5),
+                               50.0, tc) for tc in times)
+        return GapReport(effects=effects, gap={}, validation={"t_start": t_start, "t_end": 200.0})
+
+    e, until = _near_fit_end(rep(131.8), 200.0)
+    assert e.t_change == 131.8 and until == pytest.approx(165.9)
+    e, until = _near_fit_end(rep(60.0, 121.0, 135.0), 200.0)
+    assert e.t_change == 135.0 and until == pytest.approx(167.5)  # the least fit after it decides
+    assert _near_fit_end(rep(119.9), 200.0) is None  # 20.1 s of it fitted
+    assert _near_fit_end(rep(150.0), 200.0) is None  # after the fit segment (``_fit_end``'s)
+    assert _near_fit_end(rep(None), 200.0) is None and _near_fit_end(rep(), 200.0) is None
+    assert _near_fit_end(rep(182.0, t_start=185.0), 200.0) is None  # 9 s to fit and to validate
+    assert _near_fit_end(rep(131.8, t_start=None), 200.0) is None  # no validation segment
+
+
+def test_report_md_says_where_the_found_terms_widen_the_gap_and_why_the_fit_moved():
+    """report.md warns in bold where the found terms widen the validation gap, and says
+    when the fit segment was moved on for a change found near its end, naming that change,
+    what the first analysis found and the channels it widened."""
+    from services.msd import report_md
+
+    val = {"t_start": 165.915, "t_end": 199.98, "whiteness_p": 0.6, "late_disagreement": None,
+           "late_fitted": False, "widened": []}
+    rep = {"effects": [], "not_in_model": [], "hypotheses_added": [], "disagreement": {"channels": {}},
+           "gap": {"N1": {"before": 3.6, "after": 14.6, "output_error_before": 10.4, "output_error_after": 66.1}},
+           "selection": {"criterion": "f", "alpha": 1e-6, "entry_f": 23.9}, "candidates": 999, "validation": val}
+    assert "widen" not in report_md(rep, "r.mcap")
+    md = report_md({**rep, "validation": {**val, "widened": ["N1", "Fn"]}}, "r.mcap")
+    assert "**The terms found widen the gap on the validation segment** (N1, Fn: innovation rms more than 1.1" in md
+    moved = {"term": "ramp(t-131.83)", "equation": "d(N1)/dt", "t_change": 131.831, "fit_s": 8.164,
+             "first_found": ["d(N1)/dt: ramp(t-131.83)"], "widened": ["N1", "T5"]}
+    md = report_md({**rep, "validation": {**val, "refit_for": moved}}, "r.mcap")
+    assert ("a first analysis found `ramp(t-131.83)` in `d(N1)/dt` at 131.83 s, 8.2 s before the end of its fit "
+            "segment, and its terms (`d(N1)/dt: ramp(t-131.83)`) widened the gap on the validation segment (N1, T5)"
+            in md), md
+    assert "**The terms found widen" not in md
+
+
 def test_the_compiled_filter_loop_equals_the_step_by_step_one():
     """msd's nominal filter over a recording (``_run_filter``) in ``_fastfilter``'s
     compiled loop: the bits of the loop over ``Bank.step``, without found terms and with

@@ -979,9 +979,60 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, cr
     the filter) is reported. Where a channel's innovations stay coloured once the first
     found terms are entered and corrected (a sensor whose noise wanders:
     ``_material_colour``), all of it runs again by GLS, and ``selection["prewhitened"]``
-    gives each filtered channel's AR coefficients."""
+    gives each filtered channel's AR coefficients. Where a change is found less than
+    ``NEAR_END_S`` before the end of the fit segment and the found terms widen the gap on
+    the validation segment (a channel's innovation rms ``WIDENED`` times the plain
+    filter's: ``validation["widened"]``), the fit saw too little of the change to tell its
+    shape, and all of it runs again with the fit segment on to halfway between that change
+    and the end (``_near_fit_end``; ``validation["refit_for"]`` names the change and what
+    the first analysis found)."""
     kw = dict(dt=dt, grid_s=grid_s, alpha=alpha, criterion=criterion, fit_fraction=fit_fraction,
               max_terms=max_terms, rounds=rounds, max_swaps=max_swaps, max_polish=max_polish, startup_s=startup_s)
+    rep = _analyze_white_or_gls(model, t, u, y, kw)
+    near = _near_fit_end(rep, float(np.asarray(t, float)[-1]))
+    if near is None or not rep.validation.get("widened"):
+        return rep
+    # a change found near the fit segment's end, and the terms found widen the gap on the
+    # validation segment: its shape rests on the few seconds of it the fit saw; again,
+    # with the fit on to halfway between it and the end
+    e, t_until = near
+    again = _analyze_white_or_gls(model, t, u, y, {**kw, "fit_until": t_until})
+    moved = {"term": e.term, "equation": e.equation, "t_change": e.t_change,
+             "fit_s": round(rep.validation["t_start"] - e.t_change, 3),
+             "first_found": [f"{x.equation}: {x.term}" for x in rep.effects], "widened": rep.validation["widened"]}
+    return replace(again, validation={**again.validation, "refit_for": moved})
+
+
+NEAR_END_S = 20.0  # s: a change found with less of the fit segment after it ... (analyze)
+WIDENED = 1.1  # ... and the found terms' innovation rms over the plain filter's on a validation channel above this
+REFIT_MIN_S = 10.0  # s: ... where the fit and the validation then have at least this much of it each
+
+
+def _near_fit_end(rep, t_end: float):
+    """The found change with the least of the fit segment after it where that is under
+    ``NEAR_END_S``, and the time the fit segment then reaches: halfway between that change
+    and the end of the recording, where that is further and leaves the fit and the
+    validation at least ``REFIT_MIN_S`` of it each; else None. Its shape may not be
+    settled there (``analyze`` fits again where the found terms also widen the gap on the
+    validation segment): an N1 step of 30 rpm/s at 134.6 s at idle, 5.4 s before the fit
+    segment's end at 140 s, was named a ramp from 131.8 s that widened the N1 innovation
+    rms on the validation segment from 3.7 to 14.6 rpm."""
+    t_fit = rep.validation.get("t_start")
+    if t_fit is None:
+        return None
+    near = [e for e in rep.effects if e.t_change is not None and t_fit - NEAR_END_S < e.t_change < t_fit]
+    if not near:
+        return None
+    e = min(near, key=lambda x: t_fit - x.t_change)
+    t_until = 0.5 * (e.t_change + t_end)
+    if t_until <= t_fit or t_until - e.t_change < REFIT_MIN_S:
+        return None
+    return e, t_until
+
+
+def _analyze_white_or_gls(model, t, u, y, kw) -> GapReport:
+    """``_analyze_best``, and again by GLS where the innovations the first found terms
+    left are coloured (see ``analyze``)."""
     rep, colour = _analyze_best(model, t, u, y, None, kw)
     ar = _material_colour(colour)
     if ar is None and rep is not None:
@@ -1050,7 +1101,7 @@ def _analyze_best(model, t, u, y, ar, kw):
 
 
 def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_terms, rounds, max_swaps,
-             max_polish, startup_s, exclude=frozenset(), ar=None):
+             max_polish, startup_s, exclude=frozenset(), ar=None, fit_until=None):
     """The gap workflow once; ``exclude``: (equation, kind) pairs left out of the library.
     ``ar`` (m, P) or None: the analysis by GLS, every channel's innovations and signatures
     filtered by its AR (``signatures``). Returns (the report, the final sum of squares over
@@ -1097,6 +1148,8 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
             w_before = w
             disagreement = _disagreement(model, t, u, xs, w, valid)
             k_fit, late = _fit_end(t, disagreement, k_fit)
+            if fit_until is not None:  # a change found near the end of the fit segment (analyze)
+                k_fit = max(k_fit, int(np.searchsorted(t, fit_until)))
         else:
             _refresh_signals(model, library + excluded, sigs, xs, u, dt, known)
         fit, val = _segments(valid, k_fit, k_start)
@@ -1294,7 +1347,8 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
         worst = max(range(m), key=lambda j: gap[outs[j]]["before"] / max(gap[outs[j]]["after"], 1e-12))
         wp = _ljung_box(w_after[val, worst])
     validation = {"t_start": float(t[k_fit]) if k_fit < N else None, "t_end": float(t[-1]), "whiteness_p": wp,
-                  "late_disagreement": late, "late_fitted": late is not None and k_fit < N and float(t[k_fit]) > late}
+                  "late_disagreement": late, "late_fitted": late is not None and k_fit < N and float(t[k_fit]) > late,
+                  "widened": [o for o, g in gap.items() if g["after"] > WIDENED * g["before"]]}
     # output error: the model simulated open loop with the measured inputs, before and
     # after the found terms are added, on the validation segment
     oe_before = _simulate(model, t, u, y, dt)
@@ -1738,7 +1792,9 @@ def _refine_tau(c: _Cand, rss, grid_s: float, sigs=None, t_max: float = math.inf
 def _look_alikes(known, library, args, sigs, w, fit, grid_s, states=()):
     """For each found term, the single candidate that would best take its place (its
     change time or knots refined; for a polynomial, the best other polynomial family,
-    ``_poly_look_alikes``) and how much worse the data say it fits:
+    ``_poly_look_alikes``; of the best-ranked rival and, for a step or a ramp, the same
+    equation's other shape, the one that fits better once refined) and how much worse the
+    data say it fits:
     ``delta_chi2``, the rise of the whitened innovations' sum of squares (twice the
     log-likelihood ratio), on the final run. Small (a few units) means the data hardly
     tell the two apart. Returns (that per term index, and for the rivals that fit better
@@ -1753,16 +1809,34 @@ def _look_alikes(known, library, args, sigs, w, fit, grid_s, states=()):
     for i, (c, _) in enumerate(known):
         if c.kind == "poly" and c.equation in polys:
             out[i] = polys[c.equation]
-    for i, (_, cj) in rivals.items():
+    # beside the best-ranked rival, the same equation's other shape (a step for a ramp, a
+    # ramp for a step) at the coarse time nearest the found change: the rivals are ranked
+    # at their coarse times, where a step between two knots loses to a ramp from the knot
+    # before it (an N1 step of 25 rpm/s at 133.3 s and an N2 step of -60 rpm/s at 134.1 s
+    # were named ramps from 129.6 and 130.7 s, their steps never refined)
+    todo = list(rivals.items())
+    for i, (ci, _) in enumerate(known):
+        twins = [c for c in library if c.equation == ci.equation and c.shape == TWIN_SHAPE.get(ci.shape)
+                 and all(c is not k for k in cs)]
+        if twins:
+            cj = min(twins, key=lambda c: abs(c.tau - ci.tau))
+            if i not in rivals or cj is not rivals[i][1]:
+                todo.append((i, (None, cj)))
+    for i, (_, cj) in todo:
         shape = _shape(cj)
         r, b = _refine_rival(known, i, cj, args, sigs, w, fit, grid_s)
-        e = _describe(cj, float(b[-1]), 0.0, 0.0)
-        out[i] = {"equation": e.equation, "kind": e.kind, "term": e.term, "coefficient": e.coefficient,
-                  "unit": e.unit, "t_change": e.t_change, "delta_chi2": float(r - rss_keep)}
-        if r < rss_keep:
-            better[i] = (cj, _shape(cj), b)
+        if i not in out or r - rss_keep < out[i]["delta_chi2"]:
+            e = _describe(cj, float(b[-1]), 0.0, 0.0)
+            out[i] = {"equation": e.equation, "kind": e.kind, "term": e.term, "coefficient": e.coefficient,
+                      "unit": e.unit, "t_change": e.t_change, "delta_chi2": float(r - rss_keep)}
+            better.pop(i, None)
+            if r < rss_keep:
+                better[i] = (cj, _shape(cj), b)
         _set_shape(cj, shape, sigs)
     return out, better, poly_swaps
+
+
+TWIN_SHAPE = {STEP: RAMP, RAMP: STEP}  # a change's other shape, a look-alike always tried (``_look_alikes``)
 
 
 def _poly_look_alikes(known, library, XtX, Xtw, wtw, states=()):
