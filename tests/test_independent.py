@@ -297,10 +297,16 @@ def test_msd_names_a_step_shortly_before_the_fit_segments_end_a_step_not_a_ramp(
     of the fit segment (the first 70 %): it was named a ramp from 130.7 s, its rivals
     ranked at their coarse change times, where a step between two knots loses to a ramp
     from the knot before it. The same equation's other shape is now always refined
-    beside the best-ranked rival (msd ``_look_alikes``): a step, its size and time."""
+    beside the best-ranked rival (msd ``_look_alikes``): a step, its size and time. The gap
+    shrinks in the open-loop simulation to a quarter (32.2 -> 8.3 rpm); the filter's
+    innovations, which track much of a step at this power, by 16 % (8.9 -> 7.5 rpm)."""
     us, ys = stand_run(200.0, DT, seed=501, effects=[("step", 1, -60.0, 134.1)])
-    rep = _msd_names(tmp_path, us, ys, ("d(N2)/dt", "step", -60.0, 134.1))
-    assert abs(rep["effects"][0]["t_change"] - 134.1) < 0.3, rep["effects"]
+    rep = _msd_report(tmp_path, us, ys)
+    assert [(e["equation"], e["kind"]) for e in rep["effects"]] == [("d(N2)/dt", "step")], rep["effects"]
+    e = rep["effects"][0]
+    assert e["ci95"][0] <= -60.0 <= e["ci95"][1] and abs(e["t_change"] - 134.1) < 0.3, e
+    g = rep["gap"]["N2"]
+    assert g["output_error_after"] < 0.5 * g["output_error_before"] and g["after"] < 0.9 * g["before"], g
     assert rep["validation"]["widened"] == [], rep["validation"]
 
 
