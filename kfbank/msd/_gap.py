@@ -1802,6 +1802,23 @@ def _look_alikes(known, library, args, sigs, w, fit, grid_s, states=()):
     refinement) {term index: (rival, its refined shape, the coefficients of the others'
     corrections and its own)}, and the polynomial exchanges of ``_poly_look_alikes``)."""
     cs = [c for c, _ in known]
+    # re-grid for the ranking: each timed family's candidate nearest a found change moved
+    # to that change's time (at the coarse times an N1 step at 134.6 s, 4.6 s from its
+    # nearest knot, ranked below an N1 ramp, and a fan efficiency step fitted in its place)
+    regrid = []
+    for ci in cs:
+        if ci.shape not in (STEP, RAMP, SIGSTEP):
+            continue
+        fams: dict = {}
+        for c in library:
+            if c.shape in (STEP, RAMP, SIGSTEP) and all(c is not k for k in cs):
+                key = (c.equation, c.kind, c.shape)
+                if key not in fams or abs(c.tau - ci.tau) < abs(fams[key].tau - ci.tau):
+                    fams[key] = c
+        for c in fams.values():
+            if all(c is not r for r, _ in regrid):
+                regrid.append((c, c.tau))
+                c.tau = ci.tau
     XtX, Xtw, wtw, _ = signatures(*args, *_pack(cs + library), sigs, w, fit)
     rss_keep, rivals = _best_rivals(known, library, XtX, Xtw, wtw)
     out, better = {}, {}
@@ -1833,6 +1850,8 @@ def _look_alikes(known, library, args, sigs, w, fit, grid_s, states=()):
             if r < rss_keep:
                 better[i] = (cj, _shape(cj), b)
         _set_shape(cj, shape, sigs)
+    for c, tau in regrid:
+        c.tau = tau
     return out, better, poly_swaps
 
 
