@@ -315,9 +315,11 @@ def test_msd_fits_again_on_more_where_a_change_found_near_the_fit_segments_end_w
     before the end of the fit segment: the first analysis names a ramp from 131.8 s that
     widens the N1 innovation rms on the validation segment from 3.7 to 14.6 rpm. So the
     analysis runs again with the fit on to halfway between that change and the end
-    (msd ``_near_fit_end``; ``validation.refit_for``), and what it names there narrows the
-    gap. (What it names is a fan efficiency step of +0.27 % at 134.54 s, not the N1 step:
-    at idle the two look alike, and this test does not claim the name.)"""
+    (msd ``_near_fit_end``; ``validation.refit_for``), and names the step there, its size
+    inside its interval, the gap narrowing. (Its change time, 134.34 s, 134.23 .. 134.45,
+    misses the truth: the model misfits the stand's idle. Before the rivals were ranked
+    re-gridded at the found change's time, the refit named a fan efficiency step of
+    +0.27 % at 134.54 s, 20 in chi-square worse than this step.)"""
     us, ys = stand_run(200.0, DT, seed=502, effects=[("step", 0, 30.0, 134.6)],
                        profile=[p for p in CYCLE if p[0] <= 200])
     rep = _msd_report(tmp_path, us, ys)
@@ -325,7 +327,9 @@ def test_msd_fits_again_on_more_where_a_change_found_near_the_fit_segments_end_w
     r = v["refit_for"]
     assert r["equation"] == "d(N1)/dt" and 0.0 < r["fit_s"] < 20.0 and "N1" in r["widened"], v
     assert abs(v["t_start"] - 0.5 * (r["t_change"] + v["t_end"])) < 0.1 and v["widened"] == [], v
-    assert rep["effects"] and all(abs(e["t_change"] - 134.6) < 0.5 for e in rep["effects"]), rep["effects"]
+    assert [(e["equation"], e["kind"]) for e in rep["effects"]] == [("d(N1)/dt", "step")], rep["effects"]
+    e = rep["effects"][0]
+    assert e["ci95"][0] <= 30.0 <= e["ci95"][1] and abs(e["t_change"] - 134.6) < 0.5, e
     g = rep["gap"]["N1"]
     assert g["after"] < g["before"] and g["output_error_after"] < 0.5 * g["output_error_before"], rep["gap"]
     md = (tmp_path / "out" / "report.md").read_text()
