@@ -47,6 +47,9 @@ __all__ = ["Effect", "GapReport", "analyze", "colour_factor", "effect_hypotheses
 
 HEALTH = ("fan_eta", "fan_flow", "booster_eta", "booster_flow", "hpc_eta", "hpc_flow", "hpt_eta",
           "hpt_flow", "lpt_eta", "lpt_flow")
+# every health candidate, as (equation, kind): what the analysis leaves out to see whether a
+# single health term found stands for changes in several equations (``_analyze_best``)
+HEALTH_KINDS = frozenset((f"health:{h}", k) for h in HEALTH for k in ("health", "health_ramp"))
 
 
 @dataclass(frozen=True)
@@ -976,7 +979,12 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, cr
     changes at about the same time where there is one, ``_suspects``: beside a sensor's
     scale error the mimics are not the largest term), and the result with the
     smaller sum of squares plus the criterion's F per term (both fitted exactly through
-    the filter) is reported. Where a channel's innovations stay coloured once the first
+    the filter) is reported. The mirror case, one term mimicking several: a health
+    direction moves every equation at once, and an independent stand's d(N1)/dt step of
+    40 rpm/s at 83.5 s with a d(N2)/dt step of -50 rpm/s at 84.5 s was fitted by an LPT
+    flow step of -0.34 % alone (sum of squares plus F per term 71666.6, against 71650.2 for
+    the two steps), so where a health term is found the analysis also runs without any
+    health term (``HEALTH_KINDS``) and the better of the two is kept. Where a channel's innovations stay coloured once the first
     found terms are entered and corrected (a sensor whose noise wanders:
     ``_material_colour``), all of it runs again by GLS, and ``selection["prewhitened"]``
     gives each filtered channel's AR coefficients. Where a change is found less than
@@ -1083,20 +1091,31 @@ def _colour(w, fit, ar, m) -> list[np.ndarray]:
 
 
 def _analyze_best(model, t, u, y, ar, kw):
-    """``_analyze``, and again without the largest term's kind when several are found
-    (see ``analyze``). Returns (the report, the AR of each channel's remaining
+    """``_analyze``, and again without the largest term's kind when several are found,
+    and without any health term when one is found (see ``analyze``); the one with the
+    least sum of squares plus the criterion's F per term is kept. Returns (the report, the AR of each channel's remaining
     innovations); without ``ar`` the report is None when the innovations the first found
     terms left are coloured (``_analyze`` stops there: more terms would fit the colour)."""
     rep, score, largest, colour = _analyze(model, t, u, y, ar=ar, **kw)
     if rep is None:
         return None, colour
+    alts = []
     if len(rep.effects) > 1 and largest is not None:
-        alt, alt_score, _, alt_colour = _analyze(model, t, u, y, exclude=frozenset([largest]), ar=ar, **kw)
+        alts.append(frozenset([largest]))  # several terms mimicking one
+    if any(e.equation.startswith("health:") for e in rep.effects):
+        alts.append(HEALTH_KINDS)  # one health term mimicking changes in several equations
+    best = (rep, score, colour)
+    for exclude in alts:
+        alt, alt_score, _, alt_colour = _analyze(model, t, u, y, exclude=exclude, ar=ar, **kw)
+        if alt is None and exclude is HEALTH_KINDS:
+            continue  # what is left without any health term is coloured: no better
         if alt is None:
             return None, alt_colour
-        if alt_score < score:
-            found = [f"{e.equation}: {e.term}" for e in rep.effects]
-            return replace(alt, selection={**alt.selection, "alternative_to": found}), alt_colour
+        if alt_score < best[1]:
+            best = (alt, alt_score, alt_colour)
+    if best[0] is not rep:
+        found = [f"{e.equation}: {e.term}" for e in rep.effects]
+        return replace(best[0], selection={**best[0].selection, "alternative_to": found}), best[2]
     return rep, colour
 
 
@@ -1621,7 +1640,7 @@ def _best_rivals(known, library, XtX, Xtw, wtw, refused=frozenset()):
             cj = library[j - nk]
             if id(cj) in found or cj.kind == "poly" or d[j] <= 1e-12 * max(XtX[j, j], 1e-300):
                 continue
-            if (cj.equation, cj.kind) == (ci.equation, ci.kind) and cj.shape in (STEP, RAMP, SIGSTEP):
+            if (cj.equation, cj.kind) == (ci.equation, ci.kind) and cj.shape in TIMED:
                 continue  # the same term at another time: its change time is fitted, not a rival
             if cj.kind == ci.kind == "spline" and (cj.equation, cj.spline[0]) == (ci.equation, ci.spline[0]):
                 continue  # the same variable's spline elsewhere: its knots are fitted
@@ -1733,7 +1752,7 @@ def _refine_tau(c: _Cand, rss, grid_s: float, sigs=None, t_max: float = math.inf
     if c.kind == "spline":
         _refine_knots(c, rss, sigs)
         return
-    if c.shape not in (STEP, RAMP, SIGSTEP):
+    if c.shape not in TIMED:
         return
 
     def rss_at(tau):
@@ -1804,21 +1823,24 @@ def _look_alikes(known, library, args, sigs, w, fit, grid_s, states=()):
     cs = [c for c, _ in known]
     # re-grid for the ranking: each timed family's candidate nearest a found change moved
     # to that change's time (at the coarse times an N1 step at 134.6 s, 4.6 s from its
-    # nearest knot, ranked below an N1 ramp, and a fan efficiency step fitted in its place)
-    regrid = []
-    for ci in cs:
-        if ci.shape not in (STEP, RAMP, SIGSTEP):
+    # nearest knot, ranked below an N1 ramp, and a fan efficiency step fitted in its place);
+    # a candidate moved for one found change is not moved again, so two changes near one
+    # knot each get a candidate of every family
+    moved: dict[int, tuple[_Cand, float]] = {}  # id: (candidate, its coarse change time)
+    nearest: dict[int, list[_Cand]] = {}  # found term index: the candidates moved to its time
+    for i, ci in enumerate(cs):
+        if ci.shape not in TIMED:
             continue
         fams: dict = {}
         for c in library:
-            if c.shape in (STEP, RAMP, SIGSTEP) and all(c is not k for k in cs):
-                key = (c.equation, c.kind, c.shape)
+            if c.shape in TIMED and id(c) not in moved and all(c is not k for k in cs):
+                key = (c.equation, c.kind)
                 if key not in fams or abs(c.tau - ci.tau) < abs(fams[key].tau - ci.tau):
                     fams[key] = c
-        for c in fams.values():
-            if all(c is not r for r, _ in regrid):
-                regrid.append((c, c.tau))
-                c.tau = ci.tau
+        nearest[i] = list(fams.values())
+        for c in nearest[i]:
+            moved[id(c)] = (c, c.tau)
+            c.tau = ci.tau
     XtX, Xtw, wtw, _ = signatures(*args, *_pack(cs + library), sigs, w, fit)
     rss_keep, rivals = _best_rivals(known, library, XtX, Xtw, wtw)
     out, better = {}, {}
@@ -1827,17 +1849,15 @@ def _look_alikes(known, library, args, sigs, w, fit, grid_s, states=()):
         if c.kind == "poly" and c.equation in polys:
             out[i] = polys[c.equation]
     # beside the best-ranked rival, the same equation's other shape (a step for a ramp, a
-    # ramp for a step) at the coarse time nearest the found change: the rivals are ranked
-    # at their coarse times, where a step between two knots loses to a ramp from the knot
-    # before it (an N1 step of 25 rpm/s at 133.3 s and an N2 step of -60 rpm/s at 134.1 s
-    # were named ramps from 129.6 and 130.7 s, their steps never refined)
+    # ramp for a step), moved to the found change's time above: the rivals were ranked
+    # at their coarse times before the re-grid, where a step between two knots lost to a ramp
+    # from the knot before it (an N1 step of 25 rpm/s at 133.3 s and an N2 step of -60 rpm/s
+    # at 134.1 s were named ramps from 129.6 and 130.7 s, their steps never refined)
     todo = list(rivals.items())
-    for i, (ci, _) in enumerate(known):
-        twins = [c for c in library if c.equation == ci.equation and c.shape == TWIN_SHAPE.get(ci.shape)
-                 and all(c is not k for k in cs)]
-        if twins:
-            cj = min(twins, key=lambda c: abs(c.tau - ci.tau))
-            if i not in rivals or cj is not rivals[i][1]:
+    for i, ci in enumerate(cs):
+        for cj in nearest.get(i, ()):
+            if (cj.equation, cj.shape) == (ci.equation, TWIN_SHAPE.get(ci.shape)) and (
+                    i not in rivals or cj is not rivals[i][1]):
                 todo.append((i, (None, cj)))
     for i, (_, cj) in todo:
         shape = _shape(cj)
@@ -1850,12 +1870,13 @@ def _look_alikes(known, library, args, sigs, w, fit, grid_s, states=()):
             if r < rss_keep:
                 better[i] = (cj, _shape(cj), b)
         _set_shape(cj, shape, sigs)
-    for c, tau in regrid:
+    for c, tau in moved.values():
         c.tau = tau
     return out, better, poly_swaps
 
 
 TWIN_SHAPE = {STEP: RAMP, RAMP: STEP}  # a change's other shape, a look-alike always tried (``_look_alikes``)
+TIMED = (STEP, RAMP, SIGSTEP)  # the shapes with a change time (steps, ramps, timed scale errors)
 
 
 def _poly_look_alikes(known, library, XtX, Xtw, wtw, states=()):
