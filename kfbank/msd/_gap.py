@@ -984,10 +984,10 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, cr
     40 rpm/s at 83.5 s with a d(N2)/dt step of -50 rpm/s at 84.5 s was fitted by an LPT
     flow step of -0.34 % alone (sum of squares plus F per term 71666.6, against 71650.2 for
     the two steps), so where a health term is found the analysis also runs without any
-    health term (``HEALTH_KINDS``) and the better of the two is kept. Where a channel's innovations stay coloured once the first
-    found terms are entered and corrected (a sensor whose noise wanders:
-    ``_material_colour``), all of it runs again by GLS, and ``selection["prewhitened"]``
-    gives each filtered channel's AR coefficients. Where a change is found less than
+    health term (``HEALTH_KINDS``) and the better of the two is kept. Where a channel's
+    innovations stay coloured once the first found terms are entered and corrected (a
+    sensor whose noise wanders: ``_material_colour``), all of it runs again by GLS, and
+    ``selection["prewhitened"]`` gives each filtered channel's AR coefficients. Where a change is found less than
     ``NEAR_END_S`` before the end of the fit segment and the found terms widen the gap on
     the validation segment (a channel's innovation rms ``WIDENED`` times the plain
     filter's: ``validation["widened"]``), the fit saw too little of the change to tell its
@@ -1093,9 +1093,10 @@ def _colour(w, fit, ar, m) -> list[np.ndarray]:
 def _analyze_best(model, t, u, y, ar, kw):
     """``_analyze``, and again without the largest term's kind when several are found,
     and without any health term when one is found (see ``analyze``); the one with the
-    least sum of squares plus the criterion's F per term is kept. Returns (the report, the AR of each channel's remaining
-    innovations); without ``ar`` the report is None when the innovations the first found
-    terms left are coloured (``_analyze`` stops there: more terms would fit the colour)."""
+    least sum of squares plus the criterion's F per term is kept. Returns (the report,
+    the AR of each channel's remaining innovations); without ``ar`` the report is None
+    when the innovations the first found terms left are coloured (``_analyze`` stops
+    there: more terms would fit the colour)."""
     rep, score, largest, colour = _analyze(model, t, u, y, ar=ar, **kw)
     if rep is None:
         return None, colour
