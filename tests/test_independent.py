@@ -351,7 +351,8 @@ def test_msd_names_changes_in_several_equations_that_one_health_term_mimics(tmp_
     about the same time can pass for one health change: where a health term is found the
     analysis also runs without any (msd ``HEALTH_KINDS``, ``_analyze_best``) and keeps the
     better by its sum of squares plus the criterion's F per term. Each change named, its
-    size inside its interval, its time within 0.5 s; what the first analysis found is in
+    size inside its interval (the scale error's within 2 %: its interval is narrower than
+    the stand's misfit), its time within 0.5 s; what the first analysis found is in
     ``selection.alternative_to``."""
     us, ys = stand_run(200.0, DT, seed=seed, effects=effects)
     rep = _msd_report(tmp_path, us, ys)
