@@ -364,8 +364,8 @@ def test_msd_names_changes_in_several_equations_that_one_health_term_mimics(tmp_
         else:
             assert e["ci95"][0] <= size <= e["ci95"][1] and abs(e["t_change"] - t_on) < 0.5, e
     assert any(f.startswith("health:") for f in rep["selection"]["alternative_to"]), rep["selection"]
-    for ch in ("N1", "N2") if seed == 601 else ("N1", "T5"):
-        g = rep["gap"][ch]
+    for eq, *_ in want:  # each change's channel: N1 for d(N1)/dt, T5 for T5
+        g = rep["gap"][eq[2:-4] if eq.startswith("d(") else eq]
         assert g["after"] < g["before"] and g["output_error_after"] < g["output_error_before"], rep["gap"]
 
 

@@ -987,11 +987,11 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, cr
     health term (``HEALTH_KINDS``) and the better of the two is kept. Where a channel's
     innovations stay coloured once the first found terms are entered and corrected (a
     sensor whose noise wanders: ``_material_colour``), all of it runs again by GLS, and
-    ``selection["prewhitened"]`` gives each filtered channel's AR coefficients. Where a change is found less than
-    ``NEAR_END_S`` before the end of the fit segment and the found terms widen the gap on
-    the validation segment (a channel's innovation rms ``WIDENED`` times the plain
-    filter's: ``validation["widened"]``), the fit saw too little of the change to tell its
-    shape, and all of it runs again with the fit segment on to halfway between that change
+    ``selection["prewhitened"]`` gives each filtered channel's AR coefficients. Where a
+    change is found less than ``NEAR_END_S`` before the end of the fit segment and the
+    found terms widen the gap on the validation segment (a channel's innovation rms
+    ``WIDENED`` times the plain filter's: ``validation["widened"]``), the fit saw too
+    little of the change to tell its shape, and all of it runs again with the fit segment on to halfway between that change
     and the end (``_near_fit_end``; ``validation["refit_for"]`` names the change and what
     the first analysis found)."""
     kw = dict(dt=dt, grid_s=grid_s, alpha=alpha, criterion=criterion, fit_fraction=fit_fraction,
