@@ -40,7 +40,7 @@ def _cmd_scenarios(args) -> int:
 def _cmd_simulate(args) -> int:
     from .simulate import summary_text, write_scenario
 
-    s = write_scenario(args.scenario, args.out, seed=args.seed, dt=args.dt, stand=args.stand)
+    s = write_scenario(args.scenario, args.out, seed=args.seed, dt=args.dt, stand=args.stand, noise=args.noise)
     print(summary_text(s))
     return 0
 
@@ -72,7 +72,7 @@ def _cmd_replay(args) -> int:
     from .replay import replay, report_text
 
     rep = replay(args.file, hypotheses=args.hypotheses, false_alarms_per_hour=args.false_alarms_per_hour,
-                 rrd=args.rrd, model=args.model, sentinels=False if args.no_sentinels else None)
+                 rrd=args.rrd, model=args.model, sentinels=False if args.no_sentinels else None, noise=args.noise)
     if args.report:
         try:
             Path(args.report).write_text(json.dumps(rep, indent=1) + "\n")
@@ -89,7 +89,8 @@ def _node_config(args):
         args.config, stand=args.stand, listen=tuple(args.listen) if args.listen else None,
         connect=tuple(args.connect) if args.connect else None, record_dir=args.record, rerun=args.rerun,
         hypotheses=args.hypotheses, false_alarms_per_hour=args.false_alarms_per_hour, model=args.model,
-        multicast=True if args.multicast else None, sentinels=False if args.no_sentinels else None)
+        multicast=True if args.multicast else None, sentinels=False if args.no_sentinels else None,
+        noise=args.noise)
 
 
 def _cmd_node(args) -> int:
@@ -125,7 +126,8 @@ def _cmd_teststand(args) -> int:
     if args.recording:
         payloads = recording_payloads(args.recording, stand=args.stand)
     else:
-        payloads = scenario_payloads(args.scenario, stand=args.stand, seed=args.seed, dt=check_dt(args.dt))
+        payloads = scenario_payloads(args.scenario, stand=args.stand, seed=args.seed, dt=check_dt(args.dt),
+                                     noise=args.noise)
     publish(payloads, stand=args.stand, connect=args.connect or ["tcp/127.0.0.1:7447"], listen=args.listen or [],
             speed=args.speed, start=args.start, stop=args.stop, out=lambda m: print(m, flush=True))
     return 0
@@ -142,7 +144,10 @@ def _cmd_recover(args) -> int:
 def _cmd_msd(args) -> int:
     from .msd import run_msd
 
-    rep = run_msd(args.file, args.out, alpha=args.alpha, criterion=args.criterion, model_path=args.model)
+    rep = run_msd(args.file, args.out, alpha=args.alpha, criterion=args.criterion, model_path=args.model,
+                  noise=args.noise)
+    if (rep.get("noise") or {}).get("warning"):
+        print(f"WARNING: {rep['noise']['warning']}")
     if not rep["effects"]:
         print(f"{args.file}: no effect found; report in {args.out}/report.md")
     for e in rep["effects"]:
@@ -159,6 +164,14 @@ def _cmd_demo(args) -> int:
 
     out_dir = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="kfbank-demo-"))
     return run_demo(out_dir, scenario=args.scenario)
+
+
+def _noise_arg(s, default: str) -> None:
+    from kfbank.models import NOISE_PROFILES
+
+    s.add_argument("--noise", choices=NOISE_PROFILES,
+                   help="sensor noise profile of the stand (ENGINE.md: test-stand, or control-grade: speeds "
+                        f"0.25 %%, pressures 0.5 %%, temperatures 0.75 %% of take-off); default: {default}")
 
 
 MODEL_HELP = "model file (kfbank msd's model.json: the reference engine plus the terms found; default: the reference engine)"
@@ -178,6 +191,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=None, help="noise seed (default: the scenario's)")
     s.add_argument("--dt", default=0.015, help="sample time in seconds (default 0.015)")
     s.add_argument("--stand", default="sim-1", help="test stand id written into the samples")
+    _noise_arg(s, "the scenario's, test-stand")
     s.set_defaults(func=_cmd_simulate)
 
     s = sub.add_parser("recordings", help="regenerate the shipped recordings (byte-reproducible)")
@@ -200,6 +214,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-sentinels", action="store_true",
                    help="do not run the model's sentinels (changes outside the bank are then declared as the "
                         "closest hypothesis, not \"unexplained\"); default: as the recording node ran, else on")
+    _noise_arg(s, "the one a kfbank node or `kfbank simulate` wrote the recording with, else the one the noise "
+                  "of its first 2000 samples fits, else the model file's, else test-stand")
     s.set_defaults(func=_cmd_replay)
 
     s = sub.add_parser("node", help="the long-running daemon: zenoh in, detections out, MCAP and Rerun")
@@ -215,6 +231,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-sentinels", action="store_true",
                    help="do not run the model's sentinels (changes outside the bank are then declared as the "
                         "closest hypothesis, not \"unexplained\")")
+    _noise_arg(s, "the model file's, else test-stand; the node checks the first 2000 samples against it and warns "
+                  "where they do not fit")
     s.add_argument("--print-config", action="store_true", help="print the effective config and exit")
     s.set_defaults(func=_cmd_node)
 
@@ -228,6 +246,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--stop", type=float, help="last stand time to publish (s)")
     s.add_argument("--seed", type=int, help="noise seed (default: the scenario's)")
     s.add_argument("--dt", default=0.015, help="sample time (s)")
+    _noise_arg(s, "the scenario's, test-stand (another: a fresh simulation)")
     s.set_defaults(func=_cmd_teststand)
 
     s = sub.add_parser("recover", help="rewrite a truncated recording (e.g. after kill -9) into a valid one")
@@ -245,6 +264,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--alpha", type=float, default=1e-6, help="entry level of the F test (default 1e-6)")
     s.add_argument("--model", help="start from this model file (a model.json of an earlier run; default: the "
                                    "reference engine)")
+    _noise_arg(s, "the one a kfbank node or `kfbank simulate` wrote the recording with, else the one the readings' "
+                  "noise fits, else the model file's, else test-stand")
     s.set_defaults(func=_cmd_msd)
 
     s = sub.add_parser("demo", help="the embedded default: test stand + node on loopback, a scripted fault")

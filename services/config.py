@@ -10,6 +10,7 @@ false_alarms_per_hour = 0.1
 sentinels = true           # run the model's sentinels: changes outside the bank are declared "unexplained"
 hypotheses = ""            # file (.toml/.json); empty: the 29 of the reference engine
 model = ""                 # model file (kfbank msd's model.json); empty: the reference engine
+noise = ""                 # sensor noise profile: test-stand | control-grade; empty: the model file's, else test-stand
 record_dir = "recordings/live"   # empty: no recording
 rotate_mb = 256.0
 rotate_s = 3600.0
@@ -30,6 +31,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 from kfbank import ConfigError
+from kfbank.models import NOISE_PROFILES
 
 __all__ = ["NodeConfig", "load_config"]
 
@@ -45,6 +47,7 @@ class NodeConfig:
     sentinels: bool = True
     hypotheses: str = ""
     model: str = ""
+    noise: str = ""
     record_dir: str = ""
     rotate_mb: float = 256.0
     rotate_s: float = 3600.0
@@ -62,6 +65,9 @@ class NodeConfig:
                 raise ConfigError(f"{name} must be a positive number, got {v!r}")
         if not isinstance(self.sentinels, bool):
             raise ConfigError(f"sentinels must be true or false, got {self.sentinels!r}")
+        if self.noise not in ("", *NOISE_PROFILES):
+            raise ConfigError(f"noise must be one of {', '.join(NOISE_PROFILES)} (or empty: the model file's, "
+                              f"else test-stand), got {self.noise!r}")
         if not isinstance(self.queue_size, int) or self.queue_size < 1:
             raise ConfigError(f"queue_size must be a positive integer, got {self.queue_size!r}")
         for name in ("listen", "connect"):

@@ -7,11 +7,12 @@ from pathlib import Path
 
 import numpy as np
 
-from kfbank import ConfigError, KfbankError, Turbofan
+from kfbank import ConfigError, KfbankError
 from kfbank._samples import RejectedPayload, decode_sample
-from kfbank.models import hypotheses_to_data, load_model, model_from_data
+from kfbank.models import hypotheses_to_data, make_engine, model_from_data
 from kfbank.msd import WIDENED, analyze, colour_factor, effect_hypotheses
 
+from ._noise import engine_for_recording, noise_of
 from .recording import iter_messages
 
 __all__ = ["run_msd"]
@@ -55,27 +56,32 @@ def model_terms(base: str, kept: list, effects: list) -> tuple[list, list]:
 
 
 def run_msd(path, out_dir, *, alpha: float = 1e-6, criterion: str = "f", grid_s: float = 10.0,
-            model_path=None) -> dict:
+            model_path=None, noise: str | None = None) -> dict:
     """The gap workflow on a recording, from the reference engine or from a model file
-    (an earlier run's model.json: its terms are kept and written again with the new ones)."""
-    model = load_model(model_path) if model_path else Turbofan()
+    (an earlier run's model.json: its terms are kept and written again with the new ones).
+    ``noise``: the sensor noise profile; default: the recording's (a kfbank node's or
+    ``kfbank simulate``'s), else the one its readings' noise fits, else the model file's,
+    else test-stand (``services._noise.engine_for_recording``; the report's ``noise``)."""
+    model = make_engine(model_path)  # its channels, the same in every noise profile
     out = Path(out_dir)
     try:  # before the work: a bad output path fails at once
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise KfbankError(f"cannot create {out}: {exc.strerror}") from None
     t, u, y, dt = load_arrays(path, model)
+    model, noise_account = engine_for_recording(path, model_path, noise, t, y)
     result = analyze(model, t, u, y, dt=dt, alpha=alpha, criterion=criterion, grid_s=grid_s)
     rep = result.to_dict()
     rep["recording"] = str(path)
-    rep["model"] = {"name": model.name, "digest": model.digest()}
+    rep["model"] = {"name": model.name, "digest": model.digest(), "noise": noise_of(model)}
+    rep["noise"] = noise_account
     found = effect_hypotheses(model, result.effects)
     # the model file: the base model plus the terms found, and the bank to run with them
     # (the default hypotheses plus each found change): `kfbank replay --hypotheses` and
     # `kfbank node --hypotheses` load it as a hypothesis file
     base = getattr(model, "base", model)
     terms, rep["not_in_model"] = model_terms(base.name, list(getattr(model, "terms", [])), rep["effects"])
-    augmented = {"base": base.name, "base_digest": base.digest(), "terms": terms,
+    augmented = {"base": base.name, "base_digest": base.digest(), "noise": noise_of(model), "terms": terms,
                  "hypotheses": hypotheses_to_data(model.default_hypotheses() + found)["hypotheses"]}
     rep["hypotheses_added"] = [h.name for h in found]
     (out / "report.json").write_text(json.dumps(rep, indent=1) + "\n")
@@ -88,6 +94,8 @@ def run_msd(path, out_dir, *, alpha: float = 1e-6, criterion: str = "f", grid_s:
 def report_md(rep: dict, path) -> str:
     """report.md: the report (report.json's dict) in words."""
     lines = [f"# Gap report: {path}", ""]
+    if (rep.get("noise") or {}).get("warning"):
+        lines += [f"**Warning:** {rep['noise']['warning']}.", ""]
     if not rep["effects"]:
         lines.append("No effect found: the model explains the data within noise.")
     for e in rep["effects"]:

@@ -17,14 +17,14 @@ import threading
 import time
 import uuid
 
+import numpy as np
 import zenoh
 
-from kfbank import Turbofan
-from kfbank.models import load_model
 from kfbank._pipeline import Pipeline, PipelineConfig
 from kfbank._samples import RejectedPayload, decode_sample
-from kfbank.models import hypotheses_to_data, load_hypotheses
+from kfbank.models import check_noise, hypotheses_to_data, load_hypotheses, make_engine, noise_profiles
 
+from ._noise import noise_of
 from .config import NodeConfig
 from .recorder import RotatingRecorder
 from .recording import versions
@@ -43,11 +43,14 @@ def reject_record(raw: bytes, reason: str) -> dict:
                 "reason": reason, "size": len(raw)}
 
 
+NOISE_SAMPLES = 2000  # the sensor noise is checked on the first samples (30 s at 67 Hz)
+
+
 class Node:
     def __init__(self, cfg: NodeConfig, *, out=print) -> None:
         self.cfg = cfg
         self.out = out
-        self.engine = load_model(cfg.model) if cfg.model else Turbofan()
+        self.engine = make_engine(cfg.model, noise=cfg.noise or None)
         self.hyps = load_hypotheses(cfg.hypotheses) if cfg.hypotheses else self.engine.default_hypotheses()
         self.pipe = Pipeline(self.engine, self.hyps,
                              PipelineConfig(dt=cfg.dt, false_alarms_per_hour=cfg.false_alarms_per_hour,
@@ -65,6 +68,9 @@ class Node:
         self.last_lag_s = 0.0
         self.recorder: RotatingRecorder | None = None
         self.dashboard = None
+        # the sensor noise of the first NOISE_SAMPLES accepted samples against the profile in use
+        self._noise_rows: list | None = []
+        self.noise_check: dict | None = None
 
     # ---- zenoh callbacks (never block, no math) ------------------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -92,6 +98,7 @@ class Node:
             "recorder": ({"error": self.recorder.error, "restarts": self.recorder.restarts,
                           "lost": self.recorder.lost, "pending": self.recorder.pending} if self.recorder else None),
             "gains": self.pipe.gains,
+            "noise": self.noise_check or {"profile": noise_of(self.engine), "samples": 0},
         }
 
     def _on_status(self, query: zenoh.Query) -> None:
@@ -122,6 +129,8 @@ class Node:
             return
         self.counts["accepted"] += 1
         self.last_lag_s = time.time() - recv_ns / 1e9
+        if self._noise_rows is not None:
+            self._note_noise(s)
         ev = None
         if res.detection is not None:  # publish first: nothing else waits in front of it
             ev = res.detection.to_dict()
@@ -144,6 +153,22 @@ class Node:
             pubs["state"].put(json.dumps({"stand": self.cfg.stand, "seq": s.seq, "t": s.t, "active": self.pipe.active,
                                           "unexplained": self.pipe.unexplained, "log_post": res.record["log_post"], "cusum": res.record["cusum"],
                                           "names": list(self.pipe.bank.names), "scale": float(d.scale)}))
+
+    def _note_noise(self, s) -> None:
+        """Keep the readings of the first NOISE_SAMPLES samples; then hold their noise
+        against the profile in use once (``kfbank.models.check_noise``), in the status and,
+        where it does not fit, as a warning: the node cannot change its profile while it
+        runs, its user can (``--noise``)."""
+        self._noise_rows.append((s.t, [np.nan if s.y.get(o) is None else s.y[o] for o in self.outputs]))
+        if len(self._noise_rows) < NOISE_SAMPLES:
+            return
+        t = np.array([r[0] for r in self._noise_rows])
+        Y = np.array([r[1] for r in self._noise_rows], float)
+        self._noise_rows = None
+        check = check_noise(t, Y, self.outputs, noise_profiles(self.engine), dt=self.cfg.dt)
+        self.noise_check = check.to_dict(noise_of(self.engine))
+        if self.noise_check["warning"]:
+            self.out(f"warning: {self.noise_check['warning']}")
 
     def _drain_overflow(self) -> None:
         with self._overflow_lock:

@@ -391,6 +391,19 @@ def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
     return out
 
 
+def recorded_noise(path: str | Path) -> str | None:
+    """The sensor noise profile of the model a kfbank node or ``kfbank simulate`` wrote the
+    recording with (its metadata's model description), None for other recordings."""
+    meta = read_metadata(path).get("kfbank", {})
+    if meta.get("source") not in ("kfbank node", "kfbank simulate"):
+        return None
+    try:
+        noise = json.loads(meta.get("model", "{}")).get("noise")
+    except (ValueError, AttributeError):
+        return None
+    return noise if isinstance(noise, str) else None
+
+
 def recover(path: str | Path, out: str | Path) -> int:
     """Copy every complete chunk of a (possibly footerless) recording into a valid file,
     with its schemas, channels and metadata. Returns the number of messages."""

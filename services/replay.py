@@ -13,13 +13,13 @@ from pathlib import Path
 
 import numpy as np
 
-from kfbank import Turbofan
 from kfbank._fused import S_PROCESSED, S_STARTED
 from kfbank._pipeline import Pipeline, PipelineConfig, PipelineResult
 from kfbank._samples import decode_samples
 from kfbank.detect import evaluate
-from kfbank.models import hypotheses_from_data, load_hypotheses, load_model
+from kfbank.models import hypotheses_from_data, load_hypotheses, make_engine
 
+from ._noise import engine_for_recording, noise_of
 from ._progress import Progress
 from .recording import RecordingError, iter_message_blocks, read_metadata
 
@@ -41,20 +41,20 @@ def _node_settings(path) -> dict:
 
 def replay(path: str | Path, *, hypotheses: str | Path | None = None, false_alarms_per_hour: float | None = None,
            dt: float | None = None, progress: bool | None = None, bank_sink=None, rrd: str | Path | None = None,
-           model: str | Path | None = None, sentinels: bool | None = None) -> dict:
+           model: str | Path | None = None, sentinels: bool | None = None, noise: str | None = None) -> dict:
     """Replay a recording; returns the report ``{"detections": [...], "metrics": {...}}``.
 
     A recording written by ``kfbank node`` is replayed with that node's sample time,
     false-alarm rate, sentinels and hypotheses unless others are given, so replay
     reproduces the node's detections. ``model``: a model file (``kfbank msd``'s model.json)
     instead of the reference engine. ``sentinels``: run the model's sentinels (changes
-    outside the bank declared "unexplained"; default on)."""
-    engine = load_model(model) if model else Turbofan()
+    outside the bank declared "unexplained"; default on). ``noise``: the sensor noise
+    profile (``"test-stand"`` or ``"control-grade"``); default: the one a kfbank node or
+    ``kfbank simulate`` wrote the recording with, else the one the noise of the first
+    DT_SAMPLES samples fits, else the model file's, else test-stand (``metrics.noise``
+    says which, and warns where the profile in use does not fit the readings)."""
+    engine = make_engine(model)  # its channels, the same in every noise profile (the profile: below)
     node = _node_settings(path)
-    if hypotheses:
-        hyps = load_hypotheses(hypotheses)
-    else:
-        hyps = node.get("hypotheses") or engine.default_hypotheses()
     if false_alarms_per_hour is None:
         false_alarms_per_hour = node.get("false_alarms_per_hour") or 0.1
     dt = dt if dt is not None else node.get("dt")
@@ -83,6 +83,13 @@ def replay(path: str | Path, *, hypotheses: str | Path | None = None, false_alar
                 if pipe is None and sum(len(p) for p in pending) < DT_SAMPLES:
                     continue  # the sample time is the median spacing of the first DT_SAMPLES
             if pipe is None and pending:
+                t0 = np.concatenate([p.t for p in pending])[:DT_SAMPLES]
+                engine, noise_check = engine_for_recording(path, model, noise, t0,
+                                                           np.concatenate([p.Y for p in pending])[:DT_SAMPLES])
+                if hypotheses:
+                    hyps = load_hypotheses(hypotheses)
+                else:  # (the default ones are sized in the noise profile's sigmas)
+                    hyps = node.get("hypotheses") or engine.default_hypotheses()
                 pipe, dash, bank_sink = _start(engine, hyps, pending, dt, false_alarms_per_hour, rrd, bank_sink,
                                                outputs, sentinels)
                 dt = pipe.config.dt
@@ -101,14 +108,14 @@ def replay(path: str | Path, *, hypotheses: str | Path | None = None, false_alar
         dash.close()
     metrics = {"samples": n, "rejected": len(rejects), "dt": dt, **pipe.counts,
                "threshold": pipe.detector.h, "false_alarm_rate_per_hour_set": false_alarms_per_hour,
-               "sentinels": sentinels, "gains": pipe.gains}
+               "sentinels": sentinels, "gains": pipe.gains, "noise": noise_check}
     if truth:
         metrics.update(evaluate(detections, truth, hyps, decoded.t_first, decoded.t_last))
     return {"detections": detections, "metrics": metrics, "hypotheses": list(pipe.bank.names),
-            "model": {"name": engine.name, "digest": engine.digest()}}
+            "model": {"name": engine.name, "digest": engine.digest(), "noise": noise_of(engine)}}
 
 
-DT_SAMPLES = 2000  # the recording's own sample time: the median spacing of its first samples
+DT_SAMPLES = 2000  # the recording's own sample time and sensor noise: from its first samples
 _DONE = object()
 
 
@@ -240,6 +247,8 @@ def report_text(path, rep: dict) -> str:
                          f"{c['delay_s'] * 1000:.0f} ms as {c['declared']}{iso}")
         else:
             lines.append(f"  truth {c['kind']} {c['name']} at {c['t']:.2f} s: NOT detected")
+    if (m.get("noise") or {}).get("warning"):
+        lines.append(f"  WARNING: {m['noise']['warning']}")
     if "false_alarms" in m:
         lines.append(f"  false alarms: {m['false_alarms']} ({m['false_alarms_per_hour']:.2f}/h over "
                      f"{m['duration_s']:.0f} s)")

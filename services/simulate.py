@@ -15,12 +15,13 @@ __all__ = ["write_scenario"]
 
 
 def write_scenario(name: str, out: str | Path, *, seed: int | None = None, dt: float = 0.015,
-                   stand: str = "sim-1", progress: bool | None = None) -> dict:
-    """Simulate scenario ``name`` and write it to ``out``; returns a summary dict."""
+                   stand: str = "sim-1", progress: bool | None = None, noise: str | None = None) -> dict:
+    """Simulate scenario ``name`` and write it to ``out``; returns a summary dict.
+    ``noise``: the stand's sensor noise profile (default: the scenario's, test-stand)."""
     sc = get_scenario(name)
     dt = check_dt(dt)
     seed = sc.seed if seed is None else int(seed)
-    engine = Turbofan(noise=sc.noise)
+    engine = Turbofan(noise=noise or sc.noise)
     bar = Progress(f"simulate {name}", enabled=progress)
     with McapRecorder(out, topics=("/samples", "/truth")) as rec:  # fails early on a bad path
         run = run_scenario(sc, dt=dt, seed=seed, model=engine, progress=bar)
@@ -36,12 +37,12 @@ def write_scenario(name: str, out: str | Path, *, seed: int | None = None, dt: f
         for _seq, t, payload in encode_samples(run, stand):
             rec.write("/samples", payload, t=t)
         n = rec.counts["/samples"]
-    return {"scenario": sc.name, "seed": seed, "dt": dt, "samples": n, "duration_s": float(run.t[-1]),
+    return {"scenario": sc.name, "seed": seed, "dt": dt, "noise": engine.noise, "samples": n, "duration_s": float(run.t[-1]),
             "truth": run.truth, "out": str(out)}
 
 
 def summary_text(s: dict) -> str:
-    lines = [f"wrote {s['out']}: scenario {s['scenario']}, seed {s['seed']}, dt {s['dt']} s, "
+    lines = [f"wrote {s['out']}: scenario {s['scenario']}, seed {s['seed']}, dt {s['dt']} s, {s['noise']} noise, "
              f"{s['samples']} samples over {s['duration_s']:.1f} s"]
     if not s["truth"]:
         lines.append("  ground truth: no change")

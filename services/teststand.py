@@ -12,6 +12,7 @@ from typing import Iterator
 
 import zenoh
 
+from kfbank import Turbofan
 from kfbank._samples import encode_samples
 from kfbank.sim import get_scenario, run_scenario
 
@@ -23,18 +24,19 @@ __all__ = ["scenario_payloads", "publish"]
 REPO_RECORDINGS = Path(__file__).resolve().parents[1] / "recordings"
 
 
-def scenario_payloads(name: str, *, stand: str, seed: int | None = None, dt: float = 0.015) -> Iterator[tuple[float, bytes]]:
+def scenario_payloads(name: str, *, stand: str, seed: int | None = None, dt: float = 0.015,
+                      noise: str | None = None) -> Iterator[tuple[float, bytes]]:
     """(t, payload) of a scenario: the shipped recording where it is the same run (default
-    seed and dt), else a fresh simulation."""
+    seed, dt and sensor noise profile), else a fresh simulation."""
     sc = get_scenario(name)
     shipped = REPO_RECORDINGS / f"{name}.mcap"
-    if seed in (None, sc.seed) and dt == 0.015 and shipped.exists():
+    if seed in (None, sc.seed) and dt == 0.015 and noise in (None, sc.noise) and shipped.exists():
         for _topic, _lt, _pt, data in iter_messages(shipped, ["/samples"]):
             obj = json.loads(data)
             obj["stand"] = stand
             yield obj["t"], json.dumps(obj, separators=(",", ":")).encode()
         return
-    run = run_scenario(sc, dt=dt, seed=seed)
+    run = run_scenario(sc, dt=dt, seed=seed, model=Turbofan(noise=noise or sc.noise))
     for _seq, t, payload in encode_samples(run, stand):
         yield t, payload
 

@@ -74,7 +74,21 @@ def _health(name):
     return np.array([p["L"]["N1"], p["L"]["N2"]]), np.array([p["M"].get(o, 0.0) for o in OUT])
 
 
-def stand_run(T, dt, seed, change=None, effects=(), profile=None):
+# ENGINE.md's control-grade profile: fractions of the take-off (the highest power level's) values
+CONTROL_GRADE = {"N1": 0.0025, "N2": 0.0025, "P25": 0.005, "Ps3": 0.005, "T25": 0.0075, "T3": 0.0075, "T5": 0.0075}
+
+
+def sensor_sigma(noise="test-stand"):
+    """1-sigma sensor noise of ENGINE.md's profile; control-grade from this engine's own
+    take-off trims (the load cell keeps its test-stand value: ENGINE.md names no fraction for it)."""
+    if noise == "test-stand":
+        return dict(SIGMA)
+    assert noise == "control-grade", noise
+    takeoff = IndependentEngine().yt[-1]
+    return {o: CONTROL_GRADE[o] * takeoff[OUT.index(o)] if o in CONTROL_GRADE else SIGMA[o] for o in OUT}
+
+
+def stand_run(T, dt, seed, change=None, effects=(), profile=None, noise="test-stand"):
     """A stand run of T seconds as another implementation of ENGINE.md would make it:
     dwell levels of fuel flow with a small excitation, the fuel valve (lag 0.1 s, rate
     limit 2.25 lbm/s^2) by Euler, the engine by the explicit midpoint rule on 5 substeps,
@@ -96,6 +110,7 @@ def stand_run(T, dt, seed, change=None, effects=(), profile=None):
     random stream: the other effects' noise is as without it).
     profile: the fuel command as breakpoints [(t s, lbm/s), ...], linear between them
     (a slam: two breakpoints 0.05 s apart), instead of random dwell levels.
+    noise: ENGINE.md's sensor noise profile, "test-stand" or "control-grade" (sensor_sigma).
     Returns (Wf measured (K,), y (K, 8))."""
     rng = np.random.default_rng(seed)
     eng = IndependentEngine()
@@ -128,7 +143,8 @@ def stand_run(T, dt, seed, change=None, effects=(), profile=None):
     burn = valve  # the fuel the engine burns: the valve's, or lagged behind it (in_tau)
     h = dt / n
     us, ys = np.empty(K), np.empty((K, 8))
-    sig = np.array([SIGMA[o] for o in OUT])
+    sigma = sensor_sigma(noise)
+    sig = np.array([sigma[o] for o in OUT])
     for k in range(K):
         dh = size if (kind == "health" and t[k] >= t_on) else 0.0
         extra = np.zeros(2)
@@ -199,7 +215,7 @@ def stand_run(T, dt, seed, change=None, effects=(), profile=None):
             w[0] = r[0] / np.sqrt(1.0 - phi ** 2)  # started stationary
             for k in range(1, K):
                 w[k] = phi * w[k - 1] + r[k]
-            ys[:, OUT.index(e[1])] += w * ratio * SIGMA[e[1]] * np.sqrt(1.0 - phi ** 2)
+            ys[:, OUT.index(e[1])] += w * ratio * sigma[e[1]] * np.sqrt(1.0 - phi ** 2)
     return us, ys
 
 

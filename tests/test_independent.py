@@ -429,3 +429,58 @@ def test_msd_on_an_independent_recording_whose_ps3_noise_wanders(tmp_path, effec
     e = rep["effects"][0]
     assert e["ci95"][0] <= want[2] <= e["ci95"][1] and abs(e["t_change"] - want[3]) < 0.5, e
     assert rep["gap"]["N2"]["after"] < 0.8 * rep["gap"]["N2"]["before"], rep["gap"]
+
+
+# ENGINE.md's control-grade sensor noise (speeds 0.25 %, pressures 0.5 %, temperatures
+# 0.75 % of take-off: 3 to 5 times the test stand's): the recordings carry no metadata,
+# so replay and msd measure the profile from the readings (kfbank.models.check_noise)
+def _cg_sigma(output):
+    from independent_engine import sensor_sigma
+
+    return sensor_sigma("control-grade")[output]
+
+
+def test_no_false_alarm_on_ten_minutes_of_a_control_grade_stand(tmp_path):
+    us, ys = stand_run(600.0, DT, seed=1103, noise="control-grade")
+    rep = _replay(tmp_path, us, ys, "cg-nominal")
+    nz = rep["metrics"]["noise"]
+    assert (nz["source"], nz["profile"], nz["mismatched"]) == ("measured", "control-grade", []), nz
+    assert rep["detections"] == []
+
+
+@pytest.mark.parametrize("change, kind, target, sign, seed", [
+    (("sensor", "T5", 7.0 * _cg_sigma("T5"), 44.1), "sensor_bias", "T5", 1, 1201),
+    (("sensor", "N1", -3.5 * _cg_sigma("N1"), 39.7), "sensor_bias", "N1", -1, 1202),
+    (("health", "lpt_eta", -3.0, 46.3), "health", "lpt_eta", -1, 1203),
+    (("health", "hpc_flow", -1.5, 41.9), "health", "hpc_flow", -1, 1204),
+    (("flowmeter", "Wf", -0.01 * 2.86628, 43.4), "input_bias", "Wf", -1, 1205),  # 1 % of take-off fuel flow
+], ids=["T5+7sigma", "N1-3.5sigma", "lpt_eta-3%", "hpc_flow-1.5%", "flowmeter-1%"])
+def test_each_change_on_a_control_grade_stand_is_declared_once_right(tmp_path, change, kind, target, sign, seed):
+    """Off-catalogue sizes on a control-grade stand (sensor biases in its own sigmas):
+    replay, with no flag, runs the control-grade bank and declares each once, right."""
+    from kfbank import Turbofan
+
+    us, ys = stand_run(75.0, DT, seed=seed, change=change, noise="control-grade")
+    rep = _replay(tmp_path, us, ys, "cg-change")
+    assert rep["model"]["noise"] == "control-grade" and rep["metrics"]["noise"]["source"] == "measured"
+    by_name = {h.name: h for h in Turbofan(noise="control-grade").default_hypotheses()}
+    got = [(d["from"], d["to"]) for d in rep["detections"]]
+    assert len(got) == 1 and got[0][0] == "nominal", rep["detections"]
+    h = by_name[got[0][1]]
+    assert (h.kind, h.target, np.sign(h.size)) == (kind, target, sign), got
+    assert 0.0 <= rep["detections"][0]["t_detect"] - change[3] < 2.0, rep["detections"]
+
+
+def test_msd_on_a_control_grade_stand_names_the_hidden_step_and_writes_the_profile(tmp_path):
+    """`kfbank msd` measures the profile too: the N2 step alone, the truth inside its
+    interval; model.json says control-grade, and loads as that model."""
+    import json
+
+    from kfbank.models import load_model
+
+    us, ys = stand_run(200.0, DT, seed=71, effects=[("step", 1, -100.0, 61.3)], noise="control-grade")
+    rep = _msd_names(tmp_path, us, ys, ("d(N2)/dt", "step", -100.0, 61.3))
+    assert (rep["noise"]["source"], rep["noise"]["profile"]) == ("measured", "control-grade"), rep["noise"]
+    model_path = tmp_path / "out" / "model.json"
+    assert json.loads(model_path.read_text())["noise"] == "control-grade"
+    assert load_model(model_path).base.noise == "control-grade"

@@ -18,11 +18,12 @@ from nodeutil import Proc, free_port, node, query_json, stand_publisher, wait_fo
 STAND = "t-1"
 
 
-def _stand_through_node(tmp_path, scenario, start, stop, *node_args):
-    """The test stand plays ``scenario`` from ``start`` to ``stop`` s (6x real time) into a
-    node started with ``node_args``, a subscriber collecting its detections. Returns
-    (detections, the node's status once it has taken every sample, its hypotheses, the
-    recording directory); the node has stopped cleanly."""
+def _stand_through_node(tmp_path, scenario, start, stop, *node_args, stand_args=(), logs=None):
+    """The test stand plays ``scenario`` from ``start`` to ``stop`` s (6x real time; with
+    ``stand_args`` given to ``kfbank teststand``) into a node started with ``node_args``, a
+    subscriber collecting its detections. Returns (detections, the node's status once it
+    has taken every sample, its hypotheses, the recording directory); the node has stopped
+    cleanly, and its output lines are appended to ``logs`` if given."""
     got, arrived = [], threading.Event()
     n = sum(1 for t, _ in scenario_payloads(scenario, stand=STAND) if start <= t <= stop)
     with node(tmp_path, *node_args, stand=STAND) as (proc, ep, rec_dir):
@@ -34,7 +35,7 @@ def _stand_through_node(tmp_path, scenario, start, stop, *node_args):
 
             sess.declare_subscriber(f"kfbank/{STAND}/detections", on_det)
             ts = Proc(["teststand", "--scenario", scenario, "--stand", STAND, "--connect", ep,
-                       "--speed", "6", "--start", str(start), "--stop", str(stop)])
+                       "--speed", "6", "--start", str(start), "--stop", str(stop), *stand_args])
             try:
                 assert ts.p.wait(timeout=120) == 0, "".join(ts.all)
             finally:
@@ -46,6 +47,8 @@ def _stand_through_node(tmp_path, scenario, start, stop, *node_args):
         finally:
             sess.close()
         assert proc.stop() == 0
+        if logs is not None:
+            logs.extend(proc.all)
     return got, status, hyps, rec_dir
 
 
@@ -85,6 +88,34 @@ def test_replay_of_a_node_recording_made_without_sentinels_runs_without_them(tmp
     with_sentinels = replay(files[0], sentinels=True)
     assert len(with_sentinels["hypotheses"]) == 33
     assert [d["to"] for d in with_sentinels["detections"]][:1] == ["unexplained"], with_sentinels["detections"]
+
+
+def test_a_node_warns_when_the_stands_noise_is_not_its_profile_and_runs_right_when_told(tmp_path):
+    """A control-grade stand into a node at its default (test-stand) profile: after 2000
+    samples the node says so, on its output and in its status, naming the profile that
+    fits. Told `--noise control-grade`, the node declares the scenario's health change
+    once and right, its status without a warning; its recording carries the profile, and
+    replay (no flag) runs with it and gives the node's detections."""
+    cg = ("--noise", "control-grade")
+    logs: list = []
+    _got, status, _hyps, _rec = _stand_through_node(tmp_path / "wrong", "health-change", 60, 105,
+                                                    stand_args=cg, logs=logs)
+    nz = status["noise"]
+    assert nz["samples"] == 2000 and nz["profile"] == "test-stand" and nz["best"] == "control-grade", nz
+    assert {"N1", "N2", "T5"} <= set(nz["mismatched"]) and "Fn" not in nz["mismatched"]
+    assert any(line.startswith("warning: the sensor noise measured on 2000 samples is not the test-stand")
+               and "(--noise control-grade)" in line for line in logs), logs
+    got, status, _hyps, rec_dir = _stand_through_node(tmp_path / "right", "health-change", 60, 105, *cg,
+                                                      stand_args=cg)
+    assert [(d["from"], d["to"]) for d in got] == [("nominal", "health:hpc_eta:-2%")], got
+    assert 97.31 <= got[0]["t_detect"] < 99.0
+    assert status["noise"]["profile"] == "control-grade" and status["noise"]["warning"] is None
+    from kfbank import Turbofan
+
+    assert status["model_digest"] == Turbofan(noise="control-grade").digest()
+    rep = replay(sorted(rec_dir.glob("*.mcap"))[0])
+    assert rep["metrics"]["noise"]["source"] == "recording" and rep["model"]["noise"] == "control-grade"
+    assert rep["detections"] == got
 
 
 MALFORMED = [

@@ -1,6 +1,7 @@
 """Engine models: the protocol, the reference turbofan, hypotheses, discretization."""
-from ._augmented import AugmentedModel, load_model, model_from_data
+from ._augmented import AugmentedModel, load_model, make_engine, model_from_data, noise_profiles
 from ._discretize import check_dt, zoh
+from ._noise import NoiseCheck, check_noise, measure_noise
 from ._hypotheses import (
     HYPOTHESIS_KINDS,
     Hypothesis,
@@ -18,10 +19,12 @@ __all__ = sorted([
     "HYPOTHESIS_KINDS",
     "Hypothesis",
     "Model",
+    "NoiseCheck",
     "NOISE_PROFILES",
     "SENSOR_TAU",
     "Turbofan",
     "check_dt",
+    "check_noise",
     "check_shape",
     "dump_hypotheses",
     "hypotheses_from_data",
@@ -30,7 +33,10 @@ __all__ = sorted([
     "load_health_data",
     "load_hypotheses",
     "load_model",
+    "make_engine",
+    "measure_noise",
     "model_from_data",
+    "noise_profiles",
     "rk4_predict",
     "zoh",
 ])

@@ -2,7 +2,7 @@
 
 ``kfbank msd`` writes ``model.json``::
 
-    {"base": "ttectra-sls-pwl", "base_digest": "...",
+    {"base": "ttectra-sls-pwl", "base_digest": "...", "noise": "test-stand",
      "terms": [{"equation": "d(N1)/dt", "kind": "poly", "term": "N1*Wf", "coefficient": 0.12,
                 "unit": "...", "monomials": [{"powers": {"N1": 1, "Wf": 1}, "coefficient": 0.12},
                                              {"powers": {"N1": 1}, "coefficient": -0.144}, ...]},
@@ -54,7 +54,7 @@ from scipy.interpolate import BSpline
 
 from .._errors import ConfigError
 from ._protocol import Channel, rk4_predict
-from ._turbofan import Turbofan
+from ._turbofan import NOISE_PROFILES, Turbofan
 
 __all__ = ["AugmentedModel", "bspline3", "load_model", "model_from_data"]
 
@@ -420,16 +420,25 @@ class AugmentedModel:
 
 
 def model_from_data(data: dict, source: str = "model file", *, noise: str | None = None) -> AugmentedModel:
+    """A model file's object as a model. The base runs with the sensor noise profile
+    ``noise`` if given, else the file's ``"noise"`` (the profile the file was made with;
+    default ``"test-stand"``); ``base_digest`` is checked against the base with the file's
+    profile, so a model found on one stand's data can run with another's noise."""
     if not isinstance(data, dict) or "base" not in data:
         raise ConfigError(f"{source}: a model file is an object with 'base' (and 'terms')")
     cls = BASES.get(data["base"])
     if cls is None:
         raise ConfigError(f"{source}: unknown base model {data['base']!r} (known: {', '.join(BASES)})")
-    base = cls() if noise is None else cls(noise=noise)
+    made_with = data.get("noise")
+    if made_with is not None and made_with not in NOISE_PROFILES:
+        raise ConfigError(f"{source}: 'noise' must be one of {', '.join(NOISE_PROFILES)}, got {made_with!r}")
+    base = cls() if made_with is None else cls(noise=made_with)
     want = data.get("base_digest")
     if want is not None and want != base.digest():
         raise ConfigError(f"{source}: made for base model digest {want}, this kfbank's {data['base']} is "
                           f"{base.digest()} (another version of the engine data or noise profile)")
+    if noise is not None and noise != base.noise:
+        base = cls(noise=noise)
     terms = data.get("terms", [])
     if not isinstance(terms, list):
         raise ConfigError(f"{source}: 'terms' must be a list")
@@ -437,7 +446,7 @@ def model_from_data(data: dict, source: str = "model file", *, noise: str | None
 
 
 def load_model(path: str | Path, **kw) -> AugmentedModel:
-    """Read a model file (``kfbank msd``'s ``model.json``)."""
+    """Read a model file (``kfbank msd``'s ``model.json``); ``noise`` as for :func:`model_from_data`."""
     p = Path(path)
     try:
         data = json.loads(p.read_text())
@@ -446,3 +455,22 @@ def load_model(path: str | Path, **kw) -> AugmentedModel:
     except ValueError as exc:
         raise ConfigError(f"model file {p} is not JSON: {exc}") from None
     return model_from_data(data, str(p), **kw)
+
+
+def make_engine(model: str | Path | None = None, *, noise: str | None = None):
+    """The engine a command runs: the model file ``model`` (``kfbank msd``'s model.json)
+    if given, else the reference turbofan; with the sensor noise profile ``noise`` if
+    given, else the file's, else ``"test-stand"``."""
+    if model:
+        return load_model(model, noise=noise)
+    return Turbofan() if noise is None else Turbofan(noise=noise)
+
+
+def noise_profiles(engine) -> dict:
+    """Profile name -> the sensor sigmas of the engine's outputs in that profile (of its
+    base, for a model file's: the terms do not change the noise); ``{"model": ...}`` for
+    a model without profiles."""
+    base = getattr(engine, "base", engine)
+    if getattr(base, "noise", None) is None:
+        return {"model": np.sqrt(np.diag(np.atleast_2d(engine.measurement_noise())))}
+    return {p: np.sqrt(np.diag(np.atleast_2d(type(base)(noise=p).measurement_noise()))) for p in NOISE_PROFILES}
