@@ -166,12 +166,16 @@ def _cmd_demo(args) -> int:
     return run_demo(out_dir, scenario=args.scenario)
 
 
-def _noise_arg(s, default: str) -> None:
+def _noise_arg(s, default: str, measured: bool = False) -> None:
     from kfbank.models import NOISE_PROFILES
 
-    s.add_argument("--noise", choices=NOISE_PROFILES,
+    from ._noise import MEASURED
+
+    s.add_argument("--noise", choices=NOISE_PROFILES + ((MEASURED,) if measured else ()),
                    help="sensor noise profile of the stand (ENGINE.md: test-stand, or control-grade: speeds "
-                        f"0.25 %%, pressures 0.5 %%, temperatures 0.75 %% of take-off); default: {default}")
+                        "0.25 %%, pressures 0.5 %%, temperatures 0.75 %% of take-off"
+                        + ("; measured: each channel's sigma as measured from the readings" if measured else "")
+                        + f"); default: {default}")
 
 
 MODEL_HELP = "model file (kfbank msd's model.json: the reference engine plus the terms found; default: the reference engine)"
@@ -214,8 +218,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-sentinels", action="store_true",
                    help="do not run the model's sentinels (changes outside the bank are then declared as the "
                         "closest hypothesis, not \"unexplained\"); default: as the recording node ran, else on")
-    _noise_arg(s, "the one a kfbank node or `kfbank simulate` wrote the recording with, else the one the noise "
-                  "of its first 2000 samples fits, else the model file's, else test-stand")
+    _noise_arg(s, "what a kfbank node or `kfbank simulate` wrote the recording with, else the profile the noise "
+                  "of its first 2000 samples fits, else those samples' measured sigmas", measured=True)
     s.set_defaults(func=_cmd_replay)
 
     s = sub.add_parser("node", help="the long-running daemon: zenoh in, detections out, MCAP and Rerun")
@@ -231,8 +235,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-sentinels", action="store_true",
                    help="do not run the model's sentinels (changes outside the bank are then declared as the "
                         "closest hypothesis, not \"unexplained\")")
-    _noise_arg(s, "the model file's, else test-stand; the node checks the first 2000 samples against it and warns "
-                  "where they do not fit")
+    _noise_arg(s, "the config's (a profile or a [noise] table of the stand's own sigmas), else the model file's, "
+                  "else test-stand; the node checks the first 2000 samples against it and warns where they do not fit")
     s.add_argument("--print-config", action="store_true", help="print the effective config and exit")
     s.set_defaults(func=_cmd_node)
 
@@ -264,8 +268,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--alpha", type=float, default=1e-6, help="entry level of the F test (default 1e-6)")
     s.add_argument("--model", help="start from this model file (a model.json of an earlier run; default: the "
                                    "reference engine)")
-    _noise_arg(s, "the one a kfbank node or `kfbank simulate` wrote the recording with, else the one the readings' "
-                  "noise fits, else the model file's, else test-stand")
+    _noise_arg(s, "what a kfbank node or `kfbank simulate` wrote the recording with, else the profile the "
+                  "readings' noise fits, else their measured sigmas", measured=True)
     s.set_defaults(func=_cmd_msd)
 
     s = sub.add_parser("demo", help="the embedded default: test stand + node on loopback, a scripted fault")

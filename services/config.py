@@ -11,6 +11,7 @@ sentinels = true           # run the model's sentinels: changes outside the bank
 hypotheses = ""            # file (.toml/.json); empty: the 29 of the reference engine
 model = ""                 # model file (kfbank msd's model.json); empty: the reference engine
 noise = ""                 # sensor noise profile: test-stand | control-grade; empty: the model file's, else test-stand
+                           # (or a table, [noise] N1 = 4.0 ...: the stand's own sigmas, the rest test-stand)
 record_dir = "recordings/live"   # empty: no recording
 rotate_mb = 256.0
 rotate_s = 3600.0
@@ -31,7 +32,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 from kfbank import ConfigError
-from kfbank.models import NOISE_PROFILES
+from kfbank.models import NOISE_PROFILES, custom_sigma
 
 __all__ = ["NodeConfig", "load_config"]
 
@@ -47,7 +48,7 @@ class NodeConfig:
     sentinels: bool = True
     hypotheses: str = ""
     model: str = ""
-    noise: str = ""
+    noise: str | dict = ""
     record_dir: str = ""
     rotate_mb: float = 256.0
     rotate_s: float = 3600.0
@@ -65,9 +66,11 @@ class NodeConfig:
                 raise ConfigError(f"{name} must be a positive number, got {v!r}")
         if not isinstance(self.sentinels, bool):
             raise ConfigError(f"sentinels must be true or false, got {self.sentinels!r}")
-        if self.noise not in ("", *NOISE_PROFILES):
-            raise ConfigError(f"noise must be one of {', '.join(NOISE_PROFILES)} (or empty: the model file's, "
-                              f"else test-stand), got {self.noise!r}")
+        if isinstance(self.noise, dict):  # a [noise] table: the stand's own sigmas
+            object.__setattr__(self, "noise", custom_sigma(self.noise))
+        elif self.noise not in ("", *NOISE_PROFILES):
+            raise ConfigError(f"noise must be one of {', '.join(NOISE_PROFILES)}, a [noise] table of channel sigmas, "
+                              f"or empty (the model file's, else test-stand), got {self.noise!r}")
         if not isinstance(self.queue_size, int) or self.queue_size < 1:
             raise ConfigError(f"queue_size must be a positive integer, got {self.queue_size!r}")
         for name in ("listen", "connect"):

@@ -9,7 +9,7 @@ import numpy as np
 
 from kfbank import ConfigError, KfbankError
 from kfbank._samples import RejectedPayload, decode_sample
-from kfbank.models import hypotheses_to_data, make_engine, model_from_data
+from kfbank.models import hypotheses_to_data, make_engine, model_from_data, noise_spec
 from kfbank.msd import WIDENED, analyze, colour_factor, effect_hypotheses
 
 from ._noise import engine_for_recording, noise_of
@@ -81,7 +81,7 @@ def run_msd(path, out_dir, *, alpha: float = 1e-6, criterion: str = "f", grid_s:
     # `kfbank node --hypotheses` load it as a hypothesis file
     base = getattr(model, "base", model)
     terms, rep["not_in_model"] = model_terms(base.name, list(getattr(model, "terms", [])), rep["effects"])
-    augmented = {"base": base.name, "base_digest": base.digest(), "noise": noise_of(model), "terms": terms,
+    augmented = {"base": base.name, "base_digest": base.digest(), "noise": noise_spec(model), "terms": terms,
                  "hypotheses": hypotheses_to_data(model.default_hypotheses() + found)["hypotheses"]}
     rep["hypotheses_added"] = [h.name for h in found]
     (out / "report.json").write_text(json.dumps(rep, indent=1) + "\n")

@@ -391,15 +391,19 @@ def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
     return out
 
 
-def recorded_noise(path: str | Path) -> str | None:
-    """The sensor noise profile of the model a kfbank node or ``kfbank simulate`` wrote the
-    recording with (its metadata's model description), None for other recordings."""
+def recorded_noise(path: str | Path):
+    """The sensor noise of the model a kfbank node or ``kfbank simulate`` wrote the
+    recording with (its metadata's model description): a profile name, or for a stand's
+    own noise the table of its channels' sigmas; None for other recordings."""
     meta = read_metadata(path).get("kfbank", {})
     if meta.get("source") not in ("kfbank node", "kfbank simulate"):
         return None
     try:
-        noise = json.loads(meta.get("model", "{}")).get("noise")
-    except (ValueError, AttributeError):
+        desc = json.loads(meta.get("model", "{}"))
+        noise = desc.get("noise")
+        if noise == "custom":
+            return {**desc["sensor_sigma"], **desc["input_sigma"]}
+    except (ValueError, AttributeError, KeyError, TypeError):
         return None
     return noise if isinstance(noise, str) else None
 

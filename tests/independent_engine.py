@@ -81,6 +81,8 @@ CONTROL_GRADE = {"N1": 0.0025, "N2": 0.0025, "P25": 0.005, "Ps3": 0.005, "T25": 
 def sensor_sigma(noise="test-stand"):
     """1-sigma sensor noise of ENGINE.md's profile; control-grade from this engine's own
     take-off trims (the load cell keeps its test-stand value: ENGINE.md names no fraction for it)."""
+    if isinstance(noise, dict):  # a stand's own: these channels' sigmas, the others test-stand
+        return {**SIGMA, **noise}
     if noise == "test-stand":
         return dict(SIGMA)
     assert noise == "control-grade", noise
@@ -110,7 +112,8 @@ def stand_run(T, dt, seed, change=None, effects=(), profile=None, noise="test-st
     random stream: the other effects' noise is as without it).
     profile: the fuel command as breakpoints [(t s, lbm/s), ...], linear between them
     (a slam: two breakpoints 0.05 s apart), instead of random dwell levels.
-    noise: ENGINE.md's sensor noise profile, "test-stand" or "control-grade" (sensor_sigma).
+    noise: ENGINE.md's sensor noise profile, "test-stand" or "control-grade", or a stand's
+    own sigmas {output: sigma} (sensor_sigma).
     Returns (Wf measured (K,), y (K, 8))."""
     rng = np.random.default_rng(seed)
     eng = IndependentEngine()

@@ -484,3 +484,30 @@ def test_msd_on_a_control_grade_stand_names_the_hidden_step_and_writes_the_profi
     model_path = tmp_path / "out" / "model.json"
     assert json.loads(model_path.read_text())["noise"] == "control-grade"
     assert load_model(model_path).base.noise == "control-grade"
+
+
+def test_a_stand_with_its_own_noise_is_replayed_with_the_sigmas_measured_from_its_readings(tmp_path):
+    """A stand whose sensors fit neither of ENGINE.md's profiles (twice the test stand's
+    noise, N1 three times): replay measures each channel's sigma and runs the bank with
+    them; 5 minutes of nominal running raise no alarm, a T3 bias of 6 of its sigmas is
+    declared once, right. Forced to the test-stand profile, the same nominal run raises a
+    false alarm, and the warning gives the measured sigmas."""
+    from independent_engine import SIGMA
+
+    from services.replay import replay
+
+    own = {k: 2.0 * v for k, v in SIGMA.items() if k != "Fn"}
+    own["N1"] = 3.0 * SIGMA["N1"]
+    us, ys = stand_run(300.0, DT, seed=55, noise=own)
+    rep = _replay(tmp_path, us, ys, "own-nominal")
+    nz = rep["metrics"]["noise"]
+    assert (nz["source"], nz["profile"], nz["mismatched"]) == ("measured sigmas (no profile fits)", "custom", []), nz
+    assert nz["measured"]["N1"] == pytest.approx(own["N1"], rel=0.1)
+    assert rep["detections"] == []
+    forced = replay(tmp_path / "own-nominal.mcap", noise="test-stand", progress=False)
+    assert forced["detections"], "a bank on the wrong noise raised no alarm"
+    assert "no profile fits it. The sigmas measured: N1 " in forced["metrics"]["noise"]["warning"]
+    us, ys = stand_run(75.0, DT, seed=56, change=("sensor", "T3", 6.0 * own["T3"], 41.2), noise=own)
+    rep = _replay(tmp_path, us, ys, "own-t3")
+    assert [(d["from"], d["to"]) for d in rep["detections"]] == [("nominal", "sensor_bias:T3:+5sigma")]
+    assert 0.0 <= rep["detections"][0]["t_detect"] - 41.2 < 1.0

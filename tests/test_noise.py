@@ -15,6 +15,7 @@ from kfbank.models import (
     measure_noise,
     model_from_data,
     noise_profiles,
+    noise_spec,
 )
 
 from conftest import run_cli
@@ -80,8 +81,11 @@ def test_a_model_files_noise_profile_is_data_and_a_flag_overrides_it(tmp_path):
     assert model_from_data(old, noise="control-grade").base.noise == "control-grade"
     with pytest.raises(ConfigError, match="digest"):  # a test-stand digest that says control-grade
         model_from_data({**old, "noise": "control-grade"})
-    with pytest.raises(ConfigError, match="'noise' must be one of test-stand, control-grade, got 'lab'"):
+    with pytest.raises(ConfigError, match="'noise' must be one of test-stand, control-grade or a table of channel "
+                                          "sigmas, got 'lab'"):
         model_from_data({**data, "noise": "lab"})
+    with pytest.raises(ConfigError, match="model file: noise: unknown channel 'N9'"):
+        model_from_data({**data, "noise": {"N9": 1.0}})
     p = tmp_path / "model.json"
     p.write_text(json.dumps(data))
     assert load_model(p).base.noise == "control-grade"
@@ -92,7 +96,30 @@ def test_a_model_files_noise_profile_is_data_and_a_flag_overrides_it(tmp_path):
     np.testing.assert_array_equal(prof["control-grade"], [cg.sensor_sigma[o] for o in OUT])
 
 
-def test_the_node_config_takes_a_noise_profile_and_rejects_another(tmp_path):
+def test_a_stands_own_noise_is_a_table_of_sigmas_checked_and_kept_in_the_digest():
+    """Channels not in the table keep their test-stand sigmas; the profiles' digests are
+    what they were; a wrong channel or sigma is an error naming it; a model file holds the
+    table (noise_spec) and makes the same model again."""
+    own = Turbofan(noise={"N1": 4.0, "T5": 6.5, "Wf": 0.004})
+    ts = Turbofan()
+    assert own.noise == "custom" and own.sensor_sigma["N1"] == 4.0 and own.input_sigma["Wf"] == 0.004
+    assert own.sensor_sigma["N2"] == ts.sensor_sigma["N2"] == 7.3
+    assert [h.size for h in own.default_hypotheses() if h.name == "sensor_bias:T5:+5sigma"] == [5 * 6.5]
+    assert len({own.digest(), ts.digest(), Turbofan(noise="control-grade").digest(),
+                Turbofan(noise={"N1": 4.5}).digest()}) == 4
+    assert noise_spec(ts) == "test-stand" and noise_spec(own)["T5"] == 6.5
+    again = make_engine(None, noise=noise_spec(own))
+    assert again.digest() == own.digest()
+    data = {"base": own.name, "base_digest": own.digest(), "noise": noise_spec(own), "terms": []}
+    assert model_from_data(json.loads(json.dumps(data))).base.digest() == own.digest()
+    assert set(noise_profiles(own)) == {*NOISE_PROFILES, "custom"}
+    for bad, msg in (({"N9": 1.0}, "unknown channel 'N9'"), ({"N1": 0.0}, "sigma of N1 must be a positive number"),
+                     ({"P25": "x"}, "sigma of P25"), ({"Fn": True}, "sigma of Fn"), ({"T3": float("nan")}, "T3")):
+        with pytest.raises(ConfigError, match=msg):
+            Turbofan(noise=bad)
+
+
+def test_the_node_config_takes_a_noise_profile_or_a_table_and_rejects_others(tmp_path):
     from services.config import load_config
 
     assert load_config().noise == ""
@@ -101,6 +128,12 @@ def test_the_node_config_takes_a_noise_profile_and_rejects_another(tmp_path):
     bad.write_text('noise = "lab-grade"\n')
     with pytest.raises(ConfigError, match="noise must be one of test-stand, control-grade.*'lab-grade'"):
         load_config(bad)
+    table = tmp_path / "own.toml"
+    table.write_text("[noise]\nN1 = 4\nT5 = 6.5\n")
+    assert load_config(table).noise == {"N1": 4.0, "T5": 6.5}
+    table.write_text("[noise]\nN7 = 4\n")
+    with pytest.raises(ConfigError, match="noise: unknown channel 'N7'"):
+        load_config(table)
     r = run_cli("node", "--noise", "control-grade", "--print-config")
     assert r.returncode == 0 and 'noise = "control-grade"' in r.stdout, r.stderr
     r = run_cli("node", "--noise", "lab", "--print-config")

@@ -1,5 +1,5 @@
 """Engine models: the protocol, the reference turbofan, hypotheses, discretization."""
-from ._augmented import AugmentedModel, load_model, make_engine, model_from_data, noise_profiles
+from ._augmented import AugmentedModel, load_model, make_engine, model_from_data, noise_profiles, noise_spec
 from ._discretize import check_dt, zoh
 from ._noise import NoiseCheck, check_noise, measure_noise
 from ._hypotheses import (
@@ -11,7 +11,7 @@ from ._hypotheses import (
     load_hypotheses,
 )
 from ._protocol import Channel, Model, check_shape, rk4_predict
-from ._turbofan import NOISE_PROFILES, SENSOR_TAU, Turbofan, load_engine_data, load_health_data
+from ._turbofan import NOISE_PROFILES, SENSOR_TAU, Turbofan, custom_sigma, load_engine_data, load_health_data
 
 __all__ = sorted([
     "AugmentedModel",
@@ -26,6 +26,7 @@ __all__ = sorted([
     "check_dt",
     "check_noise",
     "check_shape",
+    "custom_sigma",
     "dump_hypotheses",
     "hypotheses_from_data",
     "hypotheses_to_data",
@@ -37,6 +38,7 @@ __all__ = sorted([
     "measure_noise",
     "model_from_data",
     "noise_profiles",
+    "noise_spec",
     "rk4_predict",
     "zoh",
 ])

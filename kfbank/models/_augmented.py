@@ -420,24 +420,29 @@ class AugmentedModel:
 
 
 def model_from_data(data: dict, source: str = "model file", *, noise: str | None = None) -> AugmentedModel:
-    """A model file's object as a model. The base runs with the sensor noise profile
-    ``noise`` if given, else the file's ``"noise"`` (the profile the file was made with;
-    default ``"test-stand"``); ``base_digest`` is checked against the base with the file's
-    profile, so a model found on one stand's data can run with another's noise."""
+    """A model file's object as a model. The base runs with the sensor noise ``noise`` if
+    given, else the file's ``"noise"`` (what the file was made with: a profile name, or a
+    table of channel sigmas; default ``"test-stand"``); ``base_digest`` is checked against
+    the base with the file's noise, so a model found on one stand's data can run with
+    another's noise."""
     if not isinstance(data, dict) or "base" not in data:
         raise ConfigError(f"{source}: a model file is an object with 'base' (and 'terms')")
     cls = BASES.get(data["base"])
     if cls is None:
         raise ConfigError(f"{source}: unknown base model {data['base']!r} (known: {', '.join(BASES)})")
     made_with = data.get("noise")
-    if made_with is not None and made_with not in NOISE_PROFILES:
-        raise ConfigError(f"{source}: 'noise' must be one of {', '.join(NOISE_PROFILES)}, got {made_with!r}")
-    base = cls() if made_with is None else cls(noise=made_with)
+    if made_with is not None and not isinstance(made_with, dict) and made_with not in NOISE_PROFILES:
+        raise ConfigError(f"{source}: 'noise' must be one of {', '.join(NOISE_PROFILES)} or a table of channel "
+                          f"sigmas, got {made_with!r}")
+    try:
+        base = cls() if made_with is None else cls(noise=made_with)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
     want = data.get("base_digest")
     if want is not None and want != base.digest():
         raise ConfigError(f"{source}: made for base model digest {want}, this kfbank's {data['base']} is "
                           f"{base.digest()} (another version of the engine data or noise profile)")
-    if noise is not None and noise != base.noise:
+    if noise is not None and noise != noise_spec(base):
         base = cls(noise=noise)
     terms = data.get("terms", [])
     if not isinstance(terms, list):
@@ -468,9 +473,24 @@ def make_engine(model: str | Path | None = None, *, noise: str | None = None):
 
 def noise_profiles(engine) -> dict:
     """Profile name -> the sensor sigmas of the engine's outputs in that profile (of its
-    base, for a model file's: the terms do not change the noise); ``{"model": ...}`` for
-    a model without profiles."""
+    base, for a model file's: the terms do not change the noise), with ``"custom"``, the
+    engine's own, when it runs with a stand's own sigmas; ``{"model": ...}`` for a model
+    without profiles."""
     base = getattr(engine, "base", engine)
+    own = np.sqrt(np.diag(np.atleast_2d(engine.measurement_noise())))
     if getattr(base, "noise", None) is None:
-        return {"model": np.sqrt(np.diag(np.atleast_2d(engine.measurement_noise())))}
-    return {p: np.sqrt(np.diag(np.atleast_2d(type(base)(noise=p).measurement_noise()))) for p in NOISE_PROFILES}
+        return {"model": own}
+    out = {p: np.sqrt(np.diag(np.atleast_2d(type(base)(noise=p).measurement_noise()))) for p in NOISE_PROFILES}
+    if base.noise not in out:
+        out[base.noise] = own
+    return out
+
+
+def noise_spec(engine):
+    """What to give a model's ``noise`` to make it again: the profile name, or for a
+    stand's own noise the table of every channel's sigma; None for a model without."""
+    base = getattr(engine, "base", engine)
+    noise = getattr(base, "noise", None)
+    if noise is None or noise in NOISE_PROFILES:
+        return noise
+    return {**base.sensor_sigma, **base.input_sigma}

@@ -84,9 +84,12 @@ class NoiseCheck:
         if not off:
             return None
         worst = ", ".join(f"{ch} {r:.2g}x" for ch, r in sorted(off.items(), key=lambda kv: -abs(math.log(kv[1]))))
-        hint = (f"; the {self.best} profile fits it (--noise {self.best})"
-                if self.best not in (None, profile) and not self.mismatched(self.best) else
-                "; no profile of the model fits it")
+        if self.best not in (None, profile) and not self.mismatched(self.best):
+            hint = f"; the {self.best} profile fits it (--noise {self.best})"
+        else:
+            own = ", ".join(f"{ch} {v:.3g}" for ch, v in self.measured.items() if math.isfinite(v))
+            hint = (f"; no profile fits it. The sigmas measured: {own} (replay and msd: --noise measured; "
+                    f"the node: a [noise] table of them)")
         return (f"the sensor noise measured on {self.samples} samples is not the {profile} profile's "
                 f"(measured over the profile's sigma): {worst}{hint}")
 

@@ -62,6 +62,22 @@ _TEST_STAND_SIGMA = {"N1": 2.6, "N2": 7.3, "P25": 0.066, "T25": 1.5, "Ps3": 0.62
                      "T3": 3.0, "T5": 3.1, "Fn": 55.0, "Wf": 0.0029}
 _CONTROL_FRACTION = {"N1": 0.0025, "N2": 0.0025, "P25": 0.005, "Ps3": 0.005,
                      "T25": 0.0075, "T3": 0.0075, "T5": 0.0075}
+
+
+def custom_sigma(noise: dict) -> dict:
+    """A stand's own sensor noise, checked: channel (an output or Wf) -> 1-sigma, a positive
+    finite number in the channel's unit. Raises ConfigError naming what is wrong."""
+    known = (*OUTPUTS, "Wf")
+    out = {}
+    for ch, v in noise.items():
+        if ch not in known:
+            raise ConfigError(f"noise: unknown channel {ch!r} (known: {', '.join(known)})")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
+            raise ConfigError(f"noise: the sigma of {ch} must be a positive number ({UNITS[ch]}), got {v!r}")
+        out[ch] = float(v)
+    return out
+
+
 # process noise: white spool accelerations, spectral density (rpm/s)^2 s
 _SPOOL_DENSITY = (4.0**2, 8.0**2)
 
@@ -136,15 +152,20 @@ class Turbofan:
 
     Parameters
     ----------
-    noise: ``"test-stand"`` (default) or ``"control-grade"`` sensor noise.
+    noise: ``"test-stand"`` (default) or ``"control-grade"`` sensor noise, or a stand's own:
+        a mapping of channel (an output or ``Wf``) to its 1-sigma noise in the channel's
+        unit, the channels not in it at their test-stand values (``noise`` is then
+        ``"custom"``; ``sensor_sigma`` and ``input_sigma`` hold every channel's figure).
     """
 
     name = "ttectra-sls-pwl"
 
-    def __init__(self, *, noise: str = "test-stand") -> None:
-        if noise not in NOISE_PROFILES:
-            raise ConfigError(f"noise profile must be one of {', '.join(NOISE_PROFILES)}, got {noise!r}")
-        self.noise = noise
+    def __init__(self, *, noise: str | dict = "test-stand") -> None:
+        custom = custom_sigma(noise) if isinstance(noise, dict) else None
+        if custom is None and noise not in NOISE_PROFILES:
+            raise ConfigError(f"noise profile must be one of {', '.join(NOISE_PROFILES)} or a table of "
+                              f"channel sigmas, got {noise!r}")
+        self.noise = "custom" if custom is not None else noise
         self._raw_digest, self.tables, hdata = _packaged()
         t = self.tables
         # all scheduled quantities flattened into one row per knot, so interpolation is a
@@ -178,6 +199,7 @@ class Turbofan:
         if noise == "control-grade":
             for o, frac in _CONTROL_FRACTION.items():
                 sig[o] = frac * float(takeoff[OUTPUTS.index(o)])
+        sig.update(custom or {})
         self.sensor_sigma = {o: sig[o] for o in OUTPUTS}
         self.input_sigma = {"Wf": sig["Wf"]}
 
@@ -410,6 +432,8 @@ class Turbofan:
         """Digest of the model definition: data files, noise profile, sensor lag."""
         h = hashlib.sha256(self._raw_digest.encode())
         h.update(f"{self.name}|{self.noise}|{SENSOR_TAU}|{SIGMA_MIN}|{SIGMA_MAX}|{SIGMA_REF_N1}".encode())
+        if self.noise == "custom":  # (a profile's digest is as it was before custom noise existed)
+            h.update(json.dumps({**self.sensor_sigma, **self.input_sigma}, sort_keys=True).encode())
         return h.hexdigest()[:16]
 
     def describe(self) -> dict:

@@ -47,9 +47,13 @@ __all__ = ["Effect", "GapReport", "analyze", "colour_factor", "effect_hypotheses
 
 HEALTH = ("fan_eta", "fan_flow", "booster_eta", "booster_flow", "hpc_eta", "hpc_flow", "hpt_eta",
           "hpt_flow", "lpt_eta", "lpt_flow")
+# the health candidates' kinds, and the kind report.json gives each (a health step is
+# "health", a health ramp "ramp": its equation, health:<scaler>, says it is a health term)
+HEALTH_STEP, HEALTH_RAMP = "health", "health_ramp"
+HEALTH_REPORT_KIND = {HEALTH_STEP: "health", HEALTH_RAMP: "ramp"}
 # every health candidate, as (equation, kind): what the analysis leaves out to see whether a
 # single health term found stands for changes in several equations (``_analyze_best``)
-HEALTH_KINDS = frozenset((f"health:{h}", k) for h in HEALTH for k in ("health", "health_ramp"))
+HEALTH_KINDS = frozenset((f"health:{h}", k) for h in HEALTH for k in HEALTH_REPORT_KIND)
 
 
 @dataclass(frozen=True)
@@ -432,8 +436,8 @@ def _candidates(model, bank, t, u, y, xs, grid_s):
         fv = (model.f(x0[None], u0[None], p1) - model.f(x0[None], u0[None], p0))[0]
         hv = (model.h(x0[None], u0[None], p1) - model.h(x0[None], u0[None], p0))[0]
         for tau in taus:
-            cands.append(_Cand(f"health:{sc}", "health", STEP, fv, hv, tau, unit="%"))
-            cands.append(_Cand(f"health:{sc}", "health_ramp", RAMP, fv, hv, tau, unit="%/s"))
+            cands.append(_Cand(f"health:{sc}", HEALTH_STEP, STEP, fv, hv, tau, unit="%"))
+            cands.append(_Cand(f"health:{sc}", HEALTH_RAMP, RAMP, fv, hv, tau, unit="%/s"))
     sigs = np.array(signals) if signals else np.zeros((1, len(t)))
     for c in cands:
         if c.kind == "scale":
@@ -465,11 +469,11 @@ def _describe(c: _Cand, coef: float, se: float, f: float) -> Effect:
             label = f"{c.equation} sensor drifting at {coef:+.4g} {c.unit} from {c.tau:.2f} s"
         return Effect(c.equation, c.kind, term, label, coef, c.unit, ci, f, round(c.tau, 3),
                       t_change_ci95=_tau_interval(c))
-    if c.kind in ("health", "health_ramp"):
+    if c.kind in HEALTH_REPORT_KIND:
         sc = c.equation.split(":", 1)[1]
-        kind = "health" if c.kind == "health" else "ramp"
-        term = f"{'step' if c.kind == 'health' else 'ramp'}(t-{c.tau:.2f})*health({sc})"
-        label = (f"{sc.replace('_', ' ')} changed by {coef:.3g} % at {c.tau:.2f} s" if c.kind == "health"
+        kind = HEALTH_REPORT_KIND[c.kind]
+        term = f"{'step' if c.kind == HEALTH_STEP else 'ramp'}(t-{c.tau:.2f})*health({sc})"
+        label = (f"{sc.replace('_', ' ')} changed by {coef:.3g} % at {c.tau:.2f} s" if c.kind == HEALTH_STEP
                  else f"{sc.replace('_', ' ')} degrading at {coef:.3g} %/s from {c.tau:.2f} s")
         return Effect(c.equation, kind, term, label, coef, c.unit, ci, f, round(c.tau, 3),
                       t_change_ci95=_tau_interval(c))
@@ -1400,7 +1404,7 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
     if singles:
         e = max(singles, key=lambda e: e.f_ratio)
         if e.equation.startswith("health:"):
-            largest = (e.equation, {"health": "health", "ramp": "health_ramp"}.get(e.kind, e.kind))
+            largest = (e.equation, next((k for k, r in HEALTH_REPORT_KIND.items() if r == e.kind), e.kind))
         elif e.kind == "lag" and e.equation in [c.name for c in model.inputs]:
             largest = (e.equation, "input_lag")
         elif e.kind == "lag" and e.equation.startswith("d("):
