@@ -13,10 +13,13 @@ Sets (75 s runs at 67 Hz, the change at a random time between 35 and 50 s, seede
 - large: sensor biases of 15, 25 and 40 sigma and of 2.5 sigma on each sensor, random
   sign (quick: 40 sigma);
 - spool: steps in d(N1)/dt and d(N2)/dt, outside the bank, of 40, 60, 100 and 150 rpm/s,
-  each sign (quick: 60 rpm/s), to be declared "unexplained" (the sentinels').
+  each sign (quick: 60 rpm/s), to be declared "unexplained" (the sentinels');
+- control-grade: the random set's kinds and sizes on a stand with ENGINE.md's
+  control-grade sensor noise (3 to 5 times the test stand's; sensor biases in its sigmas),
+  the bank built for that profile, 40 of seed 26 (quick: 10).
 
-Sensor noise and take-off fuel flow are the reference engine's (`Turbofan.sensor_sigma`,
-`takeoff_fuel_flow`). A run counts as wrong unless it gives exactly one event, to the
+Sensor noise and take-off fuel flow are the reference engine's (`Turbofan.sensor_sigma` of
+the set's noise profile, `takeoff_fuel_flow`). A run counts as wrong unless it gives exactly one event, to the
 right hypothesis; the delays of the right ones are printed (median and largest). The
 peer is the target: none wrong. Ends with one JSON line.
 """
@@ -42,13 +45,14 @@ SCALERS = ("fan_eta fan_flow booster_eta booster_flow hpc_eta hpc_flow hpt_eta h
 
 
 def judge(engine, by_name, change, seed):
-    """(right, [(declared, delay s)]) for one run; kind "spool" is a step in the spool's
-    acceleration (target 0: N1, 1: N2), to be declared unexplained."""
+    """(right, [(declared, delay s)]) for one run on a stand with the engine's sensor noise
+    profile; kind "spool" is a step in the spool's acceleration (target 0: N1, 1: N2), to
+    be declared unexplained."""
     kind, target, size, t_on = change
     if kind == "spool":
-        us, ys = stand_run(75.0, DT, seed, effects=[("step", target, size, t_on)])
+        us, ys = stand_run(75.0, DT, seed, effects=[("step", target, size, t_on)], noise=engine.noise)
     else:
-        us, ys = stand_run(75.0, DT, seed, change=change)
+        us, ys = stand_run(75.0, DT, seed, change=change, noise=engine.noise)
     k = np.arange(len(us))
     blk = Pipeline(engine, engine.default_hypotheses()).run(k, k * DT, us.reshape(-1, 1), ys)
     got = [(d.to, round(d.t_detect - t_on, 2)) for _, d in blk.detections]
@@ -59,13 +63,13 @@ def judge(engine, by_name, change, seed):
     return ok, got
 
 
-def random_changes(seed, n):
+def random_changes(seed, n, sigma=SIGMA):
     rng = np.random.default_rng(seed)
     for _ in range(n):
         kind = str(rng.choice(["sensor", "flowmeter", "health"]))
         if kind == "sensor":
-            tg = str(rng.choice(list(SIGMA)))
-            size = float(rng.choice([-1, 1]) * rng.uniform(2.5, 12) * SIGMA[tg])
+            tg = str(rng.choice(list(sigma)))
+            size = float(rng.choice([-1, 1]) * rng.uniform(2.5, 12) * sigma[tg])
         elif kind == "flowmeter":
             tg, size = "Wf", float(rng.choice([-1, 1]) * rng.uniform(0.25, 2.0) / 100 * TAKEOFF_WF)
         else:
@@ -101,8 +105,7 @@ def spool_steps(quick):
 
 def main():
     a = args(__doc__)
-    engine = ENGINE
-    by_name = {h.name: h for h in engine.default_hypotheses()}
+    cg = Turbofan(noise="control-grade")
     print("changes of other sizes, independent stand" + (" (quick)" if a.quick else ""))
     print(f"  {'figure':<44} {'kfbank':>22}   {'peer':<26} verdict")
     t0 = time.time()
@@ -111,10 +114,13 @@ def main():
     sets["grid"] = grid_changes(a.quick)
     sets["large"] = large_changes(a.quick)
     sets["spool"] = spool_steps(a.quick)
+    sets["control-grade"] = random_changes(26, 10 if a.quick else 40, cg.sensor_sigma)
     figures, wrong_all = {}, []
     for name, changes in sets.items():
         wrong = n = 0
         delays = []
+        engine = cg if name == "control-grade" else ENGINE
+        by_name = {h.name: h for h in engine.default_hypotheses()}
         for kind, tg, size, seed, t_on in changes:
             ok, got = judge(engine, by_name, (kind, tg, size, t_on), seed)
             n += 1

@@ -42,7 +42,7 @@ def engine_for_recording(path, model, noise, t: np.ndarray, Y: np.ndarray):
             source = "measured"
             if check.best != noise_of(engine):
                 engine = make_engine(model, noise=check.best)
-        else:  # the stand's own: each channel as measured (one too few readings to measure: the profile's)
+        else:  # the stand's own: each channel as measured (one too sparse to measure: its test-stand figure)
             own = {ch: v for ch, v in check.measured.items() if math.isfinite(v) and v > 0}
             engine = make_engine(model, noise=own)
             source = "measured sigmas" if noise == MEASURED else "measured sigmas (no profile fits)"

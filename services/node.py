@@ -129,8 +129,6 @@ class Node:
             return
         self.counts["accepted"] += 1
         self.last_lag_s = time.time() - recv_ns / 1e9
-        if self._noise_rows is not None:
-            self._note_noise(s)
         ev = None
         if res.detection is not None:  # publish first: nothing else waits in front of it
             ev = res.detection.to_dict()
@@ -153,6 +151,8 @@ class Node:
             pubs["state"].put(json.dumps({"stand": self.cfg.stand, "seq": s.seq, "t": s.t, "active": self.pipe.active,
                                           "unexplained": self.pipe.unexplained, "log_post": res.record["log_post"], "cusum": res.record["cusum"],
                                           "names": list(self.pipe.bank.names), "scale": float(d.scale)}))
+        if self._noise_rows is not None:  # after the sample's outputs: the check runs once, at the 2000th
+            self._note_noise(s)
 
     def _note_noise(self, s) -> None:
         """Keep the readings of the first NOISE_SAMPLES samples; then hold their noise
