@@ -281,6 +281,41 @@ def test_isolation_waits_until_the_declared_model_beats_every_other():
     assert _stream(hurried, lls).t_detect == pytest.approx(56.0)
 
 
+def test_an_alarm_not_isolated_in_time_declares_the_one_with_the_most_evidence():
+    # A and B both fit the change; A gains 10 nats on B over its first 10 samples, then B
+    # wins back 6: A still has the more evidence (g), B the larger pairwise statistic
+    # (G[B, A] = 6 against G[A, B] = 4); neither beats the other by the margin of 20 nats
+    lls = ([[0.0, 0.0, 0.0]] * 50 + [[0.0, 3.0, 2.0]] * 10 + [[0.0, 2.0, 2.6]] * 10
+           + [[0.0, 2.0, 2.0]] * 20)
+    names = ["nominal", "A", "B"]
+    rate = 3600.0 / (math.exp(10.0 - math.log(2)) * 1.0)  # h = 10 nats with M = 3
+    det = Detector(names, 1.0, false_alarms_per_hour=rate, warmup_s=0.0, isolation_nats=20.0,
+                   isolation_wait_s=25.0)
+    ev = _stream(det, lls)
+    assert ev.to == "A" and ev.t_detect == pytest.approx(79.0)  # A alarms at 54: 25 samples on
+    assert ev.llr == pytest.approx(29 * 2.0 + 10 * 1.0)
+    assert Detector(names, 1.0, false_alarms_per_hour=rate).iso_wait == 3.0  # ISOLATION_WAIT_S
+
+
+@pytest.mark.parametrize("wait", [1.0, 3.0])
+def test_a_model_in_force_that_fits_nowhere_is_declared_unexplained_after_its_own_wait(wait):
+    # no alternative alarms (their log-likelihoods equal the model's); from sample 51 the
+    # innovations are 3 times too large on 4 channels: v gains 7.6 nats a sample, h = 10 is
+    # crossed at 52, and "unexplained" follows unexplained_wait_s later, not the isolation wait
+    rate = 3600.0 / (math.exp(10.0) * 1.0)  # h = 10 nats with M = 2
+    det = Detector(["nominal", "A"], 1.0, false_alarms_per_hour=rate, warmup_s=0.0, isolation_wait_s=20.0,
+                   unexplained_wait_s=wait)
+    st, ev = det.init(0.0), None
+    for k in range(1, 80):
+        w = np.tile([1.0, -1.0, 1.0, -1.0], (2, 1)) * (3.0 if k > 50 else 1.0)
+        st, ev = det.step(st, np.zeros(2), float(k), k, w=w, logdet=np.zeros(2))
+        if ev is not None:
+            break
+    assert (ev.from_, ev.to, ev.t_onset, ev.t_detect) == ("nominal", "unexplained", 50.0, 52.0 + wait)
+    with pytest.raises(ConfigError, match="unexplained_wait_s must be >= 0 s"):
+        Detector(["nominal", "A"], 1.0, unexplained_wait_s=-1.0)
+
+
 def test_a_sentinel_that_fits_best_is_declared_unexplained_and_must_beat_the_bank_by_twice_the_margin():
     names = ["nominal", "A", "S"]  # S: a change outside the bank (a sentinel)
     # (dt is 1 s here: an isolation wait of 20 samples, as 1 s gives 67 at the stand's rate)

@@ -471,6 +471,37 @@ def test_each_change_on_a_control_grade_stand_is_declared_once_right(tmp_path, c
     assert 0.0 <= rep["detections"][0]["t_detect"] - change[3] < 2.0, rep["detections"]
 
 
+@pytest.mark.parametrize("change, effects, noise, want, seed", [
+    # a fan efficiency change, an LPT efficiency change and an N1 step sentinel fit alike
+    # for 1.2 s (within 5 nats of 420) and apart by 3: declared "unexplained" at 1.2 s when
+    # the isolation wait was 1 s
+    (("health", "fan_eta", -1.436, 46.55), [], "control-grade", ("health", "fan_eta", -1), 183656),
+    # a flowmeter bias of 0.27 % of take-off fuel flow: alarms after 1.5 s, isolated by
+    # none in 3 s more; the most evidence is the flowmeter's ("unexplained" at the 1 s wait)
+    (("flowmeter", "Wf", -0.007856, 36.04), [], "control-grade", ("input_bias", "Wf", -1), 818034),
+    # an N1 step that the fan efficiency direction follows for 3 s: the sentinel has the
+    # more evidence (1034 nats to 1025); the margins, near 0, named the fan's
+    (None, [("step", 0, -100.0, 48.47)], "test-stand", None, 434948),
+], ids=["cg-fan_eta-1.4%", "cg-flowmeter-0.27%", "N1-100rpm/s"])
+def test_a_change_that_a_look_alike_fits_as_well_is_declared_right_once_the_wait_tells_them_apart(
+        tmp_path, change, effects, noise, want, seed):
+    """Where no alternative beats every other by the isolation margin, the detector waits
+    up to 3 s (`ISOLATION_WAIT_S`) and then declares the one with the most evidence."""
+    from kfbank import Turbofan
+
+    us, ys = stand_run(75.0, DT, seed=seed, change=change, effects=effects, noise=noise)
+    rep = _replay(tmp_path, us, ys, "look-alike")
+    got = [(d["from"], d["to"]) for d in rep["detections"]]
+    assert len(got) == 1 and got[0][0] == "nominal", rep["detections"]
+    if want is None:
+        assert got[0][1] == "unexplained", got
+    else:
+        h = {h.name: h for h in Turbofan(noise=noise).default_hypotheses()}[got[0][1]]
+        assert (h.kind, h.target, np.sign(h.size)) == want, got
+    t_on = (change or effects[0])[3]
+    assert 0.0 <= rep["detections"][0]["t_detect"] - t_on < 5.0, rep["detections"]
+
+
 def test_msd_on_a_control_grade_stand_names_the_hidden_step_and_writes_the_profile(tmp_path):
     """`kfbank msd` measures the profile too: the N2 step alone, the truth inside its
     interval; model.json says control-grade, and loads as that model."""

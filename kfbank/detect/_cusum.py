@@ -36,7 +36,8 @@ misisolation by the union bound), a sized alternative i entering ``G[j, i]`` at 
 estimated with the current sample too (j must beat it at its best size; ``g_j`` does not
 change). A health change first looks like a sensor bias (its
 instant output effect) and shows its dynamics only later: this waits for them. If no j
-isolates within ``isolation_wait_s`` (1 s) of the alarm, the best separated j is declared.
+isolates within ``isolation_wait_s`` (3 s) of the alarm, the alarming j with the largest ``g_j``
+is declared.
 
 Warm-up: the filters start from a single sample and need a moment to converge; for
 ``warmup_s`` (2 s) after the first sample all statistics are held at zero, so every
@@ -51,7 +52,7 @@ persists gives one event; a second real change within the settling time is decla
 
 A change in no hypothesis: the innovations of the model in force are tested against a
 covariance inflated ``INFLATION`` times (a CUSUM ``v`` of that log-likelihood ratio). When
-``v >= h`` for ``isolation_wait_s`` with no hypothesis alarming, or when a hypothesis
+``v >= h`` for ``unexplained_wait_s`` (1 s) with no hypothesis alarming, or when a hypothesis
 would replace one declared less than ``CHATTER_S`` ago while ``v >= h``, the detector
 declares ``UNEXPLAINED`` once and then declares nothing until some hypothesis fits again
 (the same test with the evidence turned round reaches ``2 h``). docs/method.md.
@@ -96,6 +97,11 @@ SCALE_RANGE = (0.05, 20.0)
 INFLATION = 2.0  # the consistency test's alternative: innovation covariance INFLATION x S
 CHATTER_S = 10.0
 SIZE_MEMORY_S = 1.0  # memory of each alternative's size estimate (exponential forgetting)
+# how long an alarm may wait for one alternative to beat every other by the isolation
+# margin; then the one with the most evidence is declared (docs/method.md, "Isolation": at
+# control-grade noise a fan efficiency change, an LPT efficiency change and an N1 step
+# sentinel fit alike for 1.2 s and are told apart by 3)
+ISOLATION_WAIT_S = 3.0
 UNEXPLAINED = "unexplained"
 
 
@@ -162,8 +168,8 @@ class Detector:
 
     def __init__(self, names, dt: float, *, false_alarms_per_hour: float = 0.1,
                  initial: str | None = None, stand: str = "", settle_s: float = 1.0,
-                 isolation_nats: float | None = None, isolation_wait_s: float = 1.0,
-                 warmup_s: float = 2.0, sizable=None, sentinel=None) -> None:
+                 isolation_nats: float | None = None, isolation_wait_s: float = ISOLATION_WAIT_S,
+                 unexplained_wait_s: float = 1.0, warmup_s: float = 2.0, sizable=None, sentinel=None) -> None:
         self.names = tuple(names)
         self.M = len(self.names)
         self.dt = dt
@@ -184,6 +190,9 @@ class Detector:
         if not (isolation_wait_s >= 0 and math.isfinite(isolation_wait_s)):
             raise ConfigError(f"isolation_wait_s must be >= 0 s, got {isolation_wait_s!r}")
         self.iso_wait = float(isolation_wait_s)
+        if not (unexplained_wait_s >= 0 and math.isfinite(unexplained_wait_s)):
+            raise ConfigError(f"unexplained_wait_s must be >= 0 s, got {unexplained_wait_s!r}")
+        self.unexpl_wait = float(unexplained_wait_s)
         if not (warmup_s >= 0 and math.isfinite(warmup_s)):
             raise ConfigError(f"warmup_s must be >= 0 s, got {warmup_s!r}")
         self.warmup_s = float(warmup_s)
@@ -229,6 +238,7 @@ class Detector:
         prm[_k.P_SWITCH_P], prm[_k.P_FLOOR] = math.exp(SWITCH_LOGPROB), math.exp(LOG_POST_FLOOR)
         prm[_k.P_LAM], prm[_k.P_SETTLE], prm[_k.P_CHATTER] = INFLATION, self.settle_s, self.chatter_s
         prm[_k.P_PRIOR], prm[_k.P_BASE] = PRIOR_SAMPLES, self.initial
+        prm[_k.P_UNEXPL_WAIT] = self.unexpl_wait
         prm[_k.P_FORGET] = math.exp(-self.dt / SIZE_MEMORY_S)
         return prm
 

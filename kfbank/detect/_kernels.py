@@ -29,8 +29,8 @@ V_BB, V_BD, V_DD, V_K0 = range(10, 14)  # v's sums since its restart (see advanc
 N_DF = 14
 # prm
 (P_H, P_H_ISO, P_ISO_WAIT, P_SCALE_LO, P_SCALE_HI, P_SWITCH_P, P_FLOOR, P_LAM, P_SETTLE, P_CHATTER,
- P_PRIOR, P_BASE, P_FORGET) = range(13)
-N_PRM = 13  # then per hypothesis the upper end of its size range as an alternative, in its
+ P_PRIOR, P_BASE, P_FORGET, P_UNEXPL_WAIT) = range(14)
+N_PRM = 14  # then per hypothesis the upper end of its size range as an alternative, in its
 # hypothesis' size (0: not sized), then per hypothesis the lower end, then per hypothesis
 # 1.0 if it is a sentinel (a change outside the bank: when it fits best, "unexplained")
 SENTINEL_ISO = 2.0  # a sentinel isolates at this many times the isolation margin
@@ -233,7 +233,7 @@ def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, nis, ms, logdet, t, p
                 any_alarm = True
         if not any_alarm:
             since = math.inf
-            if armed and not quiet and not c_sen and t - v_since >= prm[P_ISO_WAIT]:  # inconsistent, and no hypothesis alarms
+            if armed and not quiet and not c_sen and t - v_since >= prm[P_UNEXPL_WAIT]:  # inconsistent, and no hypothesis alarms
                 best = UNEXPLAINED
         else:
             since = min(since, t)
@@ -252,9 +252,13 @@ def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, nis, ms, logdet, t, p
                     need = prm[P_H_ISO] * (SENTINEL_ISO if prm[sen + j] != 0.0 else 1.0)
                     if margin >= need and g[j] > best_g:
                         best, best_g = j, g[j]
-                    if margin > fall_m:
-                        fall, fall_m = j, margin
-                if best < 0 and t - since >= prm[P_ISO_WAIT]:  # not isolated in time: the best separated one
+                    if g[j] > fall_m:
+                        fall, fall_m = j, g[j]
+                # not isolated in time: the one with the most evidence against the model in force
+                # (the margins compare each with its opponents at their best sizes, so where none
+                # isolates they are all near 0 and noise picks among them; g compares each, at
+                # its predictable size, with the same reference)
+                if best < 0 and t - since >= prm[P_ISO_WAIT]:
                     best = fall
                 if best >= 0 and prm[sen + best] != 0.0:  # a sentinel: in no hypothesis
                     sentinel = best
