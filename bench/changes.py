@@ -19,9 +19,9 @@ Sets (75 s runs at 67 Hz, the change at a random time between 35 and 50 s, seede
   the bank built for that profile, 40 of seed 26 (quick: 10).
 
 Sensor noise and take-off fuel flow are the reference engine's (`Turbofan.sensor_sigma` of
-the set's noise profile, `takeoff_fuel_flow`). A run counts as wrong unless it gives exactly one event, to the
-right hypothesis; the delays of the right ones are printed (median and largest). The
-peer is the target: none wrong. Ends with one JSON line.
+the set's noise profile, `takeoff_fuel_flow`). A run counts as wrong unless it gives
+exactly one event, to the right hypothesis; the delays of the right ones are printed
+(median and largest). The peer is the target: none wrong. Ends with one JSON line.
 """
 import sys
 import time

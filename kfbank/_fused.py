@@ -248,7 +248,7 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
             ev[3] = code
             ctr[_DET] += 1
             return k + 1, EVENT
-        a = recentre_due(di, df, rok, ts[k])
+        a = recentre_due(di, df, rok, ts[k], dt)
         if a != 0.0:
             ev[0] = a
             return k + 1, RECENTRE

@@ -33,8 +33,10 @@ from .models._hypotheses import Hypothesis
 __all__ = ["Block", "Pipeline", "PipelineConfig", "PipelineResult"]
 
 # hypothesis kinds the detector sizes as alternatives, each within (lo, hi) times its
-# hypothesis' size: a sensor bias of any size is that fault; a health change from half to
-# five times the bank's (-1 % to -10 % where it holds -2 %: at its own size a -3.2 % HPC
+# hypothesis' size: a sensor bias of any size is that fault; a health change from a quarter
+# to five times the bank's (-0.5 % to -10 % where it holds -2 %; from half, with the size
+# estimate that could not leave its prior, 14 of 20 changes of -0.5 and -0.7 % on the
+# independent stand were wrong, 2 from a quarter with it mended; at its own size a -3.2 % HPC
 # efficiency change was isolated as the HPT's; from 0.9 up, 6 of 10 changes of -1 % were
 # isolated wrong; up to 2 times, 5 of 10 changes of -6 % were, as the sensor they move at
 # once or as a spool step); a flowmeter bias from 0.2 to 5 times (0.4 % to 10 % of take-off
@@ -42,7 +44,7 @@ __all__ = ["Block", "Pipeline", "PipelineConfig", "PipelineResult"]
 # the sentinels: a direction sized down absorbs changes outside the bank (with health from
 # 0.5 and no sentinels, the hidden spool power extraction was declared an HPC efficiency
 # change, then unexplained). docs/method.md, "Sizing the alternatives" and "Sentinels".
-SIZABLE = {"sensor_bias": (0.05, 20.0), "health": (0.5, 5.0), "input_bias": (0.2, 5.0)}
+SIZABLE = {"sensor_bias": (0.05, 20.0), "health": (0.25, 5.0), "input_bias": (0.2, 5.0)}
 SENTINEL_RANGE = (1.0, 20.0)  # the model's sentinels (changes outside the bank): from their own size up
 MAX_GAP = 10_000  # samples predicted across at most; a longer gap restarts the filters
 # an alternative is restarted from the model in force once its CUSUM has stayed at 0 for
@@ -344,7 +346,7 @@ class Pipeline:
             self._event(blk, k - 1, int(self._ev[3]))
             self._restore()
         elif code == F.RECENTRE:
-            self._recentre(float(self._ev[0]))
+            self._recentre(float(self._ev[0]), float(blk.t[k - 1]))
         return k
 
     def _step_general(self, blk: Block, k: int, keep: bool) -> None:
@@ -384,9 +386,9 @@ class Pipeline:
             self._event(blk, k, code)
             self._restore()
         else:
-            a = DK.recentre_due(self._det[0], self._det[1], self._rok, float(blk.t[k]))
+            a = DK.recentre_due(self._det[0], self._det[1], self._rok, float(blk.t[k]), self.config.dt)
             if a != 0.0:
-                self._recentre(a)
+                self._recentre(a, float(blk.t[k]))
 
     def _set_size(self, j: int, mult: float) -> None:
         """Row j's filter at ``mult`` times its hypothesis' size."""
@@ -400,7 +402,7 @@ class Pipeline:
         if classes is not None:
             self._dyn[:] = classes(self.bank.params)
 
-    def _recentre(self, a: float) -> None:
+    def _recentre(self, a: float, t: float) -> None:
         """Move the model in force c to a times its filter's size (``detect._kernels.recentre_due``
         says when): its parameters to that size; its state to the one a filter of that size
         would have to first order, ``x_0 + a (x_c - x_0)`` (x_0 the base filter's; the
@@ -413,7 +415,7 @@ class Pipeline:
         x = self._bs.x
         x[c] = x[b] + a * (x[c] - x[b])
         self._set_size(c, self._mult[c] * a)
-        DK.recentre_state(self._det[1], a)
+        DK.recentre_state(self._det[1], a, t)
         self._count("recentred")
 
     def _restore(self) -> None:

@@ -343,6 +343,31 @@ def test_a_sentinel_that_fits_best_is_declared_unexplained_and_must_beat_the_ban
         Detector(names, 1.0, sentinel=[False, True])
 
 
+def test_a_sized_alternative_detects_a_change_of_a_quarter_of_its_size():
+    """A change of a quarter of its hypothesis' size with a strong signature (100 nats a
+    sample at the hypothesis' size): at the prior's a = 1 every sample's increment has the
+    mean 100 (1/4 - 1/2) = -25 nats, so the CUSUM, and with it the size estimate, restarts
+    at every sample. The background size sums (never restarted) move the prior to where the
+    recent samples put the size once they do so significantly, and the change is declared."""
+    rng = np.random.default_rng(11)
+    names, ms = ["nominal", "A"], 4
+    s = np.full(ms, 5.0)  # A's signature: |s|^2 = 100
+    # (dt is 1 s here: the test of the model in force waits 20 samples, not 1)
+    det = Detector(names, 1.0, false_alarms_per_hour=_rate_for(10.0), warmup_s=0.0, settle_s=0.0,
+                   unexplained_wait_s=20.0, sizable=[None, (0.1, 5.0)])
+    st = det.init(0.0)
+    ev = None
+    for k in range(1, 301):
+        w0 = rng.standard_normal(ms) + (0.25 * s if k > 200 else 0.0)  # the change at t = 201
+        w = np.stack([w0, w0 - s])
+        ll = -0.5 * (w * w).sum(1) - 0.5 * ms * math.log(2 * math.pi)
+        st, ev = det.step(st, ll, float(k), k, w=w, logdet=np.zeros(2))
+        if ev is not None:
+            break
+    assert ev is not None and (ev.from_, ev.to) == ("nominal", "A"), ev
+    assert 201 <= ev.t_detect <= 212 and ev.t_onset >= 200, ev  # 3 nats a sample at a = 1/4: 4 at least
+
+
 def test_nothing_is_declared_during_warm_up():
     lls = [[0.0, 5.0]] * 20  # overwhelming evidence from the first sample on
     det = Detector(["nominal", "A"], 1.0, false_alarms_per_hour=_rate_for(8.0), warmup_s=10.0)

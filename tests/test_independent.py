@@ -106,6 +106,18 @@ def _bank_hypotheses():
     (("health", "booster_flow", -6.0, 48.92), "health", "booster_flow", -1, 28689),
     (("health", "hpt_flow", -6.0, 42.67), "health", "hpt_flow", -1, 621883),
     (("health", "fan_eta", -6.0, 42.49), "health", "fan_eta", -1, 133802),
+    # -0.5 %, a quarter of the bank's -2 %: at the prior's a = 1 every sample's evidence was
+    # negative, so the CUSUM and with it the size estimate restarted at every sample;
+    # isolated as a Ps3 bias, or declared unexplained (the background size sums, method.md)
+    (("health", "hpt_flow", -0.5, 36.91), "health", "hpt_flow", -1, 544536),
+    (("health", "lpt_flow", -0.5, 42.8), "health", "lpt_flow", -1, 311299),
+    (("health", "hpt_eta", -0.5, 45.94), "health", "hpt_eta", -1, 663764),
+    # 60 sigma and 12 % of take-off fuel flow, 12 and 6 times their hypotheses' sizes: right,
+    # then unexplained as the settling ended, on the misfit of the sized extrapolation before
+    # the model in force was re-centred (now re-centred at the settling time's last sample,
+    # the evidence of misfit restarted with it)
+    (("sensor", "N1", 156.0, 41.37), "sensor_bias", "N1", +1, 362967),
+    (("flowmeter", "Wf", -0.344, 45.4), "input_bias", "Wf", -1, 185779),
 ])
 def test_each_independent_change_is_declared_once_with_the_right_hypothesis(tmp_path, change, kind, target, sign,
                                                                             seed):

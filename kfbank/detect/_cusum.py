@@ -22,7 +22,9 @@ Sensor biases of any size: while the base model is in force, each alternative ma
 ``sizable`` (the pipeline marks sensor biases, and health changes within a narrower
 range) enters its CUSUM and the pairwise statistics at its own size a, within its range,
 estimated from the samples before the current one since its restart (exponential memory
-``SIZE_MEMORY_S``, a prior of one sample at a = 1): the
+``SIZE_MEMORY_S``, a prior of one sample at a = 1, or at the size the samples before put it
+at, restarts or not, where they do so significantly: a change less than half the
+hypothesis' size is then detected too): the
 sample's log-likelihood ratio of innovations ``v + a (w_j - v)``. A predictable estimate
 keeps each increment a likelihood ratio, so the threshold below keeps its false-alarm rate
 (Lorden and Pollak 2005). A +2 sigma bias where the bank holds +5 sigma is detected as
@@ -102,6 +104,9 @@ SIZE_MEMORY_S = 1.0  # memory of each alternative's size estimate (exponential f
 # control-grade noise a fan efficiency change, an LPT efficiency change and an N1 step
 # sentinel fit alike for 1.2 s and are told apart by 3)
 ISOLATION_WAIT_S = 3.0
+# how long the model in force may fit nowhere, with no hypothesis alarming, before the
+# change is declared unexplained
+UNEXPLAINED_WAIT_S = 1.0
 UNEXPLAINED = "unexplained"
 
 
@@ -159,7 +164,7 @@ class DetectorState(NamedTuple):
     e: np.ndarray | None = None  # (M,) evidence that each hypothesis fits, capped at 2 h
     e_on: np.ndarray | None = None  # (M,) their last restarts
     declared_at: float = -math.inf
-    sz: np.ndarray | None = None  # (2, M) each alternative's size sums (memory SIZE_MEMORY_S)
+    sz: np.ndarray | None = None  # (4, M) each alternative's size sums (memory SIZE_MEMORY_S; _kernels)
     v_sums: tuple = (0.0, 0.0, 0.0, 0.0)  # v's sums since v_on: |w_b|^2, w_b.d, |d|^2, k0 (see _kernels)
 
 
@@ -169,7 +174,8 @@ class Detector:
     def __init__(self, names, dt: float, *, false_alarms_per_hour: float = 0.1,
                  initial: str | None = None, stand: str = "", settle_s: float = 1.0,
                  isolation_nats: float | None = None, isolation_wait_s: float = ISOLATION_WAIT_S,
-                 unexplained_wait_s: float = 1.0, warmup_s: float = 2.0, sizable=None, sentinel=None) -> None:
+                 unexplained_wait_s: float = UNEXPLAINED_WAIT_S, warmup_s: float = 2.0,
+                 sizable=None, sentinel=None) -> None:
         self.names = tuple(names)
         self.M = len(self.names)
         self.dt = dt
@@ -224,7 +230,7 @@ class Detector:
         # held at zero (so every alternative is restarted from the model in force)
         return DetectorState(self.initial, np.zeros(self.M), np.full(self.M, t), lp,
                              G=np.zeros((self.M, self.M)), armed_at=t + self.warmup_s, v_on=t,
-                             e=np.zeros(self.M), e_on=np.full(self.M, t), sz=np.zeros((2, self.M)))
+                             e=np.zeros(self.M), e_on=np.full(self.M, t), sz=np.zeros((4, self.M)))
 
     def params(self) -> np.ndarray:
         """The kernel's parameter vector (``_kernels.P_*``)."""
@@ -256,7 +262,7 @@ class Detector:
         G = state.G if state.G is not None else np.zeros((M, M))
         e = state.e if state.e is not None else np.zeros(M)
         e_on = state.e_on if state.e_on is not None else np.full(M, state.v_on)
-        sz = state.sz if state.sz is not None else np.zeros((2, M))
+        sz = state.sz if state.sz is not None else np.zeros((4, M))
         return (di, df, np.array(state.g, float), np.array(state.onset_t, float), np.exp(np.asarray(state.log_post, float)),
                 np.array(G, float), np.array(e, float), np.array(e_on, float), np.array(sz, float))
 

@@ -6,7 +6,8 @@ the fused pipeline loop for every sample. See ``_cusum`` for the method.
 State, packed so the kernel updates it in place: ``di`` (int64) [active, unexplained];
 ``df`` (float64) the scalars below (``Q_UNTIL`` ...); arrays g (M,), onset (M,),
 post (M,) posterior probabilities (floored, normalized; the log posterior is their log),
-G (M, M), e (M,), e_on (M,), sz (2, M) each alternative's size sums. Parameters ``prm``
+G (M, M), e (M,), e_on (M,), sz (4, M) each alternative's size sums (rows 0, 1: since its
+restart; rows 2, 3: the background sums, never restarted by its CUSUM). Parameters ``prm``
 (float64) ``P_H`` ...
 """
 from __future__ import annotations
@@ -35,6 +36,7 @@ N_PRM = 14  # then per hypothesis the upper end of its size range as an alternat
 # 1.0 if it is a sentinel (a change outside the bank: when it fits best, "unexplained")
 SENTINEL_ISO = 2.0  # a sentinel isolates at this many times the isolation margin
 ALT_PRIOR = 1.0  # samples at a = 1 in an alternative's size estimate
+BG_T = 3.0  # the background size estimate's t-statistic that moves an alternative's prior to it
 
 
 @njit(cache=True, error_model="numpy")
@@ -165,7 +167,18 @@ def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, nis, ms, logdet, t, p
                 qq += dj * dj
             if qq > 0.0:
                 dl = 0.5 * (logdet[c] - logdet[j])
-                aj = (prior * qq - sz[0, j]) / (prior * qq + sz[1, j])
+                # the prior's place: 1 (j as given), or where the recent samples put j's size
+                # when they do so significantly (t > BG_T). The sums since the restart are
+                # restarted with g_j, so a change less than half j's size, whose increments at
+                # a = 1 have a negative mean, restarted g_j at every sample and with it the
+                # estimate, which never left the prior (an HPT flow change of -0.5 % where the
+                # bank holds -2 %, 100 nats a sample, was declared a Ps3 bias). The
+                # background sums, with the same memory, are not restarted; they are the
+                # samples before this one, so the estimate stays predictable.
+                a0 = 1.0
+                if sz[3, j] > 0.0 and -sz[2, j] > BG_T * math.sqrt(sz[3, j]):
+                    a0 = min(max(-sz[2, j] / sz[3, j], lo), hi)
+                aj = (prior * qq * a0 - sz[0, j]) / (prior * qq + sz[1, j])
                 aj = min(max(aj, lo), hi)
                 lle[0, j] = ref - aj * qv - 0.5 * aj * aj * qq + aj * dl
                 ao = (-sz[0, j] - qv) / (sz[1, j] + qq)
@@ -173,6 +186,8 @@ def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, nis, ms, logdet, t, p
                 lle[1, j] = ref - ao * qv - 0.5 * ao * ao * qq + ao * dl
             sz[0, j] = lam_s * sz[0, j] + qv
             sz[1, j] = lam_s * sz[1, j] + qq
+            sz[2, j] = lam_s * sz[2, j] + qv
+            sz[3, j] = lam_s * sz[3, j] + qq
     # pairwise CUSUMs on the (sized) log-likelihoods, each opponent at its best size
     # (g_j = G[j, c] is unchanged by that: the model in force is not sized as an opponent)
     # (a row j whose g_j was 0 is all 0, see below, and is updated only if g_j leaves 0).
@@ -197,7 +212,7 @@ def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, nis, ms, logdet, t, p
                     G[j, i] = 0.0
             g[j] = 0.0
             onset[j] = t
-            sz[0, j] = 0.0  # and its size estimate
+            sz[0, j] = 0.0  # and its size estimate (not the background sums sz[2:])
             sz[1, j] = 0.0
     # posterior with a Markov switching prior (probability p of a switch to each other
     # model per sample), floored, normalized; in probabilities: one exp per model
@@ -321,20 +336,26 @@ RECENTRE_AT = 1.5
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def recentre_due(di, df, ok, t):
+def recentre_due(di, df, ok, t, dt):
     """The factor by which to re-centre the model in force (0.0: none is due). Its size is
     estimated along the difference of its filter's and the base filter's innovations,
     ``nu_0 + a (nu_c - nu_0)``, linear in the size while both filters' trajectories are;
     far from a = 1 that is an extrapolation (a -6 % HPC flow change in force as the bank's
     -2 %, a = 3, fitted within noise until the engine went to idle, where the two filters'
     trajectories part, then its misfit was declared "unexplained"; a filter at -6 % fitted
-    throughout). So once the model in force has settled (the detector's settling time after
-    its declaration, and armed) and its estimate is more
-    than ``RECENTRE_AT`` times from 1, its filter is moved to the estimate
+    throughout). So once the model in force has settled (armed, and at the last sample of
+    the settling time after its declaration, dt before its end, or later) and its estimate
+    is more than ``RECENTRE_AT`` times from 1, its filter is moved to the estimate (at the
+    last sample of the settling time, not the first after it: a +60 sigma N1 bias declared
+    as the bank's +5 sigma, fitted by an extrapolation 12 times out for that second, had its
+    misfit declared "unexplained" at the first sample after it, before the re-centring;
+    re-centred whenever due while it settled, at size estimates still on their way, a -6 %
+    HPC flow change's filter was left misfitting, its normalized innovations squared about
+    30 for 8 channels over the run's last 30 s)
     (``Pipeline._recentre``). ``ok`` (M,): the rows that may be (changes additive in their
     size: the sized kinds, not the base model and not a sentinel); not while unexplained."""
     c = di[ACTIVE]
-    if not ok[c] or di[UNEXPL] != 0 or t < df[ARMED_AT] or t < df[Q_UNTIL]:
+    if not ok[c] or di[UNEXPL] != 0 or t < df[ARMED_AT] or t + 1.5 * dt < df[Q_UNTIL]:
         return 0.0
     a = df[SCALE]
     if a >= RECENTRE_AT or a * RECENTRE_AT <= 1.0:
@@ -343,14 +364,18 @@ def recentre_due(di, df, ok, t):
 
 
 @njit(cache=True, error_model="numpy")
-def recentre_state(df, a):
+def recentre_state(df, a, t):
     """The detector's sums for the model in force re-centred by the factor a: its filter now
     has a times the size, so the difference d of its innovations from the base filter's is
     a times what it was; the size fit's sums (``FIT_DD`` = sum |d|^2, ``FIT_BD`` = sum
-    w_b . d) and v's (``V_BD``, ``V_DD``) are rescaled to that, the estimate becomes 1 / a
-    of what it was (about 1) and v, the sized model's evidence of misfit, is unchanged."""
+    w_b . d) are rescaled to that and the estimate becomes 1 / a of what it was (about 1).
+    v, the evidence that the model in force misfits, restarts at t: it was gathered on the
+    extrapolation the re-centred filter replaces (kept, a +60 sigma bias fitted within noise
+    after its re-centring was declared "unexplained" on the evidence from before it)."""
     df[FIT_DD] *= a * a
     df[FIT_BD] *= a
     df[SCALE] /= a
-    df[V_BD] *= a
-    df[V_DD] *= a * a
+    df[V] = 0.0
+    df[V_SINCE] = math.inf
+    df[V_BB] = df[V_BD] = df[V_DD] = df[V_K0] = 0.0
+    df[V_ON] = t
