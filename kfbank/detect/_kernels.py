@@ -370,8 +370,9 @@ def recentre_state(df, a, t):
     a times what it was; the size fit's sums (``FIT_DD`` = sum |d|^2, ``FIT_BD`` = sum
     w_b . d) are rescaled to that and the estimate becomes 1 / a of what it was (about 1).
     v, the evidence that the model in force misfits, restarts at t: it was gathered on the
-    extrapolation the re-centred filter replaces (kept, a +60 sigma bias fitted within noise
-    after its re-centring was declared "unexplained" on the evidence from before it)."""
+    extrapolation the re-centred filter replaces (kept, a +60 sigma N1 bias re-centred
+    within its settling time was declared "unexplained" 1 s after its declaration, on the
+    evidence gathered before the re-centring)."""
     df[FIT_DD] *= a * a
     df[FIT_BD] *= a
     df[SCALE] /= a
