@@ -118,6 +118,10 @@ def _bank_hypotheses():
     # the evidence of misfit restarted with it)
     (("sensor", "N1", 156.0, 41.37), "sensor_bias", "N1", +1, 362967),
     (("flowmeter", "Wf", -0.344, 45.4), "input_bias", "Wf", -1, 185779),
+    # the largest the README claims: health -8 % (4 times the bank's; the fan's efficiency,
+    # the slowest of session 28's ten at that size), flowmeter +12 % (6 times)
+    (("health", "fan_eta", -8.0, 47.56), "health", "fan_eta", -1, 35856),
+    (("flowmeter", "Wf", 0.344, 43.8), "input_bias", "Wf", +1, 542217),
 ])
 def test_each_independent_change_is_declared_once_with_the_right_hypothesis(tmp_path, change, kind, target, sign,
                                                                             seed):
