@@ -76,7 +76,8 @@ def payloads(engine, n: int, stand: str, seed: int = 7):
 
 
 def rss_bytes(pid: int) -> int:
-    """Resident memory of pid and its descendants (VmRSS), 0 for a process gone meanwhile."""
+    """Resident memory (VmRSS) of pid and its child processes (the node's recorder); a
+    process gone meanwhile counts 0."""
     total = 0
     for p in [pid, *children(pid)]:
         try:
@@ -151,9 +152,10 @@ def soak(engine, n: int, name: str, tmp: Path, production: bool) -> dict:
     rrd = tmp / f"{name}.rrd"
     disk = {"mcap_mb_per_stand_hour": sum(f.stat().st_size for f in files) / 1e6 / (n / PER_HOUR),
             "rrd_mb_per_stand_hour": (rrd.stat().st_size if rrd.exists() else 0) / 1e6 / (n / PER_HOUR)}
-    at = [float(r[np.searchsorted(k, q * n)]) / 2**20 if np.searchsorted(k, q * n) < len(k) else float(r[-1]) / 2**20
-          for q in (0.1, 0.25, 0.5, 0.625, 0.75, 0.875, 1.0)]
-    return {"stand_hours": n / PER_HOUR, "rss_half_mib": float(r[late][0]) / 2**20, "rss_at_mib": at, "rss_end_mib": float(r[-1]) / 2**20,
+    at = [float(r[min(np.searchsorted(k, q * n), len(k) - 1)]) / 2**20
+          for q in (0.1, 0.25, 0.5, 0.625, 0.75, 0.875, 1.0)]  # the readings at these shares of the samples
+    return {"stand_hours": n / PER_HOUR, "rss_half_mib": float(r[late][0]) / 2**20, "rss_at_mib": at,
+            "rss_end_mib": float(r[-1]) / 2**20,
             "rss_max_mib": float(r.max()) / 2**20, "growth_mib_per_stand_hour": slope * PER_HOUR / 2**20,
             "readings": int(late.sum()), "detections": status.get("detections"), "files": len(files),
             "rejected": status.get("rejected"), "overflow": status.get("overflow"), "publish_s": t_pub,
