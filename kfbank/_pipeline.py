@@ -173,7 +173,9 @@ class Pipeline:
         throwaway pipeline of the same model, hypotheses and settings fed a few samples at
         an operating point of the model: a daemon calls this before it takes samples, so
         the first sample of a run does not wait for the compiler (tens of seconds on a
-        fresh install, then cached on disk)."""
+        fresh install, then cached on disk), nor the first re-centring of the model in force
+        (the loop hands that back to Python, whose kernel would otherwise compile or load
+        then: 113 ms on a fresh install, measured)."""
         tmp = Pipeline(self.model, self.bank.hypotheses, self.config, stand=self.stand, fused=self.fused)
         x0, u0 = self.model.schedule_point(50.0 if self.bank._scheduled else 0.0)
         p0 = self.bank.params[:1]
@@ -184,6 +186,7 @@ class Pipeline:
         seq = np.array([0, 1, 2, 2, 4, 5], np.int64)  # a duplicate and a gap
         U = np.tile(np.asarray(u0, float), (n, 1))
         tmp.run(seq, seq * self.config.dt, U, Y, keep=True)
+        tmp._recentre(1.0, float(seq[-1] * self.config.dt))  # by 1: the throwaway's filters stay as they are
 
     def prefill_gains(self) -> None:
         """Put every band of the model's operating range (its ``operating_range`` of the

@@ -242,6 +242,56 @@ def test_numba_caches_are_cleared_when_a_source_changes(tmp_path, monkeypatch):
     assert not cache.exists()
 
 
+WARM_SCRIPT = """
+import sys
+import numpy as np
+from numba.core.registry import CPUDispatcher
+from kfbank import Turbofan
+from kfbank._pipeline import Pipeline
+from kfbank._samples import Sample
+from independent_engine import stand_run
+
+def compiled():
+    return {f"{m}.{k}": len(v.signatures) for m, mod in list(sys.modules.items()) if m.startswith("kfbank")
+            for k, v in vars(mod).items() if isinstance(v, CPUDispatcher)}
+
+dt = 0.015
+us, ys = stand_run(60.0, dt, 861283, change=("health", "hpc_flow", -6.0, 42.08))
+engine = Turbofan()
+outs = [c.name for c in engine.outputs]
+pipe = Pipeline(engine, engine.default_hypotheses())
+pipe.warm_up()
+pipe.prefill_gains()
+before = compiled()
+dets = [r.detection.to for k in range(len(us))
+        if (r := pipe.process(Sample("s", k, k * dt, {"Wf": float(us[k])}, dict(zip(outs, map(float, ys[k])))))).detection]
+after = compiled()
+print({"new": {k: (before.get(k, 0), v) for k, v in after.items() if v != before.get(k, 0)},
+       "recentred": pipe.counts["recentred"], "detections": dets})
+"""
+
+
+def test_after_warm_up_a_run_with_a_declaration_and_a_re_centring_compiles_nothing():
+    """The node warms up before its first sample; after that nothing it runs waits for
+    numba (compiling, or loading from the cache on disk): not the first declaration, not
+    the first re-centring (once 113 ms on a fresh install). A fresh process, so that no
+    other test's calls count."""
+    import ast
+    import os
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "tests")])}
+    out = subprocess.run([sys.executable, "-c", WARM_SCRIPT], capture_output=True, text=True, timeout=600,
+                         env=env, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    got = ast.literal_eval(out.stdout.strip().splitlines()[-1])
+    assert got["detections"] == ["health:hpc_flow:-2%"] and got["recentred"] >= 1, got
+    assert got["new"] == {}, got
+
+
 def test_the_base_filter_takes_the_band_of_the_model_in_force():
     """While another model is in force, the base filter runs on that model's gain band
     (``Bank.step``'s follow), in the compiled loop and in the step path alike: the
