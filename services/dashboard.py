@@ -3,7 +3,11 @@
 Sensors (one plot per channel), the normalized innovations of the filter in force, the
 log-posteriors and CUSUM statistics of every hypothesis, the model in force and the
 detections as a text log. The blueprint is code (below). Live logging is decimated to
-``rate_hz`` of stand time; the gRPC server binds 127.0.0.1 with a memory limit.
+``rate_hz`` of stand time; the gRPC server binds 127.0.0.1 with a memory limit. A ``save:``
+file rotates like the MCAP recording, by size or age: ``live.rrd``, then ``live-001.rrd``,
+... Each file opens on its own (blueprint, series names and the model in force are
+written again at its start), and all of them are one recording: the viewer, given several,
+shows them as one.
 """
 from __future__ import annotations
 
@@ -22,7 +26,7 @@ import rerun.blueprint as rrb
 
 from kfbank import ConfigError
 
-__all__ = ["Dashboard", "blueprint"]
+__all__ = ["Dashboard", "RrdFiles", "blueprint"]
 
 SERVER_MEMORY_LIMIT = "512MiB"
 
@@ -43,30 +47,74 @@ def blueprint(outputs) -> rrb.Blueprint:
     )
 
 
+class RrdFiles:
+    """The ``.rrd`` files of a ``save:PATH`` dashboard: PATH first, then ``STEM-001.rrd``, ...
+    beside it, a new one when the open one reaches ``rotate_mb`` or ``rotate_s`` seconds of
+    wall time (``None``: never)."""
+
+    def __init__(self, path: str | Path, blueprint: rrb.Blueprint, *, footer: bool,
+                 rotate_mb: float | None = None, rotate_s: float | None = None) -> None:
+        self.path = Path(path)
+        self.blueprint, self.footer = blueprint, footer
+        self.rotate_bytes = None if rotate_mb is None else rotate_mb * 2**20
+        self.rotate_s = rotate_s
+        self.files: list[Path] = []
+
+    def open(self, rec: rr.RecordingStream) -> None:
+        n = len(self.files)
+        path = self.path if n == 0 else self.path.with_name(f"{self.path.stem}-{n:03d}{self.path.suffix}")
+        if n:
+            rec.flush()  # what the old file's sink holds goes to the old file
+        path.parent.mkdir(parents=True, exist_ok=True)
+        rec.save(path, default_blueprint=self.blueprint, write_footer=self.footer)
+        self.files.append(path)
+        self._opened = time.monotonic()
+
+    def due(self) -> bool:
+        if self.rotate_s is not None and time.monotonic() - self._opened >= self.rotate_s:
+            return True
+        if self.rotate_bytes is not None:
+            try:
+                return self.files[-1].stat().st_size >= self.rotate_bytes
+            except OSError:  # not created yet by the sink's thread
+                return False
+        return False
+
+
 class Dashboard:
-    def __init__(self, rec: rr.RecordingStream, names, outputs, *, rate_hz: float = 10.0) -> None:
+    def __init__(self, rec: rr.RecordingStream, names, outputs, *, rate_hz: float = 10.0,
+                 files: RrdFiles | None = None) -> None:
         self.rec = rec
         self.names = list(names)
         self.outputs = list(outputs)
         self.period = 1.0 / rate_hz
+        self.files = files
         self._next_t = -np.inf
         self._active = None
         self._viewer = None
         self.url = None
+        self._log_static()
+
+    def _log_static(self) -> None:
+        rec = self.rec
         rec.log("/innovations", rr.SeriesLines(names=self.outputs), static=True)
         rec.log("/log_posterior", rr.SeriesLines(names=self.names), static=True)
         rec.log("/cusum", rr.SeriesLines(names=self.names), static=True)
 
     @classmethod
     def from_spec(cls, spec: str, names, outputs, *, out=print, application: str = "kfbank",
-                  footer: bool = False) -> "Dashboard":
-        """``save:PATH`` (footerless by default: flat memory on a long-running node),
-        ``connect:URL``, ``serve`` or ``serve:PORT`` (a web viewer on 127.0.0.1:PORT,
-        default 9090, and its gRPC proxy on a free port; the URL is printed)."""
+                  footer: bool = False, rotate_mb: float | None = None,
+                  rotate_s: float | None = None) -> "Dashboard":
+        """``save:PATH`` (footerless by default: flat memory on a long-running node; rotated
+        at ``rotate_mb`` or ``rotate_s``, see `RrdFiles`), ``connect:URL``, ``serve`` or
+        ``serve:PORT`` (a web viewer on 127.0.0.1:PORT, default 9090, and its gRPC proxy on a
+        free port; the URL is printed)."""
         rec = rr.RecordingStream(application)
         bp = blueprint(outputs)
         if spec.startswith("save:"):
-            rec.save(spec[5:], default_blueprint=bp, write_footer=footer)
+            files = RrdFiles(spec[5:], bp, footer=footer, rotate_mb=rotate_mb, rotate_s=rotate_s)
+            files.open(rec)
+            return cls(rec, names, outputs, files=files)
         elif spec.startswith("connect:"):
             rec.connect_grpc(spec[8:], default_blueprint=bp)
         elif spec == "serve" or spec.startswith("serve:"):
@@ -94,6 +142,10 @@ class Dashboard:
     def log(self, sample, res) -> None:
         rec = self.rec
         r = res.record
+        if sample.t >= self._next_t and self.files is not None and self.files.due():
+            self.files.open(rec)
+            self._log_static()
+            self._active = None  # the new file says which model is in force
         if res.detection is not None:
             d = res.detection
             rec.set_time("stand_time", duration=sample.t)

@@ -95,11 +95,20 @@ class Node:
             "lag_s": round(self.last_lag_s, 6), "active": self.pipe.active, "unexplained": self.pipe.unexplained,
             "hypotheses": len(self.hyps), "config_digest": self.cfg.digest(), "model_digest": self.engine.digest(),
             "recording": [str(p) for p in self.recorder.files] if self.recorder else [],
+            "dashboard": self._dashboard_status(),
             "recorder": ({"error": self.recorder.error, "restarts": self.recorder.restarts,
                           "lost": self.recorder.lost, "pending": self.recorder.pending} if self.recorder else None),
             "gains": self.pipe.gains,
             "noise": self.noise_check or {"profile": noise_of(self.engine), "samples": 0},
         }
+
+    def _dashboard_status(self) -> dict | None:
+        d = self.dashboard
+        if d is None:
+            return None
+        if d.files is not None:
+            return {"files": [str(p) for p in d.files.files]}
+        return {"url": d.url} if d.url else {"spec": self.cfg.rerun}
 
     def _on_status(self, query: zenoh.Query) -> None:
         query.reply(query.key_expr, json.dumps(self.status()))
@@ -202,7 +211,8 @@ class Node:
         if cfg.rerun != "off":
             from .dashboard import Dashboard
 
-            self.dashboard = Dashboard.from_spec(cfg.rerun, self.pipe.bank.names, self.outputs, out=self.out)
+            self.dashboard = Dashboard.from_spec(cfg.rerun, self.pipe.bank.names, self.outputs, out=self.out,
+                                                 rotate_mb=cfg.rotate_mb, rotate_s=cfg.rotate_s)
         self.pipe.warm_up()  # compiled kernels ready before the first sample (numba caches them on disk)
         self.pipe.prefill_gains()  # and every band's gains: no sample waits for a DARE
         session = open_session(listen=cfg.listen, connect=cfg.connect, multicast=cfg.multicast, extra=cfg.zenoh)

@@ -249,6 +249,77 @@ def test_recording_rotates_and_loses_nothing_across_files(tmp_path):
     assert all(read_recording(f).metadata["kfbank"]["source"] == "kfbank node" for f in files)
 
 
+def _rrd(path):
+    """What a dashboard .rrd holds: its recording ids, blueprint count, the static entities,
+    each entity's stand times (s) and the texts of /events."""
+    import warnings
+
+    import rerun as rr
+
+    with warnings.catch_warnings():  # the node writes no footer, on purpose (flat memory)
+        warnings.filterwarnings("ignore", message="RRD file has no footer")
+        reader = rr.chunk.RrdReader(path)
+    static, times, texts = set(), {}, []
+    for c in reader.stream():
+        batch = c.to_record_batch()
+        if c.is_static:
+            static.add(c.entity_path)
+            continue
+        times.setdefault(c.entity_path, []).extend(t.total_seconds() for t in batch.column("stand_time").to_pylist())
+        if c.entity_path == "/events":
+            texts += [row[0] for row in batch.column("TextLog:text").to_pylist()]
+    return [r.recording_id for r in reader.recordings()], len(reader.blueprints()), static, times, texts
+
+
+def test_the_dashboard_file_rotates_with_the_recording_and_each_file_opens_on_its_own(tmp_path):
+    """``rerun = "save:..."`` with ``rotate_s``: the .rrd rotates like the MCAP files. Each
+    file has the blueprint, the series names and the model in force; all are one recording;
+    together they hold every dashboard row, in order, none twice; the status names them."""
+    payloads = [p for t, p in scenario_payloads("sensor-bias", stand=STAND)][:300]
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    rrd = tmp_path / "dash" / "live.rrd"  # a directory that does not exist yet
+    cfg = tmp_path / "node.toml"
+    cfg.write_text(f'stand = "{STAND}"\nlisten = ["{ep}"]\nrecord_dir = "{tmp_path / "rec"}"\nrotate_s = 1.0\n'
+                   f'rerun = "save:{rrd}"\n')
+    proc = Proc(["node", "--config", str(cfg)])
+    try:
+        proc.wait_line("kfbank node", timeout=60)
+        sess = open_session(connect=[ep])
+        try:
+            pub = stand_publisher(sess, STAND)
+            for i, p in enumerate(payloads):
+                pub.put(p)
+                if i % 100 == 99:  # spread over more than one rotation period
+                    threading.Event().wait(1.2)
+            st = wait_for(lambda: (s := query_json(sess, f"kfbank/{STAND}/status"))["accepted"] == 300 and s,
+                          30, "300 accepted")
+        finally:
+            sess.close()
+    finally:
+        assert proc.stop() == 0
+    files = [rrd] + sorted(rrd.parent.glob("live-*.rrd"))
+    assert len(files) >= 2 and sorted(rrd.parent.iterdir()) == sorted(files)
+    assert st["dashboard"] == {"files": [str(f) for f in files]}
+    # the rows a dashboard at 10 Hz of stand time logs, from the samples' own times
+    ticks, next_t = [], -1.0
+    for p in payloads:
+        t = json.loads(p)["t"]
+        if t >= next_t:
+            ticks.append(t)
+            next_t = t + 0.1
+    ids, rows = set(), []
+    for f in files:
+        rec_ids, blueprints, static, times, texts = _rrd(f)
+        assert len(rec_ids) == 1 and blueprints == 1, (f, rec_ids, blueprints)
+        ids.update(rec_ids)
+        assert {"/innovations", "/log_posterior", "/cusum"} <= static, (f, static)
+        rows += times.get("/log_posterior", [])
+        if times.get("/log_posterior"):  # a file with data says which model is in force
+            assert texts and texts[0] == "in force: nominal", (f, texts)
+    assert len(ids) == 1
+    assert rows == pytest.approx(ticks, abs=1e-9)
+
+
 @pytest.mark.parametrize("wait_s", [0.0, 2.5])
 def test_a_recorder_process_that_dies_is_replaced_and_nothing_is_lost(tmp_path, wait_s):
     """kill -9 of the recorder process alone, before it flushed the first samples or after:
