@@ -22,6 +22,7 @@ import zenoh
 from _common import ROOT, args, emit, row, verdict
 
 from kfbank import Turbofan
+from kfbank._samples import encode_samples
 from kfbank.sim import FUEL_VALVE, Change, simulate
 from services.zsession import open_session
 
@@ -39,9 +40,7 @@ def stream(dt: float, seconds: float, stand: str) -> list[bytes]:
     wf = 1.7
     cmd = wf * (1 + 0.01 * np.sign(np.sin(2 * np.pi * 0.7 * np.arange(K) * dt)))[:, None]
     run = simulate(engine, cmd, dt, changes=changes, actuator=FUEL_VALVE, seed=5, x0=engine.equilibrium(wf))
-    outs = [c.name for c in engine.outputs]
-    return [json.dumps({"stand": stand, "seq": k, "t": round(float(run.t[k]), 9), "u": {"Wf": float(run.u[0, k, 0])},
-                        "y": dict(zip(outs, map(float, run.y[0, k])))}).encode() for k in range(K)]
+    return [p for _seq, _t, p in encode_samples(run, stand)]
 
 
 def measure(dt: float, seconds: float, tmp: Path, rate_hz: float | None) -> dict:

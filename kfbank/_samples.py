@@ -18,7 +18,7 @@ from ._errors import KfbankError
 from .sim._truth import SimResult
 
 __all__ = ["MAX_PAYLOAD", "RejectedPayload", "Sample", "SampleArrays", "decode_sample", "decode_samples",
-           "encode_samples"]
+           "encode_rows", "encode_samples"]
 
 MAX_PAYLOAD = 64 * 1024  # bytes; a sample is about 200
 
@@ -161,18 +161,24 @@ def _decimals(res: float) -> int:
 def encode_samples(run: SimResult, stand: str, *, index: int = 0, t0: float = 0.0) -> Iterator[tuple[int, float, bytes]]:
     """Yield ``(seq, t, payload bytes)`` for run ``index`` of a simulation, values at the
     recording resolution of each channel (see ``measurement_resolution``)."""
-    y = run.y[index]
-    u = run.u[index]
-    dec_y = [_decimals(r) for r in run.y_resolution]
-    dec_u = [_decimals(r) for r in run.u_resolution]
-    yn, un = run.output_names, run.input_names
-    for k in range(len(run.t)):
-        t = round(t0 + float(run.t[k]), 9)
+    seq = range(len(run.t))
+    t = [round(t0 + float(x), 9) for x in run.t]
+    payloads = encode_rows(stand, seq, t, run.u[index], run.y[index], run.input_names, run.output_names,
+                           run.u_resolution, run.y_resolution)
+    yield from zip(seq, t, payloads)
+
+
+def encode_rows(stand: str, seq, t, u, y, input_names, output_names, u_resolution, y_resolution) -> Iterator[bytes]:
+    """Sample payloads from arrays: ``seq`` and ``t`` (n), ``u`` (n, inputs), ``y`` (n,
+    outputs), each value rounded to its channel's recording resolution."""
+    dec_u = [_decimals(r) for r in u_resolution]
+    dec_y = [_decimals(r) for r in y_resolution]
+    for k in range(len(seq)):
         payload = {
             "stand": stand,
-            "seq": k,
-            "t": t,
-            "u": {n: round(float(u[k, j]), dec_u[j]) for j, n in enumerate(un)},
-            "y": {n: round(float(y[k, j]), dec_y[j]) for j, n in enumerate(yn)},
+            "seq": int(seq[k]),
+            "t": float(t[k]),
+            "u": {n: round(float(u[k, j]), dec_u[j]) for j, n in enumerate(input_names)},
+            "y": {n: round(float(y[k, j]), dec_y[j]) for j, n in enumerate(output_names)},
         }
-        yield k, t, json.dumps(payload, separators=(",", ":")).encode()
+        yield json.dumps(payload, separators=(",", ":")).encode()
