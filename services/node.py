@@ -68,6 +68,7 @@ class Node:
         self.last_lag_s = 0.0
         self.recorder: RotatingRecorder | None = None
         self.dashboard = None
+        self.dashboard_error: str | None = None  # set when the dashboard failed; the node runs on without it
         # the sensor noise of the first NOISE_SAMPLES accepted samples against the profile in use
         self._noise_rows: list | None = []
         self.noise_check: dict | None = None
@@ -106,9 +107,9 @@ class Node:
         d = self.dashboard
         if d is None:
             return None
-        if d.files is not None:
-            return {"files": [str(p) for p in d.files.files]}
-        return {"url": d.url} if d.url else {"spec": self.cfg.rerun}
+        st = ({"files": [str(p) for p in d.files.files]} if d.files is not None else
+              {"url": d.url} if d.url else {"spec": self.cfg.rerun})
+        return {**st, "error": self.dashboard_error}
 
     def _on_status(self, query: zenoh.Query) -> None:
         query.reply(query.key_expr, json.dumps(self.status()))
@@ -151,8 +152,13 @@ class Node:
         if ev is not None:
             self.out(f"detection: t = {ev['t_detect']:.3f} s {ev['from']} -> {ev['to']} "
                      f"(onset {ev['t_onset']:.3f} s, llr {ev['llr']:.1f})")
-        if self.dashboard is not None:
-            self.dashboard.log(s, res)
+        if self.dashboard is not None and self.dashboard_error is None:
+            try:
+                self.dashboard.log(s, res)
+            except Exception as exc:  # a view: its failure (a rotation's new file, say) must not stop the node
+                self.dashboard_error = f"{type(exc).__name__}: {exc}"
+                self.out(f"warning: the dashboard stopped at t = {s.t:.3f} s ({self.dashboard_error}); "
+                         "detection and recording go on")
         now = time.monotonic()
         if now - pubs["state_t"] >= 1.0 / self.cfg.state_hz:
             pubs["state_t"] = now
@@ -243,7 +249,10 @@ class Node:
             if self.recorder:
                 self.recorder.close()
             if self.dashboard is not None:
-                self.dashboard.close()
+                try:
+                    self.dashboard.close()
+                except Exception as exc:  # the recording is closed already; say it, exit as usual
+                    self.out(f"warning: closing the dashboard: {type(exc).__name__}: {exc}")
             session.close()
         st = self.status()
         self.out(f"kfbank node {self.id}: stopped; received {st['received']}, accepted {st['accepted']}, "

@@ -299,7 +299,7 @@ def test_the_dashboard_file_rotates_with_the_recording_and_each_file_opens_on_it
         assert proc.stop() == 0
     files = [rrd] + sorted(rrd.parent.glob("live-*.rrd"))
     assert len(files) >= 2 and sorted(rrd.parent.iterdir()) == sorted(files)
-    assert st["dashboard"] == {"files": [str(f) for f in files]}
+    assert st["dashboard"] == {"files": [str(f) for f in files], "error": None}
     # the rows a dashboard at 10 Hz of stand time logs, from the samples' own times
     ticks, next_t = [], -1.0
     for p in payloads:
@@ -318,6 +318,46 @@ def test_the_dashboard_file_rotates_with_the_recording_and_each_file_opens_on_it
             assert texts and texts[0] == "in force: nominal", (f, texts)
     assert len(ids) == 1
     assert rows == pytest.approx(ticks, abs=1e-9)
+
+
+def test_a_dashboard_that_cannot_open_its_next_file_stops_and_the_node_goes_on(tmp_path):
+    """The .rrd's directory replaced by a plain file mid-run: the next rotation cannot open
+    its file. The node says so (a warning line, the status' ``dashboard.error``), stops the
+    dashboard and goes on: every sample accepted and recorded, exit 0."""
+    import shutil
+
+    payloads = [p for t, p in scenario_payloads("sensor-bias", stand=STAND)][:300]
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    dash = tmp_path / "dash"
+    cfg = tmp_path / "node.toml"
+    cfg.write_text(f'stand = "{STAND}"\nlisten = ["{ep}"]\nrecord_dir = "{tmp_path / "rec"}"\nrotate_s = 1.0\n'
+                   f'rerun = "save:{dash / "live.rrd"}"\n')
+    proc = Proc(["node", "--config", str(cfg)])
+    try:
+        proc.wait_line("kfbank node", timeout=60)
+        sess = open_session(connect=[ep])
+        try:
+            pub = stand_publisher(sess, STAND)
+            for p in payloads[:100]:
+                pub.put(p)
+            wait_for(lambda: query_json(sess, f"kfbank/{STAND}/status")["accepted"] == 100, 30, "100 accepted")
+            shutil.rmtree(dash)  # the open file goes with it (its sink writes on into the unlinked file)
+            dash.write_text("not a directory")
+            threading.Event().wait(1.2)  # past rotate_s: the next dashboard row rotates
+            for p in payloads[100:]:
+                pub.put(p)
+            st = wait_for(lambda: (s := query_json(sess, f"kfbank/{STAND}/status"))["accepted"] == 300 and s,
+                          30, "300 accepted")
+        finally:
+            sess.close()
+    finally:
+        assert proc.stop() == 0, "".join(proc.all)
+    assert st["rejected"] == 0 and st["dashboard"]["error"], st["dashboard"]
+    assert str(dash) in st["dashboard"]["error"], st["dashboard"]  # the path it could not open
+    assert any(line.startswith("warning: the dashboard stopped") for line in proc.all), proc.all
+    got = [json.dumps(s, separators=(",", ":")).encode() for f in sorted((tmp_path / "rec").glob("*.mcap"))
+           for s in read_recording(f).samples]
+    assert got == payloads
 
 
 @pytest.mark.parametrize("wait_s", [0.0, 2.5])
