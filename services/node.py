@@ -64,7 +64,7 @@ class Node:
         self._overflow_lock = threading.Lock()
         self.stop = threading.Event()
         self.t_start = time.time()
-        self.counts = {"received": 0, "accepted": 0, "rejected": 0, "overflow": 0, "published": 0}
+        self.counts = {"received": 0, "accepted": 0, "rejected": 0, "overflow": 0, "published": 0, "errors": 0}
         self.last_lag_s = 0.0
         self.recorder: RotatingRecorder | None = None
         self.dashboard = None
@@ -90,7 +90,7 @@ class Node:
         return {
             "stand": self.cfg.stand, "node": self.id, "uptime_s": round(time.time() - self.t_start, 3),
             "received": self.counts["received"], "accepted": self.counts["accepted"],
-            "rejected": self.counts["rejected"], "overflow": self.counts["overflow"],
+            "rejected": self.counts["rejected"], "overflow": self.counts["overflow"], "errors": self.counts["errors"],
             "duplicates": pc["duplicates"], "late": pc["late"], "gaps": pc["gaps"], "gap_samples": pc["gap_samples"],
             "dropouts": pc["dropouts"], "detections": pc["detections"], "queue_depth": self.q.qsize(),
             "lag_s": round(self.last_lag_s, 6), "active": self.pipe.active, "unexplained": self.pipe.unexplained,
@@ -199,7 +199,13 @@ class Node:
                 if self.stop.is_set():
                     break
                 continue
-            self._handle(recv_ns, raw, pubs)
+            try:
+                self._handle(recv_ns, raw, pubs)
+            except Exception as exc:  # a fault past the pipeline (publishing, say): count it, take the next sample
+                self.counts["errors"] += 1
+                if self.counts["errors"] == 1:
+                    self.out(f"warning: handling a sample failed ({type(exc).__name__}: {exc}); counted in "
+                             "the status' errors, the node goes on")
             if self.overflow:
                 self._drain_overflow()
         self._drain_overflow()

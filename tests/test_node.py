@@ -405,3 +405,30 @@ def test_a_recorder_process_that_dies_is_replaced_and_nothing_is_lost(tmp_path, 
     got = [json.dumps(s, separators=(",", ":")).encode() for f in files for s in read_recording(f).samples]
     assert list(dict.fromkeys(got)) == payloads  # every sample, in order (a second may be in both)
     assert read_recording(second).metadata["kfbank"]["source"] == "kfbank node"
+
+
+def test_a_fault_past_the_pipeline_is_counted_and_the_worker_takes_the_next_sample():
+    """Fault injection at the edge: a state publisher whose every put raises. The worker
+    counts each such sample in ``errors``, prints one warning, and takes every sample
+    (before, the first fault ended the worker thread)."""
+    import time as _time
+
+    from services.config import NodeConfig
+    from services.node import Node
+
+    class Failing:
+        def put(self, _payload):
+            raise RuntimeError("publisher gone")
+
+    lines = []
+    nd = Node(NodeConfig(stand=STAND), out=lines.append)
+    payloads = [p for t, p in scenario_payloads("sensor-bias", stand=STAND)][:5]
+    for p in payloads:
+        nd.q.put((_time.time_ns(), p))
+    nd.stop.set()  # the worker drains the queue, then ends
+    worker = threading.Thread(target=nd._worker, args=({"det": Failing(), "state": Failing(), "state_t": -1e9},))
+    worker.start()
+    worker.join(timeout=120)
+    assert not worker.is_alive()
+    assert nd.counts["accepted"] == 5 and nd.status()["errors"] >= 1, nd.counts
+    assert sum(line.startswith("warning: handling a sample failed") for line in lines) == 1, lines
