@@ -5,9 +5,10 @@ log-posteriors and CUSUM statistics of every hypothesis, the model in force and 
 detections as a text log. The blueprint is code (below). Live logging is decimated to
 ``rate_hz`` of stand time; the gRPC server binds 127.0.0.1 with a memory limit. A ``save:``
 file rotates like the MCAP recording, by size or age: ``live.rrd``, then ``live-001.rrd``,
-... Each file opens on its own (blueprint, series names and the model in force are
-written again at its start), and all of them are one recording: the viewer, given several,
-shows them as one.
+... All of them are one recording, which the viewer, given several, shows as one. Each
+file starts with the series names and the model in force; the blueprint (the layout) is
+in the first file only (see `RrdFiles.open`): a later file opened alone shows the
+viewer's own layout.
 """
 from __future__ import annotations
 
@@ -66,7 +67,10 @@ class RrdFiles:
         if n:
             rec.flush()  # what the old file's sink holds goes to the old file
         path.parent.mkdir(parents=True, exist_ok=True)
-        rec.save(path, default_blueprint=self.blueprint, write_footer=self.footer)
+        # the blueprint in the first file only: each save with one leaves a blueprint stream
+        # in the SDK (rerun-sdk 0.41: about 2 MiB a rotation, measured), and the viewer applies
+        # an application's blueprint to all of its recordings
+        rec.save(path, default_blueprint=self.blueprint if n == 0 else None, write_footer=self.footer)
         self.files.append(path)
         self._opened = time.monotonic()
 

@@ -273,8 +273,9 @@ def _rrd(path):
 
 def test_the_dashboard_file_rotates_with_the_recording_and_each_file_opens_on_its_own(tmp_path):
     """``rerun = "save:..."`` with ``rotate_s``: the .rrd rotates like the MCAP files. Each
-    file has the blueprint, the series names and the model in force; all are one recording;
-    together they hold every dashboard row, in order, none twice; the status names them."""
+    file has the series names and the model in force, the first the blueprint (only it: a
+    blueprint per file leaks in the SDK); all are one recording; together they hold every
+    dashboard row, in order, none twice; the status names them."""
     payloads = [p for t, p in scenario_payloads("sensor-bias", stand=STAND)][:300]
     ep = f"tcp/127.0.0.1:{free_port()}"
     rrd = tmp_path / "dash" / "live.rrd"  # a directory that does not exist yet
@@ -308,9 +309,9 @@ def test_the_dashboard_file_rotates_with_the_recording_and_each_file_opens_on_it
             ticks.append(t)
             next_t = t + 0.1
     ids, rows = set(), []
-    for f in files:
+    for i, f in enumerate(files):
         rec_ids, blueprints, static, times, texts = _rrd(f)
-        assert len(rec_ids) == 1 and blueprints == 1, (f, rec_ids, blueprints)
+        assert len(rec_ids) == 1 and blueprints == (i == 0), (f, rec_ids, blueprints)
         ids.update(rec_ids)
         assert {"/innovations", "/log_posterior", "/cusum"} <= static, (f, static)
         rows += times.get("/log_posterior", [])
