@@ -80,6 +80,13 @@ def payloads(engine, n: int, stand: str, seed: int = 7):
                                run.input_names, run.output_names, run.u_resolution, run.y_resolution)
 
 
+def late_slope(k: np.ndarray, r: np.ndarray, total: int) -> tuple[np.ndarray, float]:
+    """The readings of the last half (``LATE``) of ``total`` items (k: items done, r:
+    resident bytes) and their least-squares slope in bytes per item (NaN with fewer than 3)."""
+    late = k >= (1.0 - LATE) * total
+    return late, float(np.polyfit(k[late], r[late], 1)[0]) if late.sum() >= 3 else float("nan")
+
+
 def rss_bytes(pid: int) -> int:
     """Resident memory (VmRSS) of pid and its child processes (the node's recorder); a
     process gone meanwhile counts 0."""
@@ -150,8 +157,7 @@ def soak(engine, n: int, name: str, tmp: Path, production: bool) -> dict:
         node.stop()
     k = np.array([s[0] for s in samples], float)
     r = np.array([s[1] for s in samples], float)
-    late = k >= (1.0 - LATE) * n
-    slope = float(np.polyfit(k[late], r[late], 1)[0]) if late.sum() >= 3 else float("nan")  # bytes per sample
+    late, slope = late_slope(k, r, n)  # bytes per sample
     files = sorted((tmp / name).glob("*.mcap")) if production else []
     rrds = [f for f in [tmp / f"{name}.rrd", *sorted(tmp.glob(f"{name}-*.rrd"))] if f.exists()]
     disk = {"mcap_mb_per_stand_hour": sum(f.stat().st_size for f in files) / 1e6 / (n / PER_HOUR),
@@ -200,7 +206,7 @@ def dashboard_alone(rows: int, path: str, conn) -> None:
     conn.send(readings)
 
 
-def sdk_alone(rows: int, tmp: Path) -> dict:
+def dashboard_alone_growth(rows: int, tmp: Path) -> dict:
     """``dashboard_alone`` in a spawned process: its growth over the last half, in MiB per
     stand hour (36,000 rows at 10 Hz), the same slope as the node's."""
     ctx = mp.get_context("spawn")
@@ -219,8 +225,7 @@ def sdk_alone(rows: int, tmp: Path) -> dict:
             proc.join(timeout=5)
     k = np.array([x[0] for x in readings], float)
     r = np.array([x[1] for x in readings], float)
-    late = k >= (1.0 - LATE) * rows
-    slope = float(np.polyfit(k[late], r[late], 1)[0]) if late.sum() >= 3 else float("nan")  # bytes per row
+    late, slope = late_slope(k, r, rows)  # bytes per row
     return {"rows": rows, "rss_start_mib": float(r[0]) / 2**20, "rss_half_mib": float(r[late][0]) / 2**20,
             "rss_end_mib": float(r[-1]) / 2**20, "growth_mib_per_stand_hour": slope * 36_000 / 2**20,
             "seconds": time.monotonic() - t0}
@@ -236,7 +241,7 @@ def main():
     with tempfile.TemporaryDirectory(prefix="kfbank-soak-") as d:
         prod = soak(engine, n, "stand", Path(d), True)
         bare = soak(engine, nb, "bare", Path(d), False)
-        alone = sdk_alone(int(round(n * DT * 10.0)), Path(d))
+        alone = dashboard_alone_growth(int(round(n * DT * 10.0)), Path(d))
     print(f"  {'figure':<44} {'kfbank':>22}   {'peer':<26} verdict")
     row("resident memory half-way", f"{prod['rss_half_mib']:.1f} MiB", f"bare node {bare['rss_half_mib']:.1f} MiB", "")
     row("resident memory at 10/25/50/62/75/88/100 %", " ".join(f"{v:.0f}" for v in prod["rss_at_mib"]) + " MiB",
