@@ -222,11 +222,14 @@ def test_kill_9_node_and_recorder_then_recover_gets_every_flushed_sample_back(tm
     assert rec.metadata["kfbank"]["source"] == "kfbank node"
 
 
-def test_recording_rotates_and_loses_nothing_across_files(tmp_path):
-    payloads = [p for t, p in scenario_payloads("sensor-bias", stand=STAND)][:300]
+def _rotating_node(tmp_path, payloads, extra: str = "") -> dict:
+    """A node recording to tmp_path/rec with ``rotate_s = 1`` (and the TOML lines ``extra``)
+    takes ``payloads``, 100 at a time 1.2 s apart (over more than one rotation period);
+    its status once it has accepted them all. The node has stopped cleanly."""
     ep = f"tcp/127.0.0.1:{free_port()}"
     cfg = tmp_path / "node.toml"
-    cfg.write_text(f'stand = "{STAND}"\nlisten = ["{ep}"]\nrecord_dir = "{tmp_path / "rec"}"\nrotate_s = 1.0\n')
+    cfg.write_text(f'stand = "{STAND}"\nlisten = ["{ep}"]\nrecord_dir = "{tmp_path / "rec"}"\nrotate_s = 1.0\n'
+                   + extra)
     proc = Proc(["node", "--config", str(cfg)])
     try:
         proc.wait_line("kfbank node", timeout=60)
@@ -235,13 +238,19 @@ def test_recording_rotates_and_loses_nothing_across_files(tmp_path):
             pub = stand_publisher(sess, STAND)
             for i, p in enumerate(payloads):
                 pub.put(p)
-                if i % 100 == 99:  # spread over more than one rotation period
+                if i % 100 == 99:
                     threading.Event().wait(1.2)
-            wait_for(lambda: query_json(sess, f"kfbank/{STAND}/status")["accepted"] == 300, 30, "300 accepted")
+            return wait_for(lambda: (s := query_json(sess, f"kfbank/{STAND}/status"))["accepted"] == len(payloads)
+                            and s, 30, f"{len(payloads)} accepted")
         finally:
             sess.close()
     finally:
         assert proc.stop() == 0
+
+
+def test_recording_rotates_and_loses_nothing_across_files(tmp_path):
+    payloads = [p for t, p in scenario_payloads("sensor-bias", stand=STAND)][:300]
+    _rotating_node(tmp_path, payloads)
     files = sorted((tmp_path / "rec").glob("*.mcap"))
     assert len(files) >= 2
     got = [json.dumps(s, separators=(",", ":")).encode() for f in files for s in read_recording(f).samples]
@@ -277,27 +286,8 @@ def test_the_dashboard_file_rotates_with_the_recording_and_each_file_opens_on_it
     blueprint per file leaks in the SDK); all are one recording; together they hold every
     dashboard row, in order, none twice; the status names them."""
     payloads = [p for t, p in scenario_payloads("sensor-bias", stand=STAND)][:300]
-    ep = f"tcp/127.0.0.1:{free_port()}"
     rrd = tmp_path / "dash" / "live.rrd"  # a directory that does not exist yet
-    cfg = tmp_path / "node.toml"
-    cfg.write_text(f'stand = "{STAND}"\nlisten = ["{ep}"]\nrecord_dir = "{tmp_path / "rec"}"\nrotate_s = 1.0\n'
-                   f'rerun = "save:{rrd}"\n')
-    proc = Proc(["node", "--config", str(cfg)])
-    try:
-        proc.wait_line("kfbank node", timeout=60)
-        sess = open_session(connect=[ep])
-        try:
-            pub = stand_publisher(sess, STAND)
-            for i, p in enumerate(payloads):
-                pub.put(p)
-                if i % 100 == 99:  # spread over more than one rotation period
-                    threading.Event().wait(1.2)
-            st = wait_for(lambda: (s := query_json(sess, f"kfbank/{STAND}/status"))["accepted"] == 300 and s,
-                          30, "300 accepted")
-        finally:
-            sess.close()
-    finally:
-        assert proc.stop() == 0
+    st = _rotating_node(tmp_path, payloads, f'rerun = "save:{rrd}"\n')
     files = [rrd] + sorted(rrd.parent.glob("live-*.rrd"))
     assert len(files) >= 2 and sorted(rrd.parent.iterdir()) == sorted(files)
     assert st["dashboard"] == {"files": [str(f) for f in files], "error": None}
