@@ -423,3 +423,19 @@ def test_a_fault_past_the_pipeline_is_counted_and_the_worker_takes_the_next_samp
     assert not worker.is_alive()
     assert nd.counts["accepted"] == 5 and nd.status()["errors"] >= 1, nd.counts
     assert sum(line.startswith("warning: handling a sample failed") for line in lines) == 1, lines
+
+
+def test_the_cli_docs_table_names_every_status_key_and_no_other():
+    """docs/cli.md's status table against the keys a node's status has."""
+    import re
+
+    from nodeutil import ROOT
+    from services.config import NodeConfig
+    from services.node import Node
+
+    keys = set(Node(NodeConfig(stand=STAND), out=lambda *_: None).status())
+    doc = (ROOT / "docs" / "cli.md").read_text()
+    table = doc[doc.index("The status (one JSON object)"):doc.index("## `kfbank teststand")]
+    cells = re.findall(r"^\| ([^|]+) \|", table, re.M)
+    documented = {k.strip().strip("`") for cell in cells[1:] for k in cell.split(",")}  # past the header
+    assert documented == keys, (keys - documented, documented - keys)
