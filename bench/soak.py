@@ -47,6 +47,7 @@ RATE = 1000.0  # samples/s published (15 times real time at 67 Hz; the dashboard
 PER_HOUR = 3600.0 / DT  # samples in a stand hour at 67 Hz
 PERIOD = 100  # samples of the square-wave excitation's period (1.5 s)
 ROWS_PER_S = RATE * DT * 10.0  # dashboard rows a second of wall time in the node (10 Hz of stand time)
+SHARES = (0.1, 0.25, 0.5, 0.625, 0.75, 0.875, 1.0)  # of the samples published: where readings are printed
 LATE = 0.5  # the growth is the slope over the last half of the stream
 TARGET_MIB_PER_H = 1.0
 
@@ -88,17 +89,19 @@ def late_slope(k: np.ndarray, r: np.ndarray, total: int) -> tuple[np.ndarray, fl
 
 
 def rss_bytes(pid: int) -> int:
-    """Resident memory (VmRSS) of pid and its child processes (the node's recorder); a
-    process gone meanwhile counts 0."""
-    total = 0
-    for p in [pid, *children(pid)]:
-        try:
-            for line in Path(f"/proc/{p}/status").read_text().splitlines():
-                if line.startswith("VmRSS:"):
-                    total += int(line.split()[1]) * 1024
-        except (OSError, ValueError):
-            pass
-    return total
+    """Resident memory (VmRSS) of process pid; a process gone meanwhile counts 0."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError):
+        pass
+    return 0
+
+
+def rss_split(pid: int) -> tuple[int, int]:
+    """Resident memory of pid itself and of its child processes (the node's recorder)."""
+    return rss_bytes(pid), sum(rss_bytes(c) for c in children(pid))
 
 
 STAND = "soak"
@@ -112,13 +115,13 @@ def soak(engine, n: int, name: str, tmp: Path, production: bool) -> dict:
         text += f'record_dir = "{tmp / name}"\nrotate_mb = 8.0\nrerun = "save:{tmp / name}.rrd"\n'
     cfg.write_text(text)
     node = Proc(["node", "--config", str(cfg)])
-    samples: list[tuple[int, int]] = []  # (samples published, resident bytes)
+    samples: list[tuple[int, int, int]] = []  # (samples published, resident bytes: node, its children)
     sent = [0]
     stop = threading.Event()
 
     def sampler():
         while not stop.is_set():
-            samples.append((sent[0], rss_bytes(node.p.pid)))
+            samples.append((sent[0], *rss_split(node.p.pid)))
             stop.wait(0.25)
 
     try:
@@ -156,16 +159,20 @@ def soak(engine, n: int, name: str, tmp: Path, production: bool) -> dict:
     finally:
         node.stop()
     k = np.array([s[0] for s in samples], float)
-    r = np.array([s[1] for s in samples], float)
+    own = np.array([s[1] for s in samples], float)
+    kids = np.array([s[2] for s in samples], float)
+    r = own + kids
     late, slope = late_slope(k, r, n)  # bytes per sample
     files = sorted((tmp / name).glob("*.mcap")) if production else []
     rrds = [f for f in [tmp / f"{name}.rrd", *sorted(tmp.glob(f"{name}-*.rrd"))] if f.exists()]
     disk = {"mcap_mb_per_stand_hour": sum(f.stat().st_size for f in files) / 1e6 / (n / PER_HOUR),
             "rrd_mb_per_stand_hour": sum(f.stat().st_size for f in rrds) / 1e6 / (n / PER_HOUR)}
-    at = [float(r[min(np.searchsorted(k, q * n), len(k) - 1)]) / 2**20
-          for q in (0.1, 0.25, 0.5, 0.625, 0.75, 0.875, 1.0)]  # the readings at these shares of the samples
+    idx = [min(int(np.searchsorted(k, q * n)), len(k) - 1) for q in SHARES]  # the readings at these shares
+    at = [float(r[i]) / 2**20 for i in idx]
     return {"stand_hours": n / PER_HOUR, "rss_half_mib": float(r[late][0]) / 2**20, "rss_at_mib": at,
             "rss_end_mib": float(r[-1]) / 2**20,
+            "rss_at_own_mib": [float(own[i]) / 2**20 for i in idx] + [float(own[-1]) / 2**20],
+            "rss_at_children_mib": [float(kids[i]) / 2**20 for i in idx] + [float(kids[-1]) / 2**20],
             "rss_max_mib": float(r.max()) / 2**20, "growth_mib_per_stand_hour": slope * PER_HOUR / 2**20,
             "readings": int(late.sum()), "detections": status.get("detections"), "files": len(files),
             "rrd_files": len(rrds),
@@ -247,6 +254,10 @@ def main():
     row("resident memory at 10/25/50/62/75/88/100 %", " ".join(f"{v:.0f}" for v in prod["rss_at_mib"]) + " MiB",
         "bare " + " ".join(f"{v:.0f}" for v in bare["rss_at_mib"]), "")
     row("resident memory at the end", f"{prod['rss_end_mib']:.1f} MiB", f"bare node {bare['rss_end_mib']:.1f} MiB", "")
+    row("  of it the node's process, the same shares", " ".join(f"{v:.0f}" for v in prod["rss_at_own_mib"][:-1]),
+        f"at the end {prod['rss_at_own_mib'][-1]:.1f} MiB", "")
+    row("  its recorder process", " ".join(f"{v:.0f}" for v in prod["rss_at_children_mib"][:-1]),
+        f"at the end {prod['rss_at_children_mib'][-1]:.1f} MiB", "")
     row("growth over the last half", f"{prod['growth_mib_per_stand_hour']:+.2f} MiB/stand h",
         f"bare node {bare['growth_mib_per_stand_hour']:+.2f}; <= {TARGET_MIB_PER_H}",
         "(quick: no verdict)" if a.quick else verdict(prod["growth_mib_per_stand_hour"], TARGET_MIB_PER_H, False))
