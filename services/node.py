@@ -142,8 +142,11 @@ class Node:
         ev = None
         if res.detection is not None:  # publish first: nothing else waits in front of it
             ev = res.detection.to_dict()
-            pubs["det"].put(json.dumps(ev))
-            self.counts["published"] += 1
+            try:
+                pubs["det"].put(json.dumps(ev))
+                self.counts["published"] += 1
+            except Exception as exc:  # still recorded below, on /detections
+                self._fault(exc)
         if self.recorder:
             self.recorder.write("/samples", raw, t=s.t, log_time_ns=recv_ns)
             self.recorder.write("/bank", res.record, t=s.t, log_time_ns=recv_ns)
@@ -191,6 +194,13 @@ class Node:
         for recv_ns, raw in items:
             self._reject(recv_ns, raw, "queue overflow: node could not keep up")
 
+    def _fault(self, exc: Exception) -> None:
+        """A fault past the pipeline: counted in the status' ``errors``, the first printed."""
+        self.counts["errors"] += 1
+        if self.counts["errors"] == 1:
+            self.out(f"warning: handling a sample failed ({type(exc).__name__}: {exc}); counted in "
+                     "the status' errors, the node goes on")
+
     def _worker(self, pubs) -> None:
         while True:
             try:
@@ -201,11 +211,8 @@ class Node:
                 continue
             try:
                 self._handle(recv_ns, raw, pubs)
-            except Exception as exc:  # a fault past the pipeline (publishing, say): count it, take the next sample
-                self.counts["errors"] += 1
-                if self.counts["errors"] == 1:
-                    self.out(f"warning: handling a sample failed ({type(exc).__name__}: {exc}); counted in "
-                             "the status' errors, the node goes on")
+            except Exception as exc:  # a fault past the pipeline (publishing the state, say): take the next sample
+                self._fault(exc)
             if self.overflow:
                 self._drain_overflow()
         self._drain_overflow()

@@ -399,9 +399,10 @@ def test_a_recorder_process_that_dies_is_replaced_and_nothing_is_lost(tmp_path, 
 
 
 def test_a_fault_past_the_pipeline_is_counted_and_the_worker_takes_the_next_sample():
-    """Fault injection at the edge: a state publisher whose every put raises. The worker
-    counts each such sample in ``errors``, prints one warning, and takes every sample
-    (before, the first fault ended the worker thread)."""
+    """Fault injection at the edge: detection and state publishers whose every put raises.
+    The worker counts each fault in ``errors``, prints one warning, and takes every sample
+    of the run, its detections included (before, the first fault ended the worker
+    thread)."""
     import time as _time
 
     from services.config import NodeConfig
@@ -413,7 +414,7 @@ def test_a_fault_past_the_pipeline_is_counted_and_the_worker_takes_the_next_samp
 
     lines = []
     nd = Node(NodeConfig(stand=STAND), out=lines.append)
-    payloads = [p for t, p in scenario_payloads("sensor-bias", stand=STAND)][:5]
+    payloads = [p for t, p in scenario_payloads("sensor-bias", stand=STAND)]
     for p in payloads:
         nd.q.put((_time.time_ns(), p))
     nd.stop.set()  # the worker drains the queue, then ends
@@ -421,7 +422,9 @@ def test_a_fault_past_the_pipeline_is_counted_and_the_worker_takes_the_next_samp
     worker.start()
     worker.join(timeout=120)
     assert not worker.is_alive()
-    assert nd.counts["accepted"] == 5 and nd.status()["errors"] >= 1, nd.counts
+    st = nd.status()
+    assert st["accepted"] == len(payloads) and st["detections"] >= 1 and nd.counts["published"] == 0, st
+    assert st["errors"] >= st["detections"] + 1, st  # each detection's publication, and the state's
     assert sum(line.startswith("warning: handling a sample failed") for line in lines) == 1, lines
 
 
