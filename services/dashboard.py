@@ -27,6 +27,8 @@ import rerun.blueprint as rrb
 
 from kfbank import ConfigError
 
+from ._rotation import rotation_due
+
 __all__ = ["Dashboard", "RrdFiles", "blueprint"]
 
 SERVER_MEMORY_LIMIT = "512MiB"
@@ -75,14 +77,7 @@ class RrdFiles:
         self._opened = time.monotonic()
 
     def due(self) -> bool:
-        if self.rotate_s is not None and time.monotonic() - self._opened >= self.rotate_s:
-            return True
-        if self.rotate_bytes is not None:
-            try:
-                return self.files[-1].stat().st_size >= self.rotate_bytes
-            except OSError:  # not created yet by the sink's thread
-                return False
-        return False
+        return rotation_due(self.files[-1], self._opened, rotate_bytes=self.rotate_bytes, rotate_s=self.rotate_s)
 
 
 class Dashboard:

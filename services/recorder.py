@@ -40,6 +40,7 @@ import time
 from collections import deque
 from pathlib import Path
 
+from ._rotation import rotation_due
 from .recording import McapRecorder, RecordingError, encode_record, time_ns_of
 
 __all__ = ["CONFIG", "TOPICS", "RotatingRecorder", "Rotator"]
@@ -283,7 +284,7 @@ class Rotator:
         if now - self._flushed >= 1.0:
             self._rec.flush()
             self._flushed = now
-            if now - self._opened >= self.rotate_s or self.files[-1].stat().st_size >= self.rotate_bytes:
+            if rotation_due(self.files[-1], self._opened, rotate_bytes=self.rotate_bytes, rotate_s=self.rotate_s):
                 self._rec.close()
                 self._open()
             self.on_flush(self.written)

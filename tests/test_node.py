@@ -222,10 +222,12 @@ def test_kill_9_node_and_recorder_then_recover_gets_every_flushed_sample_back(tm
     assert rec.metadata["kfbank"]["source"] == "kfbank node"
 
 
-def _rotating_node(tmp_path, payloads, extra: str = "") -> dict:
+def _rotating_node(tmp_path, payloads, extra: str = "", after_first=None) -> tuple[dict, list[str]]:
     """A node recording to tmp_path/rec with ``rotate_s = 1`` (and the TOML lines ``extra``)
     takes ``payloads``, 100 at a time 1.2 s apart (over more than one rotation period);
-    its status once it has accepted them all. The node has stopped cleanly."""
+    ``after_first()``, if given, runs once the node has accepted the first 100. Returns its
+    status once it has accepted them all, and its output lines. The node has stopped
+    cleanly."""
     ep = f"tcp/127.0.0.1:{free_port()}"
     cfg = tmp_path / "node.toml"
     cfg.write_text(f'stand = "{STAND}"\nlisten = ["{ep}"]\nrecord_dir = "{tmp_path / "rec"}"\nrotate_s = 1.0\n'
@@ -238,14 +240,19 @@ def _rotating_node(tmp_path, payloads, extra: str = "") -> dict:
             pub = stand_publisher(sess, STAND)
             for i, p in enumerate(payloads):
                 pub.put(p)
+                if i == 99 and after_first is not None:
+                    wait_for(lambda: query_json(sess, f"kfbank/{STAND}/status")["accepted"] == 100, 30,
+                             "100 accepted")
+                    after_first()
                 if i % 100 == 99:
                     threading.Event().wait(1.2)
-            return wait_for(lambda: (s := query_json(sess, f"kfbank/{STAND}/status"))["accepted"] == len(payloads)
-                            and s, 30, f"{len(payloads)} accepted")
+            st = wait_for(lambda: (s := query_json(sess, f"kfbank/{STAND}/status"))["accepted"] == len(payloads)
+                          and s, 30, f"{len(payloads)} accepted")
         finally:
             sess.close()
     finally:
-        assert proc.stop() == 0
+        assert proc.stop() == 0, "".join(proc.all)
+    return st, list(proc.all)
 
 
 def test_recording_rotates_and_loses_nothing_across_files(tmp_path):
@@ -287,7 +294,7 @@ def test_the_dashboard_file_rotates_with_the_recording_and_each_file_opens_on_it
     dashboard row, in order, none twice; the status names them."""
     payloads = [p for t, p in scenario_payloads("sensor-bias", stand=STAND)][:300]
     rrd = tmp_path / "dash" / "live.rrd"  # a directory that does not exist yet
-    st = _rotating_node(tmp_path, payloads, f'rerun = "save:{rrd}"\n')
+    st, _ = _rotating_node(tmp_path, payloads, f'rerun = "save:{rrd}"\n')
     files = [rrd] + sorted(rrd.parent.glob("live-*.rrd"))
     assert len(files) >= 2 and sorted(rrd.parent.iterdir()) == sorted(files)
     assert st["dashboard"] == {"files": [str(f) for f in files], "error": None}
@@ -318,34 +325,16 @@ def test_a_dashboard_that_cannot_open_its_next_file_stops_and_the_node_goes_on(t
     import shutil
 
     payloads = [p for t, p in scenario_payloads("sensor-bias", stand=STAND)][:300]
-    ep = f"tcp/127.0.0.1:{free_port()}"
     dash = tmp_path / "dash"
-    cfg = tmp_path / "node.toml"
-    cfg.write_text(f'stand = "{STAND}"\nlisten = ["{ep}"]\nrecord_dir = "{tmp_path / "rec"}"\nrotate_s = 1.0\n'
-                   f'rerun = "save:{dash / "live.rrd"}"\n')
-    proc = Proc(["node", "--config", str(cfg)])
-    try:
-        proc.wait_line("kfbank node", timeout=60)
-        sess = open_session(connect=[ep])
-        try:
-            pub = stand_publisher(sess, STAND)
-            for p in payloads[:100]:
-                pub.put(p)
-            wait_for(lambda: query_json(sess, f"kfbank/{STAND}/status")["accepted"] == 100, 30, "100 accepted")
-            shutil.rmtree(dash)  # the open file goes with it (its sink writes on into the unlinked file)
-            dash.write_text("not a directory")
-            threading.Event().wait(1.2)  # past rotate_s: the next dashboard row rotates
-            for p in payloads[100:]:
-                pub.put(p)
-            st = wait_for(lambda: (s := query_json(sess, f"kfbank/{STAND}/status"))["accepted"] == 300 and s,
-                          30, "300 accepted")
-        finally:
-            sess.close()
-    finally:
-        assert proc.stop() == 0, "".join(proc.all)
+
+    def break_the_directory():
+        shutil.rmtree(dash)  # the open file goes with it (its sink writes on into the unlinked file)
+        dash.write_text("not a directory")  # past rotate_s (the next 1.2 s): the next row rotates
+
+    st, lines = _rotating_node(tmp_path, payloads, f'rerun = "save:{dash / "live.rrd"}"\n', break_the_directory)
     assert st["rejected"] == 0 and st["dashboard"]["error"], st["dashboard"]
     assert str(dash) in st["dashboard"]["error"], st["dashboard"]  # the path it could not open
-    assert any(line.startswith("warning: the dashboard stopped") for line in proc.all), proc.all
+    assert any(line.startswith("warning: the dashboard stopped") for line in lines), lines
     got = [json.dumps(s, separators=(",", ":")).encode() for f in sorted((tmp_path / "rec").glob("*.mcap"))
            for s in read_recording(f).samples]
     assert got == payloads
