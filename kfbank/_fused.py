@@ -41,16 +41,20 @@ _PROC, _DUP, _LATE, _GAPS, _GAPN, _DROP, _RESTART, _DET = range(1, 9)
 
 
 @njit(cache=True, nogil=True)
-def resync_rows(g, zrun, c, base, resync_after, resync, sel):
+def resync_rows(g, zrun, c, base, resync_after, below, signature, qq, dyn, resync, sel):
     """The resync rule, after the detector's step (the compiled loop and ``Pipeline``'s step
-    path both call it): zrun (M,) counts the samples each row's CUSUM g has stayed at 0;
-    with ``resync``, sel (M,) is set to the rows to restart from the model in force c,
-    those whose count has reached resync_after, not c itself, and not the base model while
-    another is in force (the detector sizes that one from the base filter's own
-    trajectory). Returns whether any row is selected."""
+    path both call it): zrun (M,) counts the samples each row has been quiet: its CUSUM g
+    at 0, or, for a row whose dynamics differ from the model in force's (dyn (M,): the
+    dynamics classes), below ``below`` nats while its signature this sample (qq (M,), the
+    detector's lle[2]) is at least ``signature``: its filter predicts unlike the model in
+    force and the data have not followed it. With ``resync``, sel (M,) is set to the rows
+    to restart from the model in force c, those whose count has reached resync_after, not
+    c itself, and not the base model while another is in force (the detector sizes that
+    one from the base filter's own trajectory). Returns whether any row is selected."""
     any_ = False
     for q in range(g.shape[0]):
-        zrun[q] = zrun[q] + 1 if g[q] == 0.0 else 0
+        quiet = g[q] == 0.0 or (g[q] < below and qq[q] >= signature and dyn[q] != dyn[c])
+        zrun[q] = zrun[q] + 1 if quiet else 0
         sel[q] = resync and q != c and zrun[q] >= resync_after and (q != base or c == base)
         any_ = any_ or sel[q]
     return any_
@@ -61,13 +65,13 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
               x, band, u_prev, params, dt, mean_hold, width, hyst,
               slot_of, b_lo, K, W, logdet, sd, pidx, pms,
               di, df, g, onset, post, G, e, e_on, sz, prm,
-              ctr, resync, resync_after, max_gap, dyn, zrun, rok,
+              ctr, resync, resync_after, resync_below, resync_signature, max_gap, dyn, zrun, rok,
               keep, r_ll, r_nis, r_z, r_g, r_post, r_f, r_act, status, ev, need):
     """Samples k0 .. len(seqs) - 1; dyn (M,): the rows' dynamics classes (rows of a
-    class advance alike from the same state and input); zrun (M,): samples each row's
-    CUSUM has stayed at 0 (a row is resynced once that reaches resync_after); rok (M,): the
-    rows that may be re-centred in force (``recentre_due``). Returns (k, code): DONE
-    (k = len), MISS at sample k (need = [pattern, band of every filter]), EVENT after
+    class advance alike from the same state and input); zrun (M,): samples each row
+    has been quiet (``resync_rows``; a row is resynced once that reaches resync_after);
+    rok (M,): the rows that may be re-centred in force (``recentre_due``). Returns
+    (k, code): DONE (k = len), MISS at sample k (need = [pattern, band of every filter]), EVENT after
     sample k - 1 (ev filled), RECENTRE after sample k - 1 (ev[0] the factor),
     RESTART at sample k. State arrays are updated in place; ev (4,) = the detector's
     event [from, onset, llr] and the declared code."""
@@ -89,7 +93,7 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
     sig = np.empty(M)
     xn = np.empty((M, n))  # cg_rows' x_out: not written (want_x False; the states are updated after the detector)
     ll = np.empty(M)
-    lle = np.empty((2, M))
+    lle = np.zeros((3, M))
     nis = np.empty(M)
     wf = np.empty((M, m))
     z = np.empty((1, m))  # cg_rows' z_full: not written (want_z False; z_row normalizes the in-force row)
@@ -218,7 +222,7 @@ def run_block(tb, scheduled, seqs, ts, U, Y, k0,
         c = di[ACTIVE]
         # the filters' updated states, except those restarted from the model in force
         # (the resync rule selects them from the detector's statistics): theirs is its
-        resync_rows(g, zrun, c, base, resync_after, resync, sel)
+        resync_rows(g, zrun, c, base, resync_after, resync_below, resync_signature, lle[2], dyn, resync, sel)
         for q in range(M):
             if not sel[q]:
                 if present == 0:

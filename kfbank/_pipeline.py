@@ -47,11 +47,19 @@ __all__ = ["Block", "Pipeline", "PipelineConfig", "PipelineResult"]
 SIZABLE = {"sensor_bias": (0.05, 20.0), "health": (0.25, 5.0), "input_bias": (0.2, 5.0)}
 SENTINEL_RANGE = (1.0, 20.0)  # the model's sentinels (changes outside the bank): from their own size up
 MAX_GAP = 10_000  # samples predicted across at most; a longer gap restarts the filters
-# an alternative is restarted from the model in force once its CUSUM has stayed at 0 for
-# this many samples in a row (see Pipeline._resync; at 1, a restart by noise one sample after
-# an HPC efficiency change misaligned its filter, and 2 of 30 such changes at 1.25 lbm/s
-# were isolated as the HPT's; at 2: 0 of 30)
+# an alternative is restarted from the model in force once it has been quiet for this many
+# samples in a row (see Pipeline._resync; at 1, a restart by noise one sample after an HPC
+# efficiency change misaligned its filter, and 2 of 30 such changes at 1.25 lbm/s were
+# isolated as the HPT's; at 2: 0 of 30). Quiet: its CUSUM at 0, or below RESYNC_BELOW nats
+# while its signature (the squared norm of the difference of its whitened innovations and
+# the model in force's) is at least RESYNC_SIGNATURE: noise that kept a CUSUM a few tenths
+# above 0 just before a change left its filter carrying its change from a few samples too
+# early, and for a large change (fan efficiency -4 to -8 %, 400 to 850 rpm/s on N1) that
+# cost more evidence than the look-alike's misfit: the LPT's efficiency was declared at
+# 0.2 s, then "unexplained" (6 of 12 such changes on the independent stand; docs/method.md)
 RESYNC_AFTER = 2
+RESYNC_BELOW = 1.0
+RESYNC_SIGNATURE = 4.0
 STATUS = {F.S_PROCESSED: "processed", F.S_DUPLICATE: "duplicate", F.S_LATE: "late", F.S_STARTED: "processed"}
 
 
@@ -154,7 +162,8 @@ class Pipeline:
         self._ctr[F.C_LAST] = -1
         self._ev = np.zeros(4)
         self._need = np.zeros(1 + self.bank.M, np.int64)
-        self._zrun = np.full(self.bank.M, RESYNC_AFTER, np.int64)  # samples each CUSUM has stayed at 0
+        self._zrun = np.full(self.bank.M, RESYNC_AFTER, np.int64)  # samples each row has been quiet (resync_rows)
+        self._lle = np.zeros((3, self.bank.M))  # the detector's work space (its signatures: _resync)
         self._sel = np.zeros(self.bank.M, bool)  # the rows the step path restarts (``_resync``)
         self._solved_in_stream = 0  # gain-table entries the compiled loop stopped for (see ``gains``)
         # re-centring the model in force at its size estimate (``_recentre``): the rows that
@@ -336,8 +345,8 @@ class Pipeline:
             self._tb, self.bank._scheduled, blk.seq, blk.t, blk.U, blk.Y, k,
             bs.x, bs.band, bs.u, self.bank.params, self.bank.dt, self.bank._mean_hold, cfg.band_width, cfg.hysteresis,
             tab.slot_of, tab.b_lo, tab.K, tab.W, tab.logdet, tab.sd, tab.pidx, tab.pms,
-            *self._det, self._prm, self._ctr, self.config.resync, RESYNC_AFTER, MAX_GAP, self._dyn, self._zrun,
-            self._rok, keep, blk.ll, blk.nis, blk.z, blk.g, blk.post, blk.f, blk.act, blk.status, self._ev,
+            *self._det, self._prm, self._ctr, self.config.resync, RESYNC_AFTER, RESYNC_BELOW, RESYNC_SIGNATURE,
+            MAX_GAP, self._dyn, self._zrun, self._rok, keep, blk.ll, blk.nis, blk.z, blk.g, blk.post, blk.f, blk.act, blk.status, self._ev,
             self._need)
         if keep and k > k0:  # the scale records in the hypotheses' sizes (the loop's are the filters')
             blk.f[k0:k, 0] *= self._mult[blk.act[k0:k, 0]]
@@ -376,7 +385,7 @@ class Pipeline:
         c, base = int(self._det[0][DK.ACTIVE]), int(self._prm[DK.P_BASE])
         bs, out = self.bank.step(bs, u, y, mask, follow=(base, c) if c != base else None)
         code = DK.detector_advance(*self._det, out.ll, np.ascontiguousarray(out.w), out.logdet, float(blk.t[k]),
-                                   self._prm, self._ev)
+                                   self._prm, self._ev, self._lle)
         bs = self._resync(bs)
         self._bs = bs
         self._ctr[F.C_LAST] = s
@@ -436,19 +445,20 @@ class Pipeline:
         hypothesizes a change from now on, so it starts where the in-force filter is,
         instead of from the biased estimate its wrong model carried so far (which would
         make it lose evidence to a static look-alike for a spool time constant after a
-        real change). Once the CUSUM has stayed at 0 for ``RESYNC_AFTER`` samples: a restart
-        by noise just after a change would otherwise throw away the alignment of the true
-        hypothesis' filter with it. Not the base model while another one is in force: the detector sizes
-        the model in force from the difference of its innovations and the base filter's
-        (``detect._cusum``), which holds for the base filter's own trajectory; a base filter
+        real change). Once it has been quiet (its CUSUM at 0, or below ``RESYNC_BELOW`` while
+        its filter predicts unlike the in-force one: ``_fused.resync_rows``) for
+        ``RESYNC_AFTER`` samples: a restart by noise just after a change would otherwise
+        throw away the alignment of the true hypothesis' filter with it. Not the base model
+        while another one is in force: the detector sizes the model in force from the
+        difference of its innovations and the base filter's (``detect._cusum``), which holds for the base filter's own trajectory; a base filter
         restarted from the in-force estimate every sample would make a health change of
         another size than its hypothesis' look unexplained. The rule is ``_fused.resync_rows``,
-        which the compiled loop calls too; it also counts each CUSUM's samples at 0, so this
+        which the compiled loop calls too; it also counts each row's quiet samples, so this
         runs after every step, with resync on or off."""
         c = int(self._det[0][DK.ACTIVE])
         sel = self._sel
         if not F.resync_rows(self._det[2], self._zrun, c, int(self._prm[DK.P_BASE]), RESYNC_AFTER,
-                             self.config.resync, sel):
+                             RESYNC_BELOW, RESYNC_SIGNATURE, self._lle[2], self._dyn, self.config.resync, sel):
             return st
         x = st.x.copy()
         x[sel] = st.x[c]

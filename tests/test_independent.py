@@ -139,6 +139,34 @@ def test_each_independent_change_is_declared_once_with_the_right_hypothesis(tmp_
     assert 0.0 <= d["t_detect"] - t_on < 1.5 and abs(d["t_onset"] - t_on) < 0.5, d
 
 
+def test_a_large_fan_efficiency_change_is_not_taken_for_the_lpts(monkeypatch):
+    """Fan efficiency -6 and -5 % (3 and 2.5 times the bank's -2 %), whose N1 direction the
+    LPT's efficiency shares. Before each change noise held the fan alternative's CUSUM a
+    few tenths above 0 for three samples, so its filter carried the fan's change from
+    three samples too early; at 600 rpm/s on N1 that cost more evidence than the LPT's
+    misfit, and the LPT's efficiency was declared after 0.2 s, then "unexplained". A row
+    below RESYNC_BELOW nats whose filter predicts unlike the model in force (its
+    signature at least RESYNC_SIGNATURE) is restarted too: the fan's, once, in the
+    compiled loop and the step path alike."""
+    import kfbank._pipeline as P
+    from kfbank import Turbofan
+
+    eng = Turbofan()
+
+    def declared(change, seed, fused=True):
+        us, ys = stand_run(75.0, DT, seed=seed, change=change)
+        k = np.arange(len(us))
+        blk = P.Pipeline(eng, eng.default_hypotheses(), fused=fused).run(k, k * DT, us[:, None], ys)
+        return [(d.to, round(d.t_detect - change[3], 3)) for _, d in blk.detections]
+
+    six, five = (("health", "fan_eta", -6.0, 37.87), 759494), (("health", "fan_eta", -5.0, 41.3), 11)
+    for change, seed, fused in ((*six, True), (*six, False), (*five, True)):
+        got = declared(change, seed, fused)
+        assert [to for to, _ in got] == ["health:fan_eta:-2%"] and 0 < got[0][1] < 1.0, (change, fused, got)
+    monkeypatch.setattr(P, "RESYNC_BELOW", 0.0)  # restarted at 0 only: the case the rule is for
+    assert declared(*six)[0][0] == "health:lpt_eta:-2%"
+
+
 def test_replay_reports_how_often_the_model_in_force_was_recentred(tmp_path):
     """`kfbank replay --report`: a -6 % HPC flow change, three times the bank's -2 %, is
     declared once as that hypothesis, and the report's metrics count the re-centring of

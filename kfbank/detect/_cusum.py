@@ -294,7 +294,7 @@ class Detector:
         packed = self.pack(state)
         ev = np.zeros(3)
         code = _k.detector_advance(*packed, np.asarray(ll, float), np.ascontiguousarray(w, dtype=float),
-                                   np.asarray(logdet, float), float(t), self.params(), ev)
+                                   np.asarray(logdet, float), float(t), self.params(), ev, np.zeros((3, self.M)))
         new = self.unpack(packed)
         if code == _k.NONE:
             return new, None

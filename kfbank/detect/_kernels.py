@@ -40,23 +40,24 @@ BG_T = 3.0  # the background size estimate's t-statistic that moves an alternati
 
 
 @njit(cache=True, error_model="numpy")
-def detector_advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, logdet, t, prm, ev):
-    """One sample (see ``advance``); w (M, ms)."""
+def detector_advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, logdet, t, prm, ev, lle):
+    """One sample (see ``advance``); w (M, ms); lle (3, M) work space."""
     M, ms = w.shape
     nis = np.zeros(M)
     for k in range(M):
         for a in range(ms):
             nis[k] += w[k, a] * w[k, a]
-    return advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, nis, ms, logdet, t, prm, ev,
-                   np.empty((2, ll.shape[0])))
+    return advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, nis, ms, logdet, t, prm, ev, lle)
 
 
 @njit(inline="always", error_model="numpy")
 def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, nis, ms, logdet, t, prm, ev, lle):
     """One sample: ll (M,) log-likelihoods, w[:, :ms] whitened innovations, nis (M,)
-    their squared norms (summed over a = 0 .. ms - 1 in order); logdet (M,); lle (2, M)
-    work space. Returns the declared index j, ``NONE`` or ``UNEXPLAINED``; on a
-    declaration ``ev`` = [from (index or UNEXPLAINED), onset time, llr] and the state is
+    their squared norms (summed over a = 0 .. ms - 1 in order); logdet (M,); lle (3, M)
+    work space, and on return lle[2] each sized alternative's signature this sample, the
+    squared norm of the difference of its whitened innovations and the base model's (0
+    for the others and while another model is in force; the resync rule reads it).
+    Returns the declared index j, ``NONE`` or ``UNEXPLAINED``; on a declaration ``ev`` = [from (index or UNEXPLAINED), onset time, llr] and the state is
     restarted (the declared model in force, re-armed, settling)."""
     M = ll.shape[0]
     c = di[ACTIVE]
@@ -153,6 +154,7 @@ def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, nis, ms, logdet, t, p
     lle[0, :] = ll
     lle[0, c] = ref
     lle[1, :] = lle[0, :]
+    lle[2, :] = 0.0
     if ms > 0 and c == b:
         lam_s, prior = prm[P_FORGET], ALT_PRIOR
         for j in range(M):
@@ -165,6 +167,7 @@ def advance(di, df, g, onset, post, G, e, e_on, sz, ll, w, nis, ms, logdet, t, p
                 dj = w[j, a] - w[c, a]
                 qv += dj * w[c, a]
                 qq += dj * dj
+            lle[2, j] = qq
             if qq > 0.0:
                 dl = 0.5 * (logdet[c] - logdet[j])
                 # the prior's place: 1 (j as given), or where the recent samples put j's size
