@@ -191,6 +191,40 @@ def test_a_restart_by_noise_just_after_a_change_keeps_the_true_filter_aligned(mo
     assert declared(True)[0][0] == "health:hpt_eta:-2%"
 
 
+def test_a_restart_nearly_at_0_needs_a_signature_of_4(monkeypatch):
+    """An HPC efficiency change at 2.2 lbm/s (bench/detection.py's quick run): a row below
+    RESYNC_BELOW nats is restarted only where its filter predicts unlike the model in
+    force, its signature |d|^2 at least RESYNC_SIGNATURE = 4. At a signature of 1 the HPC
+    alternative's filter, whose evidence was building up, was restarted too, and the
+    HPT's efficiency was declared after 0.09 s, then unexplained; at 4, the HPC's, once,
+    in the compiled loop and the step path alike."""
+    import kfbank._pipeline as P
+    from kfbank import Turbofan
+    from kfbank.sim import FUEL_VALVE, Change, simulate
+
+    eng = Turbofan()
+    hyps = eng.default_hypotheses()
+    j = [h.name for h in hyps].index("health:hpc_eta:-2%")
+    dt, wf, t_on = 0.015, 2.2, 6.0
+    K = int(round((t_on + 3.0) / dt)) + 1
+    rng = np.random.default_rng([j, 0, 220])
+    cmd = wf * (1 + 0.01 * np.sign(np.sin(2 * np.pi * 0.7 * np.arange(K) * dt + rng.uniform(0, 6))))[:, None]
+    run = simulate(eng, cmd, dt, changes=[Change(hyps[j], t_on)], actuator=FUEL_VALVE,
+                   seed=int(rng.integers(1 << 30)), x0=eng.equilibrium(wf))
+
+    def declared(fused):
+        blk = P.Pipeline(eng, hyps, fused=fused).run(np.arange(K), run.t, run.u[0], run.y[0])
+        return [(d.to, d.t_detect - t_on) for _, d in blk.detections]
+
+    assert P.RESYNC_SIGNATURE == 4.0
+    for fused in (True, False):
+        got = declared(fused)
+        assert [to for to, _ in got] == ["health:hpc_eta:-2%"], got
+        assert 0 < got[0][1] < 0.5, got
+    monkeypatch.setattr(P, "RESYNC_SIGNATURE", 1.0)  # the gate too low
+    assert declared(True)[0][0] == "health:hpt_eta:-2%"
+
+
 def test_a_change_outside_the_bank_is_declared_once_as_unexplained():
     """The hidden power extraction is in no hypothesis: one event, no chatter between
     catalogue hypotheses; the onset estimate is the change time."""

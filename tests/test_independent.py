@@ -167,6 +167,33 @@ def test_a_large_fan_efficiency_change_is_not_taken_for_the_lpts(monkeypatch):
     assert declared(*six)[0][0] == "health:lpt_eta:-2%"
 
 
+def test_a_control_grade_hpc_efficiency_change_is_not_taken_for_the_hpts(monkeypatch):
+    """HPC efficiency -1.7 and -2.0 % on a stand with control-grade sensors (bench/changes.py's
+    control-grade set), changes buried in the noise. The restart nearly at 0 (a row below
+    RESYNC_BELOW nats) is gated by the signature: without the gate (RESYNC_SIGNATURE = 0)
+    the HPC alternative's filter was restarted over and over while its evidence built up,
+    and the HPT's efficiency was declared; with it, the HPC's, once, in the compiled loop
+    and the step path alike."""
+    import kfbank._pipeline as P
+    from kfbank import Turbofan
+
+    eng = Turbofan(noise="control-grade")
+
+    def declared(change, seed, fused=True):
+        us, ys = stand_run(75.0, DT, seed=seed, change=change, noise="control-grade")
+        k = np.arange(len(us))
+        blk = P.Pipeline(eng, eng.default_hypotheses(), fused=fused).run(k, k * DT, us[:, None], ys)
+        return [(d.to, round(d.t_detect - change[3], 3)) for _, d in blk.detections]
+
+    cases = ((("health", "hpc_eta", -1.703, 45.69), 391917), (("health", "hpc_eta", -2.028, 37.67), 336944))
+    for (change, seed), fused in ((cases[0], True), (cases[0], False), (cases[1], True)):
+        got = declared(change, seed, fused)
+        assert [to for to, _ in got] == ["health:hpc_eta:-2%"] and 0 < got[0][1] < 1.5, (change, fused, got)
+    monkeypatch.setattr(P, "RESYNC_SIGNATURE", 0.0)  # every row below RESYNC_BELOW restarted
+    for change, seed in cases:
+        assert declared(change, seed)[0][0] == "health:hpt_eta:-2%", (change, seed)
+
+
 def test_replay_reports_how_often_the_model_in_force_was_recentred(tmp_path):
     """`kfbank replay --report`: a -6 % HPC flow change, three times the bank's -2 %, is
     declared once as that hypothesis, and the report's metrics count the re-centring of
