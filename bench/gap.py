@@ -133,8 +133,8 @@ def random_independent(quick: bool) -> dict:
             eff = rep["effects"]
             ratio, ch = min((g["after"] / g["before"], c) for c, g in rep["gap"].items())
             res = {"kind": kind, "truth": truth, "named": [f"{e['kind']} {e['term']} in {e['equation']}" for e in eff],
-                   "right": False, "truth_in_ci": None, "t_change_error_s": None, "t_change_in_ci": None, "gap_ratio": ratio,
-                   "gap_channel": ch}
+                   "right": False, "truth_in_ci": None, "t_change_error_s": None, "t_change_in_ci": None,
+                   "gap_ratio": ratio, "gap_channel": ch}
             if truth is None:
                 res["right"] = not eff
                 row(f"{i:02d} nothing", "nothing named" if not eff else f"{len(eff)} NAMED", "")
@@ -190,7 +190,8 @@ def reference_set(names) -> dict:
 def main():
     a = args(__doc__)
     print("hidden-effect benchmark" + (" (quick)" if a.quick else ""))
-    print(f"  {'hidden effect (reference simulator)':<44} {'named / coefficient':>22}   {'truth in ci, extra, gap':<26}")
+    print(f"  {'hidden effect (reference simulator)':<44} {'named / coefficient':>22}   "
+          f"{'truth in ci, extra, gap':<26}")
     t0 = time.time()
     out = reference_set(QUICK if a.quick else tuple(CASES))
     named = sum(v["named"] for v in out.values())
