@@ -157,13 +157,11 @@ def test_a_change_of_another_size_than_its_hypothesis_gives_one_event(kind, targ
     assert blk.f[-1, 0] == pytest.approx(true / ref, rel=0.15)  # the size, as a scale of the hypothesis'
 
 
-def test_a_restart_by_noise_just_after_a_change_keeps_the_true_filter_aligned(monkeypatch):
-    """An HPC efficiency change at 1.25 lbm/s (bench/detection.py's run of seed 3): noise
-    restarts the true alternative's CUSUM one sample after the change. Resynced there
-    (RESYNC_AFTER = 1), its filter starts from the nominal estimate, which has absorbed
-    part of the change, and the HPT's efficiency is declared; resynced only at the second
-    sample at 0 in a row (the pipeline's rule), the HPC's, once, in the compiled loop and
-    the step path alike."""
+def _hpc_eta_run(wf, key):
+    """bench/detection.py's run of the HPC efficiency change (-2 %) at fuel flow ``wf``
+    with onset 6 s (its seeds from ``default_rng([hypothesis index, key, wf * 100])``):
+    declared(fused) gives each declaration (to, delay s) of the pipeline over it, read
+    when called (the pipeline's constants as the test has them then)."""
     import kfbank._pipeline as P
     from kfbank import Turbofan
     from kfbank.sim import FUEL_VALVE, Change, simulate
@@ -171,9 +169,9 @@ def test_a_restart_by_noise_just_after_a_change_keeps_the_true_filter_aligned(mo
     eng = Turbofan()
     hyps = eng.default_hypotheses()
     j = [h.name for h in hyps].index("health:hpc_eta:-2%")
-    dt, wf, t_on = 0.015, 1.25, 6.0
+    dt, t_on = 0.015, 6.0
     K = int(round((t_on + 3.0) / dt)) + 1
-    rng = np.random.default_rng([j, 103, 125])
+    rng = np.random.default_rng([j, key, int(wf * 100)])
     cmd = wf * (1 + 0.01 * np.sign(np.sin(2 * np.pi * 0.7 * np.arange(K) * dt + rng.uniform(0, 6))))[:, None]
     run = simulate(eng, cmd, dt, changes=[Change(hyps[j], t_on)], actuator=FUEL_VALVE,
                    seed=int(rng.integers(1 << 30)), x0=eng.equilibrium(wf))
@@ -182,6 +180,19 @@ def test_a_restart_by_noise_just_after_a_change_keeps_the_true_filter_aligned(mo
         blk = P.Pipeline(eng, hyps, fused=fused).run(np.arange(K), run.t, run.u[0], run.y[0])
         return [(d.to, d.t_detect - t_on) for _, d in blk.detections]
 
+    return declared
+
+
+def test_a_restart_by_noise_just_after_a_change_keeps_the_true_filter_aligned(monkeypatch):
+    """An HPC efficiency change at 1.25 lbm/s (bench/detection.py's run of seed 3): noise
+    restarts the true alternative's CUSUM one sample after the change. Resynced there
+    (RESYNC_AFTER = 1), its filter starts from the nominal estimate, which has absorbed
+    part of the change, and the HPT's efficiency is declared; resynced only at the second
+    sample at 0 in a row (the pipeline's rule), the HPC's, once, in the compiled loop and
+    the step path alike."""
+    import kfbank._pipeline as P
+
+    declared = _hpc_eta_run(1.25, 103)
     assert P.RESYNC_AFTER == 2
     for fused in (True, False):
         got = declared(fused)
@@ -199,23 +210,8 @@ def test_a_restart_nearly_at_0_needs_a_signature_of_4(monkeypatch):
     HPT's efficiency was declared after 0.09 s, then unexplained; at 4, the HPC's, once,
     in the compiled loop and the step path alike."""
     import kfbank._pipeline as P
-    from kfbank import Turbofan
-    from kfbank.sim import FUEL_VALVE, Change, simulate
 
-    eng = Turbofan()
-    hyps = eng.default_hypotheses()
-    j = [h.name for h in hyps].index("health:hpc_eta:-2%")
-    dt, wf, t_on = 0.015, 2.2, 6.0
-    K = int(round((t_on + 3.0) / dt)) + 1
-    rng = np.random.default_rng([j, 0, 220])
-    cmd = wf * (1 + 0.01 * np.sign(np.sin(2 * np.pi * 0.7 * np.arange(K) * dt + rng.uniform(0, 6))))[:, None]
-    run = simulate(eng, cmd, dt, changes=[Change(hyps[j], t_on)], actuator=FUEL_VALVE,
-                   seed=int(rng.integers(1 << 30)), x0=eng.equilibrium(wf))
-
-    def declared(fused):
-        blk = P.Pipeline(eng, hyps, fused=fused).run(np.arange(K), run.t, run.u[0], run.y[0])
-        return [(d.to, d.t_detect - t_on) for _, d in blk.detections]
-
+    declared = _hpc_eta_run(2.2, 0)
     assert P.RESYNC_SIGNATURE == 4.0
     for fused in (True, False):
         got = declared(fused)

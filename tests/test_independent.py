@@ -139,6 +139,20 @@ def test_each_independent_change_is_declared_once_with_the_right_hypothesis(tmp_
     assert 0.0 <= d["t_detect"] - t_on < 1.5 and abs(d["t_onset"] - t_on) < 0.5, d
 
 
+def _declared(change, seed, fused=True, noise="test-stand"):
+    """Each declaration (to, delay s) of the pipeline (the compiled loop, or the step path)
+    over a 75 s stand run with ``change``, on the reference engine at that sensor noise;
+    the pipeline's constants as the calling test has them."""
+    import kfbank._pipeline as P
+    from kfbank import Turbofan
+
+    eng = Turbofan(noise=noise)
+    us, ys = stand_run(75.0, DT, seed=seed, change=change, noise=noise)
+    k = np.arange(len(us))
+    blk = P.Pipeline(eng, eng.default_hypotheses(), fused=fused).run(k, k * DT, us[:, None], ys)
+    return [(d.to, round(d.t_detect - change[3], 3)) for _, d in blk.detections]
+
+
 def test_a_large_fan_efficiency_change_is_not_taken_for_the_lpts(monkeypatch):
     """Fan efficiency -6 and -5 % (3 and 2.5 times the bank's -2 %), whose N1 direction the
     LPT's efficiency shares. Before each change noise held the fan alternative's CUSUM a
@@ -149,22 +163,13 @@ def test_a_large_fan_efficiency_change_is_not_taken_for_the_lpts(monkeypatch):
     signature at least RESYNC_SIGNATURE) is restarted too: the fan's, once, in the
     compiled loop and the step path alike."""
     import kfbank._pipeline as P
-    from kfbank import Turbofan
-
-    eng = Turbofan()
-
-    def declared(change, seed, fused=True):
-        us, ys = stand_run(75.0, DT, seed=seed, change=change)
-        k = np.arange(len(us))
-        blk = P.Pipeline(eng, eng.default_hypotheses(), fused=fused).run(k, k * DT, us[:, None], ys)
-        return [(d.to, round(d.t_detect - change[3], 3)) for _, d in blk.detections]
 
     six, five = (("health", "fan_eta", -6.0, 37.87), 759494), (("health", "fan_eta", -5.0, 41.3), 11)
     for change, seed, fused in ((*six, True), (*six, False), (*five, True)):
-        got = declared(change, seed, fused)
+        got = _declared(change, seed, fused)
         assert [to for to, _ in got] == ["health:fan_eta:-2%"] and 0 < got[0][1] < 1.0, (change, fused, got)
     monkeypatch.setattr(P, "RESYNC_BELOW", 0.0)  # restarted at 0 only: the case the rule is for
-    assert declared(*six)[0][0] == "health:lpt_eta:-2%"
+    assert _declared(*six)[0][0] == "health:lpt_eta:-2%"
 
 
 def test_a_control_grade_hpc_efficiency_change_is_not_taken_for_the_hpts(monkeypatch):
@@ -175,23 +180,14 @@ def test_a_control_grade_hpc_efficiency_change_is_not_taken_for_the_hpts(monkeyp
     and the HPT's efficiency was declared; with it, the HPC's, once, in the compiled loop
     and the step path alike."""
     import kfbank._pipeline as P
-    from kfbank import Turbofan
-
-    eng = Turbofan(noise="control-grade")
-
-    def declared(change, seed, fused=True):
-        us, ys = stand_run(75.0, DT, seed=seed, change=change, noise="control-grade")
-        k = np.arange(len(us))
-        blk = P.Pipeline(eng, eng.default_hypotheses(), fused=fused).run(k, k * DT, us[:, None], ys)
-        return [(d.to, round(d.t_detect - change[3], 3)) for _, d in blk.detections]
 
     cases = ((("health", "hpc_eta", -1.703, 45.69), 391917), (("health", "hpc_eta", -2.028, 37.67), 336944))
     for (change, seed), fused in ((cases[0], True), (cases[0], False), (cases[1], True)):
-        got = declared(change, seed, fused)
+        got = _declared(change, seed, fused, noise="control-grade")
         assert [to for to, _ in got] == ["health:hpc_eta:-2%"] and 0 < got[0][1] < 1.5, (change, fused, got)
     monkeypatch.setattr(P, "RESYNC_SIGNATURE", 0.0)  # every row below RESYNC_BELOW restarted
     for change, seed in cases:
-        assert declared(change, seed)[0][0] == "health:hpt_eta:-2%", (change, seed)
+        assert _declared(change, seed, noise="control-grade")[0][0] == "health:hpt_eta:-2%", (change, seed)
 
 
 def test_replay_reports_how_often_the_model_in_force_was_recentred(tmp_path):
