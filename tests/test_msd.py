@@ -210,6 +210,36 @@ def test_found_terms_are_entered_as_the_model_would_have_them():
     assert float((w[late] ** 2).sum()) < 1.0
 
 
+def test_the_change_scan_puts_knots_at_the_innovations_changes_and_few_elsewhere():
+    """msd's data knots (``_change_knots``): white unit innovations, 200 s at 67 Hz, 8
+    channels. On 40 seeds of noise alone, 4 knots in all (the level is pointwise, 1e-4:
+    0.1 per run; a knot costs a few candidates, not a term); at most 8 allowed. With the
+    mean of channel 2 moved by 0.5 from 40.01 s and that of channel 5 by -0.6 from
+    121.37 s: a knot within 0.1 s of each, and no other (a shift in one channel is seen
+    from about 0.4: the statistic's mean is the shift squared times half a window's 333
+    samples, plus 8, against the level 31.8); none outside [lo, hi]; a sample marked
+    invalid is left out (a huge value there makes no knot)."""
+    from kfbank.msd import _gap
+
+    dt = 0.015
+    t = np.arange(int(200 / dt)) * dt
+    valid = np.ones(t.size, bool)
+    noise = [_gap._change_knots(t, np.random.default_rng(s).normal(size=(t.size, 8)), valid, dt, 6.0, 195.0).size
+             for s in range(40)]
+    assert sum(noise) <= 8, noise
+    w = np.random.default_rng(12).normal(size=(t.size, 8))
+    assert _gap._change_knots(t, w, valid, dt, 6.0, 195.0).size == 0
+    bad = w.copy()
+    bad[5000, 3], valid[5000] = 1e6, False
+    assert _gap._change_knots(t, bad, valid, dt, 6.0, 195.0).size == 0
+    w[t >= 40.01, 2] += 0.5
+    w[t >= 121.37, 5] -= 0.6
+    k = _gap._change_knots(t, w, valid, dt, 6.0, 195.0)
+    assert k.size == 2, k
+    assert abs(k[0] - 40.01) < 0.1 and abs(k[1] - 121.37) < 0.1, k
+    assert _gap._change_knots(t, w, valid, dt, 60.0, 195.0).tolist() == [k[1]]
+
+
 def test_a_polynomial_term_in_a_spool_equation():
     """-40 rpm/s ((N2 - 12000 rpm) / 1000 rpm)^2 in d(N2)/dt: found as N2^2 with its lower
     orders, the coefficient in raw units (rpm/s per rpm^2)."""

@@ -3,7 +3,8 @@ how much of the gap it closes on data not used for fitting.
 
 1. The nominal constant-gain filter runs over the recording; its whitened innovations are
    the gap (white under the right model).
-2. Candidate terms (steps and ramps on a coarse time grid in every dynamic state
+2. Candidate terms (steps and ramps on a coarse time grid, and at the times where the
+   innovations' mean changes most (``_change_knots``), in every dynamic state
    equation and every output equation, health-direction steps and ramps, Legendre
    polynomials (degree <= 3, with cross terms, the linear terms and the constant) of the
    normalized states and input, sensor scale errors) are seen through the same filter
@@ -299,7 +300,49 @@ def _legendre(v, deg):
     return {1: v, 2: 0.5 * (3 * v * v - 1), 3: 0.5 * (5 * v ** 3 - 3 * v)}[deg]
 
 
-def _candidates(model, bank, t, u, y, xs, grid_s):
+CHANGE_KNOTS = 6  # at most this many change times from the data beside the grid's (``_change_knots``)
+CHANGE_KNOT_ALPHA = 1e-4  # ... each a local maximum of the scan above this pointwise level
+
+
+def _change_knots(t, w, valid, dt, lo, hi) -> np.ndarray:
+    """Times in [lo, hi] where the plain filter's whitened innovations w (unit variance
+    under the model) change their mean most: the two-window scan, the difference of the
+    means over WINDOW_S before and after each sample, squared over its variance and summed
+    over the channels (chi-square with one degree of freedom per channel under the
+    model); its largest local maxima above the CHANGE_KNOT_ALPHA level, at least WINDOW_S
+    apart, at most CHANGE_KNOTS of them. They join the coarse grid as knots of every timed
+    family (``_candidates``): at the grid's knots alone a step of -80 rpm/s in d(N2)/dt at
+    54.22 s, on the independent stand, ranked below a B-spline of Wf (the fuel flow rose
+    at about the same time, and the grid's steps from 50 and 60 s misfit 4 or 6 s of it),
+    and the analysis named an N1 spline, a step from 30.12 s and a linear Wf term; the
+    scan's knot was 54.44 s."""
+    L = int(round(WINDOW_S / dt))
+    N, m = w.shape
+    if N < 2 * L + 1 or hi <= lo:
+        return np.zeros(0)
+    ok = valid & np.all(np.isfinite(w), axis=1)
+    c = np.vstack([np.zeros((1, m)), np.cumsum(np.where(ok[:, None], w, 0.0), axis=0)])
+    cn = np.concatenate([[0.0], np.cumsum(ok)])
+    k = np.arange(L, N - L + 1)
+    nb, na = cn[k] - cn[k - L], cn[k + L] - cn[k]
+    full = (nb >= L // 2) & (na >= L // 2) & (t[np.minimum(k, N - 1)] >= lo) & (t[np.minimum(k, N - 1)] <= hi)
+    nb, na = np.maximum(nb, 1.0)[:, None], np.maximum(na, 1.0)[:, None]
+    d = (c[k + L] - c[k]) / na - (c[k] - c[k - L]) / nb
+    stat = np.where(full, np.sum(d ** 2 / (1.0 / na + 1.0 / nb), axis=1), 0.0)
+    level = stats.chi2.isf(CHANGE_KNOT_ALPHA, m)
+    picked: list[int] = []
+    for i in np.argsort(-stat, kind="stable"):
+        if stat[i] <= level or len(picked) >= CHANGE_KNOTS:
+            break
+        if all(abs(int(i) - j) > L for j in picked):
+            picked.append(int(i))
+    return np.sort(t[k[picked]]) if picked else np.zeros(0)
+
+
+def _candidates(model, bank, t, u, y, xs, grid_s, knots=()):
+    """The candidate terms (see the module docstring, 2) and their signal rows; steps,
+    ramps, health steps and ramps and timed scale errors at the coarse grid's times and
+    at ``knots`` (``_change_knots``), except those within two samples of a grid time."""
     n, m = len(model.states), len(model.outputs)
     states = [c.name for c in model.states]
     outs = [c.name for c in model.outputs]
@@ -308,6 +351,8 @@ def _candidates(model, bank, t, u, y, xs, grid_s):
     Qd = np.diag(model.process_noise(bank.dt))
     dyn = [i for i in range(n) if Qd[i] > 0]
     taus = np.arange(t[0] + grid_s, t[-1] - grid_s / 2, grid_s)
+    extra = [float(k) for k in knots if np.min(np.abs(taus - k), initial=math.inf) > 2.0 * bank.dt]
+    taus = np.sort(np.concatenate([taus, extra]))
     cands: list[_Cand] = []
     signals: list[np.ndarray] = []
     zero_n, zero_m = np.zeros(n), np.zeros(m)
@@ -1164,7 +1209,8 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
             kx = _Known(model, known, t, dt, y)
         bank, bidx, A, G, H, K, W, w, xs, valid = _run_filter(model, t, u, y, dt, kx)
         if library is None:  # round 0: the plain filter; its innovations are the gap before
-            library, sigs = _candidates(model, bank, t, u, y, xs, grid_s)
+            knots = _change_knots(t, w, valid, dt, float(t[0]) + startup_s, float(t[-1]) - grid_s / 2)
+            library, sigs = _candidates(model, bank, t, u, y, xs, grid_s, knots)
             # left out of the selection, still rivals: the report says what the found terms
             # were told apart from
             excluded = [c for c in library if (c.equation, c.kind) in exclude]
@@ -1396,7 +1442,8 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
             gap[o]["output_error_after"] = float(np.sqrt(np.mean((y[ok, j] - oe_after[ok, j]) ** 2)))
     series = {"t": t, "before": w_before, "after": w_after, "channels": outs,
               "sd": 1.0 / np.array([W[bidx, j, j] for j in range(m)]).T}
-    selection = {"criterion": criterion, "alpha": alpha if criterion == "f" else None, "entry_f": f_crit}
+    selection = {"criterion": criterion, "alpha": alpha if criterion == "f" else None, "entry_f": f_crit,
+                 "change_knots": [round(float(k), 3) for k in knots]}
     score = _rss(w_after, fit, ar) + (f_crit or 0.0) * len(known)
     colour = _colour(w_after, fit, ar, m)  # ``analyze`` prewhitens where it matters
     largest = None
