@@ -406,24 +406,27 @@ def test_msd_fits_again_on_more_where_a_change_found_near_the_fit_segments_end_w
     assert f"a first analysis found `{r['term']}` in `d(N1)/dt`" in md and "widened the gap" in md, md
 
 
-@pytest.mark.parametrize("effects, seed, want", [
+@pytest.mark.parametrize("effects, seed, want, alternative", [
     # an N1 step and an N2 step a second apart: an LPT flow step of -0.34 % at 83.55 s alone
     # fitted both (the analysis without its kind took two LPT flow ramps)
     ([("step", 0, 40.0, 83.5), ("step", 1, -50.0, 84.5)], 601,
-     [("d(N1)/dt", "step", 40.0, 83.5), ("d(N2)/dt", "step", -50.0, 84.5)]),
-    # an N1 step beside a T5 scale error from 0.8 s later: the scale error, a fan efficiency
-    # step of +0.33 % and a spurious Fn step
+     [("d(N1)/dt", "step", 40.0, 83.5), ("d(N2)/dt", "step", -50.0, 84.5)], True),
+    # an N1 step beside a T5 scale error from 0.8 s later: at the grid's times alone the first
+    # analysis found the scale error, a fan efficiency step of +0.33 % and a spurious Fn
+    # step; with the knots from the data (msd _change_knots) it names the two itself
     ([("step", 0, 35.0, 43.2), ("scale", "T5", 0.02, 44.0)], 602,
-     [("T5", "scale", 0.02, 44.0), ("d(N1)/dt", "step", 35.0, 43.2)]),
+     [("T5", "scale", 0.02, 44.0), ("d(N1)/dt", "step", 35.0, 43.2)], False),
 ], ids=["N1-and-N2-steps", "N1-step-and-T5-scale"])
-def test_msd_names_changes_in_several_equations_that_one_health_term_mimics(tmp_path, effects, seed, want):
+def test_msd_names_changes_in_several_equations_that_one_health_term_mimics(tmp_path, effects, seed, want,
+                                                                            alternative):
     """A health direction moves every equation at once, so changes in several equations at
     about the same time can pass for one health change: where a health term is found the
     analysis also runs without any (msd ``HEALTH_KINDS``, ``_analyze_best``) and keeps the
     better by its sum of squares plus the criterion's F per term. Each change named, its
     size inside its interval (the scale error's within 2 %: its interval is narrower than
-    the stand's misfit), its time within 0.5 s; what the first analysis found is in
-    ``selection.alternative_to``."""
+    the stand's misfit), its time within 0.5 s; where the first analysis took a health
+    term (``alternative``), what it found is in ``selection.alternative_to``, else the
+    first analysis is the one reported."""
     us, ys = stand_run(200.0, DT, seed=seed, effects=effects)
     rep = _msd_report(tmp_path, us, ys)
     got = sorted(rep["effects"], key=lambda e: e["equation"])
@@ -433,7 +436,10 @@ def test_msd_names_changes_in_several_equations_that_one_health_term_mimics(tmp_
             assert abs(e["coefficient"] - size) < 0.02 * abs(size) and abs(e["t_change"] - t_on) < 0.1, e
         else:
             assert e["ci95"][0] <= size <= e["ci95"][1] and abs(e["t_change"] - t_on) < 0.5, e
-    assert any(f.startswith("health:") for f in rep["selection"]["alternative_to"]), rep["selection"]
+    if alternative:
+        assert any(f.startswith("health:") for f in rep["selection"]["alternative_to"]), rep["selection"]
+    else:
+        assert "alternative_to" not in rep["selection"], rep["selection"]
     for eq, *_ in want:  # each change's channel: N1 for d(N1)/dt, T5 for T5
         g = rep["gap"][eq[2:-4] if eq.startswith("d(") else eq]
         assert g["after"] < g["before"] and g["output_error_after"] < g["output_error_before"], rep["gap"]

@@ -143,7 +143,9 @@ def test_msd_command_with_the_held_out_prediction_error_as_criterion(tmp_path):
     import json
 
     rep = json.loads((tmp_path / "report.json").read_text())
+    knots = rep["selection"].pop("change_knots")
     assert rep["selection"] == {"criterion": "pse-holdout", "alpha": None, "entry_f": 2.0}
+    assert all(isinstance(k, float) for k in knots), knots
     # the step is named at its time (a criterion that lets a term stay at F > 2 may name a
     # small step beside it: PSE-type criteria overfit at thousands of samples)
     assert ("d(N2)/dt", "step", "step(t-47.31)") in [(e["equation"], e["kind"], e["term"]) for e in rep["effects"]]

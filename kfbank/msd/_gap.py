@@ -315,7 +315,12 @@ def _change_knots(t, w, valid, dt, lo, hi) -> np.ndarray:
     54.22 s, on the independent stand, ranked below a B-spline of Wf (the fuel flow rose
     at about the same time, and the grid's steps from 50 and 60 s misfit 4 or 6 s of it),
     and the analysis named an N1 spline, a step from 30.12 s and a linear Wf term; the
-    scan's knot was 54.44 s."""
+    scan's knot was 54.44 s. Not in the GLS run (``_analyze`` with ``ar``): where the
+    noise is coloured the scan finds the wander, and the AR fitted to it does not whiten
+    it enough for a knot chosen on the same data (an independent stand's Ps3 with AR(0.95)
+    noise twice its white noise, nothing else: Ps3 scale errors from 133.28 and 120.75 s
+    passed the GLS test at the scan's knot 135.06 s, the same scan prewhitened by the AR;
+    at the grid's times alone nothing does)."""
     L = int(round(WINDOW_S / dt))
     N, m = w.shape
     if N < 2 * L + 1 or hi <= lo:
@@ -1209,7 +1214,8 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
             kx = _Known(model, known, t, dt, y)
         bank, bidx, A, G, H, K, W, w, xs, valid = _run_filter(model, t, u, y, dt, kx)
         if library is None:  # round 0: the plain filter; its innovations are the gap before
-            knots = _change_knots(t, w, valid, dt, float(t[0]) + startup_s, float(t[-1]) - grid_s / 2)
+            knots = (_change_knots(t, w, valid, dt, float(t[0]) + startup_s, float(t[-1]) - grid_s / 2)
+                     if ar is None else np.zeros(0))
             library, sigs = _candidates(model, bank, t, u, y, xs, grid_s, knots)
             # left out of the selection, still rivals: the report says what the found terms
             # were told apart from
