@@ -231,7 +231,7 @@ def test_a_spool_step_outside_the_bank_is_declared_once_as_unexplained(tmp_path,
     # a spool step that an LPT efficiency step plus two sensor steps mimicked (see analyze)
     ([("step", 0, 60.0, 91.7)], 4, ("d(N1)/dt", "step", 60.0, 91.7)),
     # a spool step as the fuel flow rises, 4.2 s from the grid's knot: at the grid's times
-    # alone a Wf spline, a step from 30.12 s and a Wf term (msd _change_knots)
+    # alone an N1 spline, a step from 30.12 s and a Wf term (msd _change_knots)
     ([("step", 1, -80.0, 54.22)], 9001, ("d(N2)/dt", "step", -80.0, 54.22)),
     ([("health_ramp", "hpc_eta", -0.02, 63.7)], 2, ("health:hpc_eta", "ramp", -0.02, 63.7)),
     ([("lag", "T3", 1.0)], 2, ("T3", "lag", 0.3, None)),  # the model's sensor: 0.7 s
@@ -245,7 +245,8 @@ def test_a_spool_step_outside_the_bank_is_declared_once_as_unexplained(tmp_path,
      ("d(N1)/dt", "poly", 0.06, None, "N1*Wf")),
     # a heavier fan rotor: the N1 spool's time constants 15 % longer than ENGINE.md's
     ([("inertia", 0, 0.15)], 8, ("d(N1)/dt", "lag", 0.15, None, "lag(N1)")),
-], ids=["N1-step", "N2-step-as-fuel-rises", "hpc-eta-ramp", "T3-lag", "Fn-drift", "Ps3-lag", "Wf-lag", "N2-scale", "N1xWf", "N1-inertia"])
+], ids=["N1-step", "N2-step-as-fuel-rises", "hpc-eta-ramp", "T3-lag", "Fn-drift", "Ps3-lag", "Wf-lag", "N2-scale",
+        "N1xWf", "N1-inertia"])
 def test_msd_names_an_effect_hidden_in_an_independent_recording(tmp_path, effects, seed, want):
     """`kfbank msd` on an independent stand's recording (its own integrator, valve, noise
     and writer) with one effect the reference engine does not have: that effect alone,

@@ -319,8 +319,8 @@ def _change_knots(t, w, valid, dt, lo, hi) -> np.ndarray:
     noise is coloured the scan finds the wander, and the AR fitted to it does not whiten
     it enough for a knot chosen on the same data (an independent stand's Ps3 with AR(0.95)
     noise twice its white noise, nothing else: Ps3 scale errors from 133.28 and 120.75 s
-    passed the GLS test at the scan's knot 135.06 s, the same scan prewhitened by the AR;
-    at the grid's times alone nothing does)."""
+    passed the GLS test at the scan's knot 135.06 s, also with the scan prewhitened by
+    that AR; at the grid's times alone nothing does)."""
     L = int(round(WINDOW_S / dt))
     N, m = w.shape
     if N < 2 * L + 1 or hi <= lo:
