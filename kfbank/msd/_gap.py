@@ -330,7 +330,7 @@ def _change_knots(t, w, valid, dt, lo, hi) -> np.ndarray:
     cn = np.concatenate([[0.0], np.cumsum(ok)])
     k = np.arange(L, N - L + 1)
     nb, na = cn[k] - cn[k - L], cn[k + L] - cn[k]
-    full = (nb >= L // 2) & (na >= L // 2) & (t[np.minimum(k, N - 1)] >= lo) & (t[np.minimum(k, N - 1)] <= hi)
+    full = (nb >= L // 2) & (na >= L // 2) & (t[k] >= lo) & (t[k] <= hi)  # k <= N - L: inside t
     nb, na = np.maximum(nb, 1.0)[:, None], np.maximum(na, 1.0)[:, None]
     d = (c[k + L] - c[k]) / na - (c[k] - c[k - L]) / nb
     stat = np.where(full, np.sum(d ** 2 / (1.0 / na + 1.0 / nb), axis=1), 0.0)
