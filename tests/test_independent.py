@@ -237,6 +237,10 @@ def test_a_spool_step_outside_the_bank_is_declared_once_as_unexplained(tmp_path,
     ([("lag", "T3", 1.0)], 2, ("T3", "lag", 0.3, None)),  # the model's sensor: 0.7 s
     ([("drift", "Fn", 1.3, 58.4)], 3, ("Fn", "ramp", 1.3, 58.4)),  # a thrust load cell drifting
     ([("lag", "Ps3", 0.2)], 3, ("Ps3", "lag", 0.2, None)),  # a pressure line: no lag in the model
+    # a shorter one (bench/gap.py's seed 3303, draw 8): 0.106 s (interval missing the truth)
+    # beside an N2 "lag" of -0.008 s, a reading leading the model; now no lag that leads is kept
+    # (msd _unphysical)
+    ([("lag", "Ps3", 0.112)], 330308, ("Ps3", "lag", 0.112, None)),
     ([("lag", "Wf", 0.12)], 6, ("Wf", "lag", 0.12, None)),  # the fuel burned lags the flowmeter's reading
     ([("scale", "N2", -0.004, 90.1)], 6, ("N2", "scale", -0.004, 90.1)),  # N2 reads 0.4 % low from 90.1 s
     # 30 rpm/s (N1 - 3500 rpm) / 1000 rpm (Wf - 1.2 lbm/s) / 0.5 lbm/s: N2*Wf fits better
@@ -245,7 +249,7 @@ def test_a_spool_step_outside_the_bank_is_declared_once_as_unexplained(tmp_path,
      ("d(N1)/dt", "poly", 0.06, None, "N1*Wf")),
     # a heavier fan rotor: the N1 spool's time constants 15 % longer than ENGINE.md's
     ([("inertia", 0, 0.15)], 8, ("d(N1)/dt", "lag", 0.15, None, "lag(N1)")),
-], ids=["N1-step", "N2-step-as-fuel-rises", "hpc-eta-ramp", "T3-lag", "Fn-drift", "Ps3-lag", "Wf-lag", "N2-scale",
+], ids=["N1-step", "N2-step-as-fuel-rises", "hpc-eta-ramp", "T3-lag", "Fn-drift", "Ps3-lag", "Ps3-short-lag", "Wf-lag", "N2-scale",
         "N1xWf", "N1-inertia"])
 def test_msd_names_an_effect_hidden_in_an_independent_recording(tmp_path, effects, seed, want):
     """`kfbank msd` on an independent stand's recording (its own integrator, valve, noise

@@ -506,6 +506,21 @@ def _pack(cands):
             np.array([c.sig for c in cands], np.int64))
 
 
+def _unphysical(c: _Cand, coef: float) -> bool:
+    """A lag whose time constant would not be positive: the reading (or the engine's
+    input, or the spool) would lead the model, which no first-order lag does. Such a
+    coefficient fits something else (the regression is linear in it and takes either
+    sign), so the analysis does not keep the term; the model file could not hold it
+    either (``AugmentedModel``: time constants must be positive)."""
+    if c.kind == "input_lag" or (c.kind == "lag" and c.hvec.any()):
+        return not coef > 0.0  # tau itself (s)
+    if c.kind == "lag":  # kappa (1/s): the time constant 1 / (1/tau + kappa)
+        return not 1.0 / c.tau_model + coef > 0.0
+    if c.kind == "spool_lag":  # the rate 1 + theta times the model's
+        return not 1.0 + coef > 0.0
+    return False
+
+
 def _describe(c: _Cand, coef: float, se: float, f: float) -> Effect:
     ci = (coef - 1.96 * se, coef + 1.96 * se)
     if c.kind in ("step", "ramp"):
@@ -1288,7 +1303,10 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
             i_new = [i for i in range(len(known), len(chosen))
                      if not any(_contains(o, chosen[i]) for o in chosen)]
             worst = min(i_new, key=lambda i: fpar[i])
-            if fpar[worst] >= f_crit:
+            lead = [i for i in i_new if _unphysical(chosen[i], float(beta[i]))]
+            if lead:  # a lag that would lead goes first, whatever its F
+                worst = min(lead, key=lambda i: fpar[i])
+            elif fpar[worst] >= f_crit:
                 break
             new.remove(chosen[worst])
             chosen.pop(worst)
@@ -1349,6 +1367,11 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
         # signatures first, then on the exact fit); a polynomial's lower orders stay while
         # it does
         free = [i for i in range(len(cs)) if not any(_contains(o, cs[i]) for o in cs)]
+        lead = [i for i in free if _unphysical(cs[i], float(coefs[i]))]
+        if lead:  # a lag that would lead (``_unphysical``) goes, the rest refitted without it
+            known.pop(min(lead, key=lambda i: coefs[i] ** 2 / cov[i, i]))
+            exact_done = False
+            continue
         if not exact_done:
             fs = coefs ** 2 / np.diag(cov)
             worst = min(free, key=lambda i: fs[i])
@@ -1370,7 +1393,10 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
             known = [(c, float(coefs[i])) for i, c in enumerate(cs)]
         fs = coefs ** 2 / np.diag(cov)  # each term's whole coefficient against its standard error
         worst = min(free, key=lambda i: fs[i])
-        if fs[worst] < f_crit:
+        lead = [i for i in free if _unphysical(cs[i], float(coefs[i]))]
+        if lead:
+            worst = min(lead, key=lambda i: fs[i])
+        if lead or fs[worst] < f_crit:
             known.pop(worst)
             exact_done = False
             continue
