@@ -242,6 +242,26 @@ def test_the_change_scan_puts_knots_at_the_innovations_changes_and_few_elsewhere
     assert _gap._change_knots(t, w, valid, dt, 60.0, 195.0).tolist() == [k[1]]
 
 
+def test_a_lag_whose_time_constant_would_not_be_positive_is_not_kept():
+    """msd's domain of the lags (``_unphysical``), each at its edge: a sensor the model reads
+    without a lag, its tau itself; a lagged sensor (tau 0.7 s), kappa = 1/(tau + dtau) -
+    1/tau, so tau + dtau > 0 is kappa > -1/tau; an input's tau; a spool's rate (1 + theta)
+    times the model's. A step or a scale of either sign is not a lag."""
+    from kfbank.msd import _gap
+
+    z5, z8, e = np.zeros(5), np.zeros(8), np.eye(8)[6]
+    ps3 = _gap._Cand("Ps3", "lag", _gap.SIGNAL, z5, e)
+    t5 = _gap._Cand("T5", "lag", _gap.SIGNAL, np.eye(5)[4], z8, tau_model=0.7)
+    wf = _gap._Cand("Wf", "input_lag", _gap.VEC, z5, z8)
+    n1 = _gap._Cand("d(N1)/dt", "spool_lag", _gap.SIGNAL, np.eye(5)[0], z8)
+    cases = [(ps3, 1e-4, -1e-4), (ps3, 0.2, 0.0), (t5, -1 / 0.7 + 1e-3, -1 / 0.7), (t5, 5.0, -1 / 0.7 - 1e-3),
+             (wf, 1e-4, -1e-4), (n1, -1.0 + 1e-6, -1.0), (n1, 0.3, -1.5)]
+    for c, ok, lead in cases:
+        assert not _gap._unphysical(c, ok) and _gap._unphysical(c, lead), (c.equation, ok, lead)
+    for kind in ("step", "scale"):
+        assert not _gap._unphysical(_gap._Cand("Ps3", kind, _gap.STEP, z5, e), -10.0)
+
+
 def test_a_polynomial_term_in_a_spool_equation():
     """-40 rpm/s ((N2 - 12000 rpm) / 1000 rpm)^2 in d(N2)/dt: found as N2^2 with its lower
     orders, the coefficient in raw units (rpm/s per rpm^2)."""

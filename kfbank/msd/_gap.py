@@ -1402,7 +1402,8 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
             continue
         looks, better, poly_swaps = _look_alikes(known, library + excluded, args, sigs, w, fit, grid_s, states)
         better = {i: v for i, v in better.items()
-                  if (id(cs[i]), id(v[0])) not in refused and (v[0].equation, v[0].kind) not in exclude}
+                  if (id(cs[i]), id(v[0])) not in refused and (v[0].equation, v[0].kind) not in exclude
+                  and not _unphysical(v[0], float(v[2][-1]))}
         if better and swap_budget > 0:  # a rival that fits better once refined: the exchange, on trial
             i = min(better, key=lambda j: looks[j]["delta_chi2"])
             cj, shape, b = better[i]
@@ -2023,16 +2024,17 @@ def _swap(known, library, XtX, Xtw, wtw, args, sigs, w, fit, grid_s, refused):
     taken near the true trajectory (round 0's is taken on the nominal one, and for a large
     effect it can prefer a look-alike: a fan efficiency ramp read as a plain ramp in
     d(N1)/dt). Returns (new known list, key) if a rival fits better than keeping the term
-    (``_best_rivals``; the caller confirms it on the next filter run), else None."""
+    (``_best_rivals``; the caller confirms it on the next filter run), else None. A rival
+    whose refined coefficient is a lag that leads (``_unphysical``) is passed over."""
     rss_keep, rivals = _best_rivals(known, library, XtX, Xtw, wtw, refused)
-    better = [(r, i, cj) for i, (r, cj) in rivals.items() if r < rss_keep]
-    if not better:
-        return None
-    _, i, cj = min(better, key=lambda b: b[0])
-    ci = known[i][0]
-    others = [kc for k, kc in enumerate(known) if k != i]
-    _, b = _refine_rival(known, i, cj, args, sigs, w, fit, grid_s)
-    new_known = [(c, th_c + float(b[k])) for k, (c, th_c) in enumerate(others)] + [(cj, float(b[-1]))]
-    return new_known, (id(ci), id(cj))
+    better = sorted(((r, i, cj) for i, (r, cj) in rivals.items() if r < rss_keep), key=lambda b: b[0])
+    for _, i, cj in better:
+        others = [kc for k, kc in enumerate(known) if k != i]
+        _, b = _refine_rival(known, i, cj, args, sigs, w, fit, grid_s)
+        if _unphysical(cj, float(b[-1])):
+            continue
+        new_known = [(c, th_c + float(b[k])) for k, (c, th_c) in enumerate(others)] + [(cj, float(b[-1]))]
+        return new_known, (id(known[i][0]), id(cj))
+    return None
 
 
