@@ -312,6 +312,25 @@ def test_msd_names_a_spool_time_constant_beside_a_sensor_scale_error(tmp_path):
     assert rep["gap"]["T5"]["after"] < 0.8 * rep["gap"]["T5"]["before"], rep["gap"]
 
 
+def test_msd_names_a_pressure_lag_beside_a_spool_step_at_its_time(tmp_path):
+    """Two effects on dwell levels: a Ps3 lag of 0.15 s (a pressure line) and an N2 step of
+    -100 rpm/s at 88.8 s. Round 0 took a Ps3 step at 88.08 s with the N2 step, whose change
+    time it refined beside it to 88.18 s; the Ps3 step went later, and the fit through the
+    filter kept the N2 step at 88.25 s (88.095 .. 88.365). Refined again on the settled set
+    (msd ``_retime``): both named, each size inside its interval, the change time within
+    0.25 s and inside its own interval; the N2 and Ps3 gaps shrink."""
+    us, ys = stand_run(200.0, DT, seed=17, effects=[("lag", "Ps3", 0.15), ("step", 1, -100.0, 88.8)])
+    rep = _msd_report(tmp_path, us, ys)
+    got = {(e["equation"], e["kind"]): e for e in rep["effects"]}
+    assert sorted(got) == [("Ps3", "lag"), ("d(N2)/dt", "step")], rep["effects"]
+    lag, step = got[("Ps3", "lag")], got[("d(N2)/dt", "step")]
+    assert lag["ci95"][0] <= 0.15 <= lag["ci95"][1], lag
+    assert step["ci95"][0] <= -100.0 <= step["ci95"][1], step
+    assert abs(step["t_change"] - 88.8) < 0.25 and step["t_change_ci95"][0] <= 88.8 <= step["t_change_ci95"][1], step
+    for ch in ("N2", "Ps3"):
+        assert rep["gap"][ch]["after"] < 0.8 * rep["gap"][ch]["before"], rep["gap"]
+
+
 def test_msd_names_an_effect_switched_on_late_beside_an_early_one(tmp_path):
     """An N1 step at 161.7 s of 200 s, inside the usual validation segment (the last 30 %),
     beside a Ps3 scale error from 95.3 s: the N1 disagreement starts late, the fit segment

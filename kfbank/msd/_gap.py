@@ -1329,6 +1329,7 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
     trial = None  # (found terms before an exchange, their filter's RSS + f_crit per term + the
     # own-state prior, the exchange, polish steps left)
     refused: set = set()
+    retimed: set = set()  # the sets of found terms whose change times were refined together
     states = tuple(c.name for c in model.states)
 
     def prior(kn):  # the own-state prior's cost of the found polynomials (OWN_STATE_PRIOR)
@@ -1387,6 +1388,11 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
                     known = sw[0]
                     polish = max(polish, 2)
                     continue
+            if frozenset(map(id, cs)) not in retimed:  # the change times on the settled set
+                retimed.add(frozenset(map(id, cs)))
+                if _retime(model, known, library, t, u, y, dt, fit, sigs, grid_s, ar):
+                    polish = max(polish, 2)
+                continue  # the filter run again with all of them (their signals refreshed on it)
             coefs, cov, w = _exact_fit(model, cs, np.array([th for _, th in known]), t, u, y, dt, fit, w,
                                        np.sqrt(np.diag(cov)), sigs=sigs, ar=ar)
             exact_done = True
@@ -1543,6 +1549,42 @@ def _timed(cs) -> list[int]:
     sample); an output step's offset jumps at a sample and its sum of squares is a
     staircase in the time."""
     return [i for i, c in enumerate(cs) if c.shape == RAMP or (c.shape == STEP and not np.any(c.hvec))]
+
+
+RETIME_MOVE_S = 0.05  # s: a change time moved less than this by ``_retime`` is left as it was
+
+
+def _retime(model, known, library, t, u, y, dt, fit, sigs, grid_s, ar) -> bool:
+    """Each found step's, ramp's and timed scale's change time refined again (``_refine_tau``,
+    +-grid_s) on the settled set of found terms: the filter run with the others entered, the
+    term's own signature beside their corrections. The rounds refine a change time once,
+    beside the terms found with it, and some of those go later (a sensor step that took the
+    early part of a spool step, say); the fit through the filter (``_exact_fit``) moves it
+    only locally, and the sum of squares of a change inside a transient has local minima.
+    Returns whether a change time moved by ``RETIME_MOVE_S`` or more (the coefficients are
+    then corrected before the exact fit)."""
+    moved = False
+    for i, c in enumerate([c for c, _ in known]):
+        if c.shape not in TIMED:
+            continue
+        others = [kc for k, kc in enumerate(known) if k != i]
+        run = _run_filter(model, t, u, y, dt, _Known(model, others, t, dt, y) if others else None)
+        bank, bidx, A, G, H, K, W, w, xs, valid = run
+        _refresh_signals(model, library, sigs, xs, u, dt, others)
+        args = (t, dt, bidx, A, G, H, K, W, ar)
+        order = [o for o, _ in others] + [c]
+
+        def rss():
+            X2, Xw2, ww2, _ = signatures(*args, *_pack(order), sigs, w, fit)
+            return ww2 - float(np.linalg.solve(X2, Xw2) @ Xw2)
+        n_obs = signatures(*args, *_pack(order), sigs, w, fit)[3]
+        before = c.tau
+        _refine_tau(c, rss, grid_s, sigs, _tau_max(t, fit), dof=n_obs - len(order), step_s=2.0 * dt)
+        if abs(c.tau - before) < RETIME_MOVE_S:
+            c.tau = before  # its profile interval the settled set's
+        else:
+            moved = True
+    return moved
 
 
 def _fd_steps(theta, se) -> np.ndarray:
