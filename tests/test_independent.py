@@ -249,8 +249,8 @@ def test_a_spool_step_outside_the_bank_is_declared_once_as_unexplained(tmp_path,
      ("d(N1)/dt", "poly", 0.06, None, "N1*Wf")),
     # a heavier fan rotor: the N1 spool's time constants 15 % longer than ENGINE.md's
     ([("inertia", 0, 0.15)], 8, ("d(N1)/dt", "lag", 0.15, None, "lag(N1)")),
-], ids=["N1-step", "N2-step-as-fuel-rises", "hpc-eta-ramp", "T3-lag", "Fn-drift", "Ps3-lag", "Ps3-short-lag", "Wf-lag", "N2-scale",
-        "N1xWf", "N1-inertia"])
+], ids=["N1-step", "N2-step-as-fuel-rises", "hpc-eta-ramp", "T3-lag", "Fn-drift", "Ps3-lag", "Ps3-short-lag",
+        "Wf-lag", "N2-scale", "N1xWf", "N1-inertia"])
 def test_msd_names_an_effect_hidden_in_an_independent_recording(tmp_path, effects, seed, want):
     """`kfbank msd` on an independent stand's recording (its own integrator, valve, noise
     and writer) with one effect the reference engine does not have: that effect alone,
