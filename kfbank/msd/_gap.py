@@ -41,8 +41,8 @@ from ..models._hypotheses import Hypothesis
 from ..models._protocol import rk4_predict
 from . import _fastfilter
 from ._regress import CRITERIA, _partialled, ar_fit, best_subset, entry_penalty, stepwise
-from ._sensitivity import (RAMP, SIGNAL, SIGSTEP, STEP, VEC, forcing_series, prewhiten, prewhitened_mask, signatures,
-                           signatures_split)
+from ._sensitivity import (RAMP, SIGNAL, SIGSTEP, STEP, VEC, forcing_series, n_observations, prewhiten,
+                           prewhitened_mask, signatures, signatures_split)
 
 __all__ = ["Effect", "GapReport", "analyze", "colour_factor", "effect_hypotheses"]
 
@@ -519,6 +519,13 @@ def _unphysical(c: _Cand, coef: float) -> bool:
     if c.kind == "spool_lag":  # the rate 1 + theta times the model's
         return not 1.0 + coef > 0.0
     return False
+
+
+def _leading(cs, coefs, fs, free) -> int | None:
+    """Of the terms ``free`` to go, the one to drop first because it is a lag that would
+    lead (``_unphysical``; the least F-ratio ``fs`` among such), or None."""
+    lead = [i for i in free if _unphysical(cs[i], float(coefs[i]))]
+    return min(lead, key=lambda i: fs[i]) if lead else None
 
 
 def _describe(c: _Cand, coef: float, se: float, f: float) -> Effect:
@@ -1302,12 +1309,11 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
             fpar = beta ** 2 / (s2 * np.diag(np.linalg.inv(X2)))
             i_new = [i for i in range(len(known), len(chosen))
                      if not any(_contains(o, chosen[i]) for o in chosen)]
-            worst = min(i_new, key=lambda i: fpar[i])
-            lead = [i for i in i_new if _unphysical(chosen[i], float(beta[i]))]
-            if lead:  # a lag that would lead goes first, whatever its F
-                worst = min(lead, key=lambda i: fpar[i])
-            elif fpar[worst] >= f_crit:
-                break
+            worst = _leading(chosen, beta, fpar, i_new)  # a lag that would lead goes first, whatever its F
+            if worst is None:
+                worst = min(i_new, key=lambda i: fpar[i])
+                if fpar[worst] >= f_crit:
+                    break
             new.remove(chosen[worst])
             chosen.pop(worst)
             base = np.delete(base, worst)
@@ -1368,13 +1374,13 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
         # signatures first, then on the exact fit); a polynomial's lower orders stay while
         # it does
         free = [i for i in range(len(cs)) if not any(_contains(o, cs[i]) for o in cs)]
-        lead = [i for i in free if _unphysical(cs[i], float(coefs[i]))]
-        if lead:  # a lag that would lead (``_unphysical``) goes, the rest refitted without it
-            known.pop(min(lead, key=lambda i: coefs[i] ** 2 / cov[i, i]))
+        fs = coefs ** 2 / np.diag(cov)  # each term's whole coefficient against its standard error
+        lead = _leading(cs, coefs, fs, free)
+        if lead is not None:  # a lag that would lead goes, the rest refitted without it
+            known.pop(lead)
             exact_done = False
             continue
         if not exact_done:
-            fs = coefs ** 2 / np.diag(cov)
             worst = min(free, key=lambda i: fs[i])
             if fs[worst] < f_crit:
                 known.pop(worst)
@@ -1397,12 +1403,11 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
                                        np.sqrt(np.diag(cov)), sigs=sigs, ar=ar)
             exact_done = True
             known = [(c, float(coefs[i])) for i, c in enumerate(cs)]
-        fs = coefs ** 2 / np.diag(cov)  # each term's whole coefficient against its standard error
-        worst = min(free, key=lambda i: fs[i])
-        lead = [i for i in free if _unphysical(cs[i], float(coefs[i]))]
-        if lead:
-            worst = min(lead, key=lambda i: fs[i])
-        if lead or fs[worst] < f_crit:
+        fs = coefs ** 2 / np.diag(cov)  # the exact fit's (its coefficients can change sign)
+        worst = _leading(cs, coefs, fs, free)
+        if worst is None:
+            worst = min(free, key=lambda i: fs[i])
+        if _unphysical(cs[worst], float(coefs[worst])) or fs[worst] < f_crit:
             known.pop(worst)
             exact_done = False
             continue
@@ -1577,9 +1582,9 @@ def _retime(model, known, library, t, u, y, dt, fit, sigs, grid_s, ar) -> bool:
         def rss():
             X2, Xw2, ww2, _ = signatures(*args, *_pack(order), sigs, w, fit)
             return ww2 - float(np.linalg.solve(X2, Xw2) @ Xw2)
-        n_obs = signatures(*args, *_pack(order), sigs, w, fit)[3]
         before = c.tau
-        _refine_tau(c, rss, grid_s, sigs, _tau_max(t, fit), dof=n_obs - len(order), step_s=2.0 * dt)
+        _refine_tau(c, rss, grid_s, sigs, _tau_max(t, fit), dof=n_observations(w, fit, ar) - len(order),
+                    step_s=2.0 * dt)
         if abs(c.tau - before) < RETIME_MOVE_S:
             c.tau = before  # its profile interval the settled set's
         else:

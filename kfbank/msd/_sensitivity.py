@@ -126,6 +126,12 @@ def prewhitened_mask(mask: np.ndarray, ar: np.ndarray | None) -> np.ndarray:
     return out
 
 
+def n_observations(w: np.ndarray, valid: np.ndarray, ar: np.ndarray | None) -> int:
+    """The number of innovation values ``signatures`` sums over (its ``n_obs``): each
+    channel of each row of ``valid`` whose prewhitened value uses rows of ``valid`` only."""
+    return int(np.count_nonzero(prewhitened_mask(valid, ar))) * w.shape[1]
+
+
 def signatures(t, dt, band, A, G, H, K, W, ar, fvec, hvec, kind, tau, sig_idx, signals, w, valid, *,
                block: int = 400):
     """Cross products of the whitened signatures with themselves and with the whitened
@@ -173,5 +179,6 @@ def signatures_split(t, dt, band, A, G, H, K, W, ar, fvec, hvec, kind, tau, sig_
             acc[0] += Z @ Z.T
             acc[1] += Z @ wz
             acc[2] += float(wz @ wz)
-            acc[3] += int(keep.sum())
+    for acc, mask in zip(sums, masks):
+        acc[3] = n_observations(w, mask, None)  # ``mask`` is prewhitened already
     return [tuple(a) for a in sums]
