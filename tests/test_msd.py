@@ -1062,12 +1062,44 @@ def test_report_md_says_where_the_found_terms_widen_the_gap_and_why_the_fit_move
     assert "**The terms found widen" not in md
 
 
+def _state_dependent_terms(model, t, y):
+    """Found terms of every kind whose rate depends on the state (``_Known.state_terms``) and
+    a lagged input, as msd's candidates enter them: N2*Wf, N1^3 and N2^2 in the spool
+    equations, a B-spline of N2, a T5 sensor lag, an N1 spool lag, the burned fuel lagged."""
+    from kfbank.msd import _gap
+    from kfbank.msd._sensitivity import SIGNAL
+
+    N, m = y.shape
+
+    def vec(i, v):
+        out = np.zeros(5)
+        out[i] = v
+        return out
+
+    norm = {"N1": (4000.0, 1000.0, "rpm"), "N2": (12500.0, 800.0, "rpm"), "Wf": (1.2, 0.5, "lbm/s")}
+    rate = np.sin(0.3 * t)  # a stand-in for the filter run's d(Wf)/dt
+    C = _gap._Cand
+    return [
+        (C("d(N2)/dt", "poly", SIGNAL, vec(1, 1.0), np.zeros(m), poly=(("N2", 1), ("Wf", 1)), norm=norm), 30.0),
+        (C("d(N1)/dt", "poly", SIGNAL, vec(0, 1.0), np.zeros(m), poly=(("N1", 3),), norm=norm), -20.0),
+        (C("d(N2)/dt", "poly", SIGNAL, vec(1, 1.0), np.zeros(m), poly=(("N2", 2),), norm=norm), 15.0),
+        (C("d(N1)/dt", "spline", SIGNAL, vec(0, 1.0), np.zeros(m), spline=("N2", (12000.0, 12300.0, 12600.0, 12900.0,
+                                                                                 13200.0))), 25.0),
+        (C("T5", "lag", SIGNAL, vec(4, -1.0), np.zeros(m), tau_model=0.7), 0.3),
+        (C("d(N1)/dt", "spool_lag", SIGNAL, vec(0, 1.0), np.zeros(m)), -0.1),
+        (C("Wf", "input_lag", SIGNAL, np.zeros(5), np.zeros(m),
+           values={"rate": rate, "input": 0, "dy": np.zeros((N, m))}), 0.05),
+    ]
+
+
 def test_the_compiled_filter_loop_equals_the_step_by_step_one():
     """msd's nominal filter over a recording (``_run_filter``) in ``_fastfilter``'s
-    compiled loop: the bits of the loop over ``Bank.step``, without found terms and with
-    steps and ramps in the spool equations and an output offset, over dropouts; the same
-    for the open-loop simulation (``_simulate``); a term whose rate depends on the state
-    is left to the step-by-step loops."""
+    compiled loop: the bits of the loop over ``Bank.step``, without found terms, with
+    steps and ramps in the spool equations and an output offset, and with terms whose
+    rate depends on the state within each RK4 stage (polynomials, a sensor's and a spool's
+    lag) and a lagged input, over dropouts; the same for the open-loop simulation
+    (``_simulate``). A spline's basis function is computed otherwise (Cox-de Boor, not
+    scipy's), so with one the two agree within rounding."""
     from kfbank.msd import _gap
 
     r = _sim([], seed=5, duration=40.0)
@@ -1079,19 +1111,51 @@ def test_the_compiled_filter_loop_equals_the_step_by_step_one():
     kn.g_time[1500:, 0] = 0.05 * np.arange(len(t) - 1500)  # a ramp in d(N1)/dt
     kn.dy[1200:, 7] = 40.0  # an Fn offset
     kn.active = kn.g_time.any(axis=1)
-    for known in (None, kn):
-        assert _gap._compiled_ok(model, u, 0.015, known)
+    terms = _state_dependent_terms(model, t, y)
+    state = _gap._Known(model, [tc for tc in terms if tc[0].kind != "spline"], t, 0.015, y)
+    spline = _gap._Known(model, terms, t, 0.015, y)
+    assert {k for _, k, _ in spline.state_terms} == {"poly", "spline", "lag", "rate"} and spline.input_shift
+    assert _gap._compiled_ok(model, u, 0.015)
+    for known in (None, kn, state, spline):
+        exact = known is not spline
         fast = _gap._run_filter(model, t, u, y, 0.015, known, compiled=True)
         slow = _gap._run_filter(model, t, u, y, 0.015, known, compiled=False)
         for i, name in enumerate(("bank", "bidx", "A", "G", "H", "K", "W", "w", "xs", "valid")):
-            if name != "bank":
+            if name == "bank":
+                continue
+            if exact or fast[i].dtype != float:
                 np.testing.assert_array_equal(fast[i], slow[i], err_msg=name)
+            else:
+                np.testing.assert_allclose(fast[i], slow[i], rtol=1e-9, atol=1e-9 * np.abs(slow[i]).max(),
+                                           err_msg=name)
         assert 0.8 * len(t) < fast[9].sum() < 0.9 * len(t)  # samples with a dropout are left out (0.98^8 = 85 %)
         # the open-loop simulation too
-        np.testing.assert_array_equal(_gap._simulate(model, t, u, y, 0.015, known, compiled=True),
-                                      _gap._simulate(model, t, u, y, 0.015, known, compiled=False))
-    kn.state_terms = [(np.zeros(5), "poly", [])]
-    assert not _gap._compiled_ok(model, u, 0.015, kn)
+        a = _gap._simulate(model, t, u, y, 0.015, known, compiled=True)
+        b = _gap._simulate(model, t, u, y, 0.015, known, compiled=False)
+        if exact:
+            np.testing.assert_array_equal(a, b)
+        else:
+            scale = np.abs(b).max(axis=0)  # per channel
+            np.testing.assert_allclose(a / scale, b / scale, rtol=0, atol=1e-9)
+    # the terms do move the filter: its innovations differ from the plain filter's
+    plain = _gap._run_filter(model, t, u, y, 0.015, None)[7]
+    moved = _gap._run_filter(model, t, u, y, 0.015, state)[7]
+    assert np.abs(moved - plain).max() > 0.1
+
+
+def test_the_compiled_spline_basis_is_the_model_files():
+    """``_fastfilter``'s cubic B-spline basis function (Cox-de Boor) equals ``bspline3``'s
+    (scipy's basis element, the one the model file evaluates) within rounding, inside the
+    knots, at them and outside them."""
+    from kfbank.models._augmented import bspline3
+    from kfbank.msd._fastfilter import _bspline_basis
+
+    kn = np.array([12000.0, 12300.0, 12650.0, 12900.0, 13400.0])
+    v = np.concatenate([np.linspace(11800.0, 13600.0, 2001), kn])
+    got = np.array([_bspline_basis(x, kn) for x in v])
+    want = bspline3(kn)[0](v)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-14)
+    assert got.max() > 0.5 and got[v < kn[0]].max() == 0.0 and got[v > kn[-1]].max() == 0.0
 
 
 def test_a_change_time_is_refined_within_the_fit_segment_only():

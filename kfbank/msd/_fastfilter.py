@@ -1,11 +1,12 @@
 """The gap workflow's nominal filter over a recording (``run``) and its open-loop
 simulation (``simulate``), each in one compiled loop (numba), for the reference turbofan
-and found terms whose rate over each interval is given beforehand (steps, ramps, health
-directions: ``_Known.g_time``) and output offsets (``_Known.dy``): the same arithmetic as
+and found terms of every kind ``_Known`` enters: rates given per interval (steps, ramps,
+health directions: ``_Known.g_time``), output offsets (``_Known.dy``), rates that depend
+on the state within each RK4 stage (polynomials, splines, a sensor's or a spool's lag:
+``_Known.state_terms``) and a lagged input (``_Known.input_shift``). The same arithmetic as
 ``_run_filter``'s loop over ``Bank.step`` and ``_simulate``'s loop over the model (a test
-holds them equal), without a Python call per sample. Terms whose rate depends on the
-state (polynomials, splines, lags, a lagged input) are not handled here (the Python loops
-run them sample by sample). The filter on a 200 s recording: 0.02 s beside 3.6 s.
+holds them equal: the same bits, a spline's basis function within rounding), without a
+Python call per sample. The filter on a 200 s recording: 0.02 s beside 3.6 s.
 """
 from __future__ import annotations
 
@@ -16,13 +17,66 @@ from ..bank._kernels import cg_rows, next_band_into, pattern_of
 from ..models._tf_kernels import _f, h_post_tb, h_pre_tb, predict_tb
 
 DONE, MISS = 0, 1
+# the kinds of ``_Known.state_terms`` (``_state_arrays``)
+LAG, RATE, POLY, SPLINE = 0, 1, 2, 3
+MAX_FACTORS = 3  # of a polynomial term (degree 3 at most: three variables of degree 1)
 
 
 @njit(inline="always", error_model="numpy")
-def _rk4_one(x, wf, p, h, g, use_g, tb, kr, z, acc, out):
+def _legendre(v, deg):
+    """``_gap._legendre``'s arithmetic (its cube: pow, as numpy's scalar power)."""
+    if deg == 1:
+        return v
+    if deg == 2:
+        return 0.5 * (3 * v * v - 1)
+    return 0.5 * (5 * v ** 3.0 - 3 * v)
+
+
+@njit(inline="always", error_model="numpy")
+def _bspline_basis(v, kn):
+    """The cubic B-spline basis function on the five knots kn at v (0 outside
+    [kn[0], kn[4])): the Cox-de Boor recursion (``bspline3``'s value within rounding)."""
+    if not (kn[0] <= v < kn[4]):
+        return 0.0
+    b = np.zeros(4)
+    for i in range(4):
+        b[i] = 1.0 if kn[i] <= v < kn[i + 1] else 0.0
+    for d in range(1, 4):
+        for i in range(4 - d):
+            left = (v - kn[i]) / (kn[i + d] - kn[i]) * b[i] if b[i] != 0.0 else 0.0
+            right = (kn[i + d + 1] - v) / (kn[i + d + 1] - kn[i + 1]) * b[i + 1] if b[i + 1] != 0.0 else 0.0
+            b[i] = left + right
+    return b[0]
+
+
+@njit(inline="always", error_model="numpy")
+def _add_state_terms(z, wf, kr, gg, st):
+    """gg (5,) += each state-dependent term's rate at the stage point z (1, 5), the held
+    input wf and the model's own rate there kr (1, 5) (``_Known._rate``'s order)."""
+    coef, kind, idx, tau, fac, nfac, knots, on_state = st
+    for q in range(kind.shape[0]):
+        kd = kind[q]
+        if kd == LAG:
+            sig = tau[q] * kr[0, idx[q]]
+        elif kd == RATE:
+            sig = kr[0, idx[q]]
+        elif kd == SPLINE:
+            sig = _bspline_basis(z[0, idx[q]] if on_state[q] else wf, knots[q])
+        else:
+            sig = 1.0
+            for f in range(nfac[q]):
+                v = z[0, int(fac[q, f, 1])] if fac[q, f, 0] != 0.0 else wf
+                sig *= _legendre((v - fac[q, f, 2]) / fac[q, f, 3], int(fac[q, f, 4]))
+        for i in range(5):
+            gg[i] += coef[q, i] * sig
+
+
+@njit(inline="always", error_model="numpy")
+def _rk4_one(x, wf, p, h, g, use_g, st, tb, kr, z, acc, gg, out):
     """One RK4 step of h of row 0 of x (1, 5) with the burned-fuel reading wf, each stage's
-    rate plus g (5,) if use_g: ``rk4_predict``'s arithmetic (``x + (h / 2) k1`` ...,
-    then ``x + (h / 6) (k1 + 2 k2 + 2 k3 + k4)``, summed in that order)."""
+    rate plus, if use_g, g (5,) and the state-dependent terms st (``_state_arrays``) at the
+    stage's point: ``rk4_predict``'s arithmetic (``x + (h / 2) k1`` ..., then
+    ``x + (h / 6) (k1 + 2 k2 + 2 k3 + k4)``, summed in that order)."""
     tau, ref, smin, smax, knots, dk, flat, dflat = tb
     for i in range(5):
         z[0, i] = x[0, i]
@@ -31,7 +85,10 @@ def _rk4_one(x, wf, p, h, g, use_g, tb, kr, z, acc, out):
         _f(z, 0, wf, p, 0, tau, ref, smin, smax, knots, dk, flat, dflat, kr, 0)
         if use_g:
             for i in range(5):
-                kr[0, i] += g[i]
+                gg[i] = g[i]
+            _add_state_terms(z, wf, kr, gg, st)
+            for i in range(5):
+                kr[0, i] += gg[i]
         for i in range(5):
             acc[i] += kr[0, i] if stage == 0 or stage == 3 else 2 * kr[0, i]
         if stage < 3:
@@ -51,16 +108,27 @@ def _work(m):
             np.empty((6, 16, 5)), np.empty((1, m)))
 
 
+@njit(inline="always", error_model="numpy")
+def _shifted(wf, ushift, k):
+    """The input the engine takes over the interval before sample k: the held reading less
+    each lagged-input shift, in ``_Known.forced_step``'s order."""
+    for j in range(ushift.shape[0]):
+        wf = wf - ushift[j, k]
+    return wf
+
+
 @njit(cache=True, error_model="numpy")
 def run(tb, U, Y, k0, x, band, u_prev, p, dt, width, hyst, slot_of, b_lo, K, W, logdet, sd, pidx, pms,
-        g_time, active, dy, xs_out, band_out, w_out, valid, need):
+        g_time, active, dy, st, ushift, xs_out, band_out, w_out, valid, need):
     """Samples k0 .. N-1 of the recording (U (N, 1), Y (N, m), NaN: missing) through the
     nominal constant-gain filter of one row (x (1, 5), band (1,), u_prev (1,) updated in
-    place), the found terms' rates g_time (N, 5) where active (N,) and offsets dy (N, m).
+    place), the found terms' rates g_time (N, 5) and state-dependent ones st where active
+    (N,), input shifts ushift (S, N) and offsets dy (N, m).
     Returns (k, DONE) or (k, MISS) when the gains of (band, pattern) at sample k are not in
     the table (need = [pattern, band]; the sample is redone after Python adds them)."""
     N, m = Y.shape
     uh, xp, forced, kr, z, acc, scratch, yhat = _work(m)
+    gg = np.empty(5)
     xn = np.empty((1, 5))
     plain = np.empty(5)
     ll = np.empty(1)
@@ -79,8 +147,8 @@ def run(tb, U, Y, k0, x, band, u_prev, p, dt, width, hyst, slot_of, b_lo, K, W, 
         uh[0, 0] = 0.5 * (u_prev[0] + u)
         predict_tb(x, uh, p, dt, tb, xp, scratch)
         if active[k]:  # the terms' change over the interval: RK4 with them minus RK4 without
-            _rk4_one(x, uh[0, 0], p, dt, g_time[k], True, tb, kr, z, acc, forced)
-            _rk4_one(x, uh[0, 0], p, dt, g_time[k], False, tb, kr, z, acc, plain)
+            _rk4_one(x, _shifted(uh[0, 0], ushift, k), p, dt, g_time[k], True, st, tb, kr, z, acc, gg, forced)
+            _rk4_one(x, uh[0, 0], p, dt, g_time[k], False, st, tb, kr, z, acc, gg, plain)
             for i in range(5):
                 xp[0, i] = xp[0, i] + (forced[i] - plain[i])
         pat, present = pattern_of(Y[k])
@@ -116,18 +184,20 @@ def run(tb, U, Y, k0, x, band, u_prev, p, dt, width, hyst, slot_of, b_lo, K, W, 
 
 
 @njit(cache=True, error_model="numpy")
-def simulate(tb, U, x, p, dt, g_time, active, dy, out):
+def simulate(tb, U, x, p, dt, g_time, active, dy, st, ushift, out):
     """``_simulate``'s open-loop run compiled: from x (1, 5) (updated in place) the model
     with the inputs U (N, 1) held as the bank holds them (the mean of each interval's ends),
-    over an interval where ``active`` one RK4 step with the terms' rates g_time added (the
-    model's own prediction elsewhere), its outputs at every sample plus dy into out (N, m)."""
+    over an interval where ``active`` one RK4 step with the terms' rates g_time and st added
+    and the input shifted by ushift (the model's own prediction elsewhere), its outputs at
+    every sample plus dy into out (N, m)."""
     N, m = out.shape
     uh, xp, forced, kr, z, acc, scratch, yhat = _work(m)
+    gg = np.empty(5)
     for k in range(N):
         if k:
             uh[0, 0] = 0.5 * (U[k - 1, 0] + U[k, 0])
             if active[k]:
-                _rk4_one(x, uh[0, 0], p, dt, g_time[k], True, tb, kr, z, acc, forced)
+                _rk4_one(x, _shifted(uh[0, 0], ushift, k), p, dt, g_time[k], True, st, tb, kr, z, acc, gg, forced)
                 x[0, :] = forced
             else:
                 predict_tb(x, uh, p, dt, tb, xp, scratch)
@@ -144,17 +214,51 @@ def _h_one(xp, uh, p, tb, out):
     h_post_tb(out, p, tb, out)
 
 
+def _state_arrays(state_terms):
+    """``_Known.state_terms`` as the arrays ``_add_state_terms`` reads: (coefficient vectors
+    (T, 5), kinds (T,), the variable's or the sensed state's index (T,), a lag's model time
+    constant (T,), a polynomial's factors (T, MAX_FACTORS, 5: on a state or not, index,
+    centre, half-range, Legendre degree), their number (T,), a spline's knots (T, 5), on a
+    state or not (T,))."""
+    T = len(state_terms)
+    coef, kind, idx, tau = np.zeros((T, 5)), np.zeros(T, np.int64), np.zeros(T, np.int64), np.zeros(T)
+    fac, nfac, knots, on_state = np.zeros((T, MAX_FACTORS, 5)), np.zeros(T, np.int64), np.zeros((T, 5)), np.zeros(T, bool)
+    for q, (c, k, spec) in enumerate(state_terms):
+        coef[q] = c
+        if k == "lag":
+            kind[q], idx[q], tau[q] = LAG, spec[0], spec[1]
+        elif k == "rate":
+            kind[q], idx[q] = RATE, spec
+        elif k == "spline":
+            kind[q], on_state[q], idx[q] = SPLINE, spec[0], spec[1]
+            knots[q] = spec[3]
+        elif k == "poly":
+            if len(spec) > MAX_FACTORS:
+                raise ValueError(f"a polynomial term of {len(spec)} factors (at most {MAX_FACTORS})")
+            kind[q], nfac[q] = POLY, len(spec)
+            for f, (is_state, j, centre, half, deg) in enumerate(spec):
+                fac[q, f] = (float(is_state), j, centre, half, deg)
+        else:  # pragma: no cover - ``_Known`` enters no other kind
+            raise ValueError(f"no compiled rate for a {k} term")
+    return coef, kind, idx, tau, fac, nfac, knots, on_state
+
+
 def _term_arrays(known, N: int, m: int):
-    """(g_time (N, 5), active (N,), dy (N, m)) of the found terms ``known`` (zeros for None)."""
+    """(g_time (N, 5), active (N,), dy (N, m), the state-dependent terms (``_state_arrays``),
+    the input shifts (S, N)) of the found terms ``known`` (none for None)."""
     if known is None:
-        return np.zeros((N, 5)), np.zeros(N, bool), np.zeros((N, m))
+        return np.zeros((N, 5)), np.zeros(N, bool), np.zeros((N, m)), _state_arrays([]), np.zeros((0, N))
+    shifts = [d for j, d in known.input_shift]
+    if any(j != 0 for j, _ in known.input_shift):  # pragma: no cover - the turbofan's one input
+        raise ValueError("a lagged input other than the turbofan's burned fuel")
     return (np.ascontiguousarray(known.g_time, float), np.ascontiguousarray(known.active, bool),
-            np.ascontiguousarray(known.dy, float))
+            np.ascontiguousarray(known.dy, float), _state_arrays(known.state_terms),
+            np.ascontiguousarray(np.reshape(shifts, (len(shifts), N)), float))
 
 
 def simulate_outputs(model, u, y, dt, known):
     """``_simulate`` (the turbofan ``model`` open loop with the inputs u from its initial
-    state at the first sample, the found terms ``known`` without state-dependent ones, or
+    state at the first sample, the found terms ``known`` or
     None) through the compiled ``simulate``: the outputs (N, m)."""
     from ..models._hypotheses import Hypothesis
 
@@ -182,7 +286,7 @@ def filter_outputs(st, N: int, m: int):
 def run_filter(model, bank, t, u, y, dt, known):
     """``_run_filter``'s loop (the recording through ``bank``, one nominal filter of the
     turbofan ``model``) compiled: (band (N,), w (N, m), xs (N, n), valid (N,)). ``known``
-    (``_Known`` without state-dependent terms) or None."""
+    (``_Known``) or None."""
     from ..bank._bank import GainTable
 
     N, m = y.shape
@@ -193,7 +297,7 @@ def run_filter(model, bank, t, u, y, dt, known):
     x = np.ascontiguousarray(st.x, float).copy()
     b = np.array(st.band, np.int64).copy()
     u_prev = np.array(st.u, float).reshape(1).copy()
-    g_time, active, dy = _term_arrays(known, N, m)
+    terms = _term_arrays(known, N, m)
     need = np.zeros(2, np.int64)
     U = np.ascontiguousarray(u, float)
     Y = np.ascontiguousarray(y, float)
@@ -201,7 +305,7 @@ def run_filter(model, bank, t, u, y, dt, known):
     while k < N:
         k, code = run(model.compiled(dt), U, Y, k, x, b, u_prev, np.ascontiguousarray(bank.params), float(dt),
                       bank.config.band_width, bank.config.hysteresis, tab.slot_of, tab.b_lo, tab.K, tab.W,
-                      tab.logdet, tab.sd, tab.pidx, tab.pms, g_time, active, dy, xs, band, w, valid, need)
+                      tab.logdet, tab.sd, tab.pidx, tab.pms, *terms, xs, band, w, valid, need)
         if code == MISS:
             tab.ensure(np.array([need[1]]), int(need[0]))
     return band, w, xs, valid

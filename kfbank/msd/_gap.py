@@ -132,13 +132,11 @@ class _Cand:
     values: dict = field(default_factory=dict, repr=False)  # spline: the variables on the latest filter run
 
 
-def _compiled_ok(model, u, dt, known) -> bool:
-    """Whether ``_fastfilter`` runs this filter: the reference turbofan's kernels, every
-    input read, and found terms whose rates are given per interval (no state-dependent
-    term, no lagged input)."""
+def _compiled_ok(model, u, dt) -> bool:
+    """Whether ``_fastfilter`` runs this filter: the reference turbofan's kernels (any found
+    terms: ``_Known``'s kinds are all compiled) and every input read."""
     tables = getattr(model, "compiled", None)
-    return (tables is not None and isinstance(tables(dt), TurbofanTables) and bool(np.isfinite(u).all())
-            and (known is None or (not known.state_terms and not known.input_shift)))
+    return tables is not None and isinstance(tables(dt), TurbofanTables) and bool(np.isfinite(u).all())
 
 
 def _run_filter(model, t, u, y, dt, known=None, *, compiled: bool | None = None):
@@ -149,7 +147,7 @@ def _run_filter(model, t, u, y, dt, known=None, *, compiled: bool | None = None)
     bank = Bank(model, (Hypothesis("nominal", "nominal"),), dt)
     N, m = y.shape
     if compiled is None:
-        compiled = _compiled_ok(model, u, dt, known)
+        compiled = _compiled_ok(model, u, dt)
     if compiled:
         band, w, xs, valid = _fastfilter.run_filter(model, bank, t, u, y, dt, known)
     else:
@@ -913,7 +911,7 @@ def _simulate(model, t, u, y, dt, known=None, *, compiled: bool | None = None):
     ``compiled`` (default: where ``_compiled_ok``): ``_fastfilter``'s loop, the same bits
     (a test holds them equal)."""
     if compiled is None:
-        compiled = _compiled_ok(model, u, dt, known)
+        compiled = _compiled_ok(model, u, dt)
     if compiled:
         return _fastfilter.simulate_outputs(model, u, y, dt, known)
     p0 = model.parameters(Hypothesis("nominal", "nominal"))[None]
@@ -975,7 +973,7 @@ class _Known:
             elif c.kind == "spline":
                 name, kn = c.spline
                 where = (name in self.states, self.states.index(name) if name in self.states
-                         else self.inputs.index(name), bspline3(kn)[0])
+                         else self.inputs.index(name), bspline3(kn)[0], tuple(map(float, kn)))
                 self.state_terms.append((theta * c.fvec, "spline", where))
             elif c.kind == "lag" and c.hvec.any():  # minus the rate of the reading, from the latest filter run
                 self.dy += theta * c.hvec[None, :] * c.values["signal"][:, None]
@@ -1002,7 +1000,7 @@ class _Known:
             elif kind == "rate":
                 sig = fx[0, spec]
             elif kind == "spline":
-                is_state, j, b = spec
+                is_state, j, b, _ = spec
                 sig = float(b((x if is_state else u)[0, j]))
             else:
                 sig = 1.0
