@@ -1143,6 +1143,36 @@ def test_the_compiled_filter_loop_equals_the_step_by_step_one():
     assert np.abs(moved - plain).max() > 0.1
 
 
+def test_the_kept_nominal_filter_gives_the_bits_of_a_new_one():
+    """msd's many filter runs of one analysis share the model's nominal filter (its bank,
+    gain table and band matrices, ``_nominal_filter``): a run on the kept one gives the
+    bits of a run on a new one, compiled or step by step, for the same model object; a
+    new model object gets its own, and only the latest ``FILTER_CACHE`` are kept."""
+    from kfbank.msd import _gap
+
+    r = _sim([], seed=6, duration=30.0)
+    t, u, y = r.t, r.u[0], r.y[0]
+    model = Turbofan()
+    _gap._FILTERS.clear()
+    first = _gap._run_filter(model, t, u, y, 0.015)
+    kept = _gap._nominal_filter(model, 0.015)
+    assert first[0] is kept.bank and _gap._nominal_filter(model, 0.015) is kept
+    for compiled in (True, False):
+        again = _gap._run_filter(model, t, u, y, 0.015, compiled=compiled)
+        assert again[0] is kept.bank
+        _gap._FILTERS.clear()
+        fresh = _gap._run_filter(model, t, u, y, 0.015, compiled=compiled)
+        assert fresh[0] is not kept.bank
+        for a, b in zip(again[1:], fresh[1:]):
+            np.testing.assert_array_equal(a, b)
+        kept = _gap._nominal_filter(model, 0.015)
+    other = Turbofan()
+    assert _gap._nominal_filter(other, 0.015) is not kept and _gap._nominal_filter(model, 0.02) is not kept
+    for _ in range(_gap.FILTER_CACHE):
+        _gap._nominal_filter(Turbofan(), 0.015)
+    assert len(_gap._FILTERS) == _gap.FILTER_CACHE and _gap._nominal_filter(model, 0.015) is not kept
+
+
 def test_the_compiled_spline_basis_is_the_model_files():
     """``_fastfilter``'s cubic B-spline basis function (Cox-de Boor) equals ``bspline3``'s
     (scipy's basis element, the one the model file evaluates) within rounding, inside the

@@ -283,16 +283,24 @@ def filter_outputs(st, N: int, m: int):
     return band, w, xs, valid
 
 
-def run_filter(model, bank, t, u, y, dt, known):
-    """``_run_filter``'s loop (the recording through ``bank``, one nominal filter of the
-    turbofan ``model``) compiled: (band (N,), w (N, m), xs (N, n), valid (N,)). ``known``
-    (``_Known``) or None."""
+def gain_table(model, bank):
+    """The gain table of ``bank`` (one nominal filter of the turbofan ``model``) over the
+    model's operating range, for ``run_filter`` (more entries are added as a run meets them)."""
     from ..bank._bank import GainTable
 
-    N, m = y.shape
-    st = bank.init(u[0], y[0])
     tab = GainTable(bank)
     tab.prefill_range(model.operating_range)
+    return tab
+
+
+def run_filter(model, bank, t, u, y, dt, known, tab=None):
+    """``_run_filter``'s loop (the recording through ``bank``, one nominal filter of the
+    turbofan ``model``) compiled: (band (N,), w (N, m), xs (N, n), valid (N,)). ``known``
+    (``_Known``) or None; ``tab``: ``bank``'s gain table (``gain_table``; default: a new one)."""
+    N, m = y.shape
+    st = bank.init(u[0], y[0])
+    if tab is None:
+        tab = gain_table(model, bank)
     band, w, xs, valid = filter_outputs(st, N, m)
     x = np.ascontiguousarray(st.x, float).copy()
     b = np.array(st.band, np.int64).copy()

@@ -25,6 +25,7 @@ how much of the gap it closes on data not used for fitting.
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -139,17 +140,66 @@ def _compiled_ok(model, u, dt) -> bool:
     return tables is not None and isinstance(tables(dt), TurbofanTables) and bool(np.isfinite(u).all())
 
 
+class _NominalFilter:
+    """The nominal filter of one model at one sample time, kept across the many runs of
+    one analysis (``_run_filter``): its bank (each band's linearization and gains, computed
+    once), the compiled loop's gain table and each band's matrices for the signatures."""
+
+    def __init__(self, model, dt: float) -> None:
+        self.model = model
+        self.bank = Bank(model, (Hypothesis("nominal", "nominal"),), dt)
+        self._table = None
+        self.bands: dict[int, tuple] = {}  # band -> (A, G, H, K, W)
+
+    def table(self):
+        """``_fastfilter``'s gain table over the model's operating range (filled on first use)."""
+        if self._table is None:
+            self._table = _fastfilter.gain_table(self.model, self.bank)
+        return self._table
+
+    def band(self, b: int) -> tuple:
+        """(A, G, H, K, W) of band b: the transition, the state-noise ZOH, the output map,
+        the gain and the whitening of the innovations."""
+        if b not in self.bands:
+            bank, model, m, n = self.bank, self.model, self.bank.m, len(self.model.states)
+            Ad, _, Hb, _, _, _ = bank._linearization(b)
+            gains = bank._gains_for(np.array([b]), np.ones(m, bool))
+            x0, u0 = model.schedule_point((b + 0.5) * bank.config.band_width)
+            Fx, _, _, _ = model.jacobians(x0[None], u0[None], bank.params)
+            self.bands[b] = (Ad[0], zoh(Fx[0], np.eye(n), bank.dt)[1], Hb[0], gains.K[0], gains.W[0])
+        return self.bands[b]
+
+
+FILTER_CACHE = 4  # models whose nominal filters ``_nominal_filter`` keeps (the latest used)
+_FILTERS: OrderedDict = OrderedDict()
+
+
+def _nominal_filter(model, dt: float) -> _NominalFilter:
+    """The kept ``_NominalFilter`` of (model, dt), made on first use. Keyed by the model
+    object's identity: an entry holds the model, so its id is not reused while kept."""
+    key = (id(model), float(dt))
+    nf = _FILTERS.pop(key, None)
+    if nf is None or nf.model is not model:
+        nf = _NominalFilter(model, dt)
+    _FILTERS[key] = nf
+    while len(_FILTERS) > FILTER_CACHE:
+        _FILTERS.popitem(last=False)
+    return nf
+
+
 def _run_filter(model, t, u, y, dt, known=None, *, compiled: bool | None = None):
     """The nominal filter over the recording; ``known`` (``_Known``): effects already
     found, entered as the model would have them (so the next round sees what is left).
     ``compiled`` (default: where ``_compiled_ok``): the loop in ``_fastfilter`` (the same
-    bits, a test holds them equal), else sample by sample through ``Bank.step``."""
-    bank = Bank(model, (Hypothesis("nominal", "nominal"),), dt)
+    bits, a test holds them equal), else sample by sample through ``Bank.step``. The
+    filter's gains and matrices are the model's kept ones (``_nominal_filter``)."""
+    nf = _nominal_filter(model, dt)
+    bank = nf.bank
     N, m = y.shape
     if compiled is None:
         compiled = _compiled_ok(model, u, dt)
     if compiled:
-        band, w, xs, valid = _fastfilter.run_filter(model, bank, t, u, y, dt, known)
+        band, w, xs, valid = _fastfilter.run_filter(model, bank, t, u, y, dt, known, nf.table())
     else:
         st = bank.init(u[0], y[0])
         band, w, xs, valid = _fastfilter.filter_outputs(st, N, m)
@@ -172,13 +222,7 @@ def _run_filter(model, t, u, y, dt, known=None, *, compiled: bool | None = None)
     K = np.empty((len(bands), n, m))
     W = np.empty((len(bands), m, m))
     for b, i in index.items():
-        Ad, _, Hb, _, _, _ = bank._linearization(b)
-        gains = bank._gains_for(np.array([b]), np.ones(m, bool))
-        sigma = (b + 0.5) * bank.config.band_width
-        x0, u0 = model.schedule_point(sigma)
-        Fx, _, _, _ = model.jacobians(x0[None], u0[None], bank.params)
-        A[i], G[i] = Ad[0], zoh(Fx[0], np.eye(n), dt)[1]
-        H[i], K[i], W[i] = Hb[0], gains.K[0], gains.W[0]
+        A[i], G[i], H[i], K[i], W[i] = nf.band(b)
     bidx = np.array([index[b] for b in band.tolist()], np.int64)
     return bank, bidx, A, G, H, K, W, w, xs, valid
 
