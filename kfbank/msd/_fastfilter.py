@@ -222,7 +222,8 @@ def _state_arrays(state_terms):
     state or not (T,))."""
     T = len(state_terms)
     coef, kind, idx, tau = np.zeros((T, 5)), np.zeros(T, np.int64), np.zeros(T, np.int64), np.zeros(T)
-    fac, nfac, knots, on_state = np.zeros((T, MAX_FACTORS, 5)), np.zeros(T, np.int64), np.zeros((T, 5)), np.zeros(T, bool)
+    fac, nfac = np.zeros((T, MAX_FACTORS, 5)), np.zeros(T, np.int64)
+    knots, on_state = np.zeros((T, 5)), np.zeros(T, bool)
     for q, (c, k, spec) in enumerate(state_terms):
         coef[q] = c
         if k == "lag":
