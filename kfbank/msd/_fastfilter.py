@@ -33,20 +33,27 @@ def _legendre(v, deg):
 
 
 @njit(inline="always", error_model="numpy")
+def _cox_de_boor(v, kn, i, d, bi, bi1):
+    """Cox-de Boor: the degree-d basis function i at v from the degree d - 1 ones bi, bi1."""
+    left = (v - kn[i]) / (kn[i + d] - kn[i]) * bi if bi != 0.0 else 0.0
+    right = (kn[i + d + 1] - v) / (kn[i + d + 1] - kn[i + 1]) * bi1 if bi1 != 0.0 else 0.0
+    return left + right
+
+
+@njit(inline="always", error_model="numpy")
 def _bspline_basis(v, kn):
     """The cubic B-spline basis function on the five knots kn at v (0 outside
-    [kn[0], kn[4])): the Cox-de Boor recursion (``bspline3``'s value within rounding)."""
+    [kn[0], kn[4])): the Cox-de Boor recursion (``bspline3``'s value within rounding), in
+    four scalars (no array per RK4 stage)."""
     if not (kn[0] <= v < kn[4]):
         return 0.0
-    b = np.zeros(4)
-    for i in range(4):
-        b[i] = 1.0 if kn[i] <= v < kn[i + 1] else 0.0
-    for d in range(1, 4):
-        for i in range(4 - d):
-            left = (v - kn[i]) / (kn[i + d] - kn[i]) * b[i] if b[i] != 0.0 else 0.0
-            right = (kn[i + d + 1] - v) / (kn[i + d + 1] - kn[i + 1]) * b[i + 1] if b[i + 1] != 0.0 else 0.0
-            b[i] = left + right
-    return b[0]
+    b0 = 1.0 if kn[0] <= v < kn[1] else 0.0
+    b1 = 1.0 if kn[1] <= v < kn[2] else 0.0
+    b2 = 1.0 if kn[2] <= v < kn[3] else 0.0
+    b3 = 1.0 if kn[3] <= v < kn[4] else 0.0
+    b0, b1, b2 = _cox_de_boor(v, kn, 0, 1, b0, b1), _cox_de_boor(v, kn, 1, 1, b1, b2), _cox_de_boor(v, kn, 2, 1, b2, b3)
+    b0, b1 = _cox_de_boor(v, kn, 0, 2, b0, b1), _cox_de_boor(v, kn, 1, 2, b1, b2)
+    return _cox_de_boor(v, kn, 0, 3, b0, b1)
 
 
 @njit(inline="always", error_model="numpy")
@@ -232,7 +239,7 @@ def _state_arrays(state_terms):
             kind[q], idx[q] = RATE, spec
         elif k == "spline":
             kind[q], on_state[q], idx[q] = SPLINE, spec[0], spec[1]
-            knots[q] = spec[3]
+            knots[q] = spec[2]
         elif k == "poly":
             if len(spec) > MAX_FACTORS:
                 raise ValueError(f"a polynomial term of {len(spec)} factors (at most {MAX_FACTORS})")

@@ -1017,7 +1017,7 @@ class _Known:
             elif c.kind == "spline":
                 name, kn = c.spline
                 where = (name in self.states, self.states.index(name) if name in self.states
-                         else self.inputs.index(name), bspline3(kn)[0], tuple(map(float, kn)))
+                         else self.inputs.index(name), tuple(map(float, kn)))
                 self.state_terms.append((theta * c.fvec, "spline", where))
             elif c.kind == "lag" and c.hvec.any():  # minus the rate of the reading, from the latest filter run
                 self.dy += theta * c.hvec[None, :] * c.values["signal"][:, None]
@@ -1044,8 +1044,8 @@ class _Known:
             elif kind == "rate":
                 sig = fx[0, spec]
             elif kind == "spline":
-                is_state, j, b, _ = spec
-                sig = float(b((x if is_state else u)[0, j]))
+                is_state, j, kn = spec
+                sig = float(bspline3(kn)[0]((x if is_state else u)[0, j]))
             else:
                 sig = 1.0
                 for is_state, j, centre, half, deg in spec:
@@ -1446,10 +1446,12 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
             exact_done = True
             known = [(c, float(coefs[i])) for i, c in enumerate(cs)]
         fs = coefs ** 2 / np.diag(cov)  # the exact fit's (its coefficients can change sign)
-        worst = _leading(cs, coefs, fs, free)
+        worst = _leading(cs, coefs, fs, free)  # a lag that would lead goes first, whatever its F
         if worst is None:
             worst = min(free, key=lambda i: fs[i])
-        if _unphysical(cs[worst], float(coefs[worst])) or fs[worst] < f_crit:
+            if not fs[worst] < f_crit:
+                worst = None
+        if worst is not None:
             known.pop(worst)
             exact_done = False
             continue
