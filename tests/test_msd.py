@@ -1143,6 +1143,62 @@ def test_the_compiled_filter_loop_equals_the_step_by_step_one():
     assert np.abs(moved - plain).max() > 0.1
 
 
+def test_the_compiled_loops_run_a_model_file_as_the_model_runs_it():
+    """A model file on the turbofan (``AugmentedModel``) that adds no state runs in
+    ``_fastfilter``'s compiled loops too (``kfbank msd --model``): a polynomial in a spool
+    equation (N2*Wf) and in an output (Wf^2 in Fn, a cubic of N1 in d(N1)/dt), a spline of
+    N2, a lagged sensor's longer time constant (T25), a spool's (N1), a scale error of T3;
+    with no found terms and with found steps, offsets and state-dependent terms on it: the
+    bits of the step-by-step filter and simulation (with the spline within rounding). A
+    lag of a sensor the base reads without one adds a state: that file runs step by step."""
+    from kfbank.models import model_from_data
+    from kfbank.msd import _fastfilter, _gap
+
+    r = _sim([], seed=7, duration=30.0)
+    t, u, y = r.t, r.u[0], r.y[0].copy()
+    y[np.random.default_rng(7).random(y.shape) < 0.02] = np.nan
+    base = Turbofan()
+    poly = [{"equation": "d(N2)/dt", "kind": "poly", "coefficient": 1.0,
+             "monomials": [{"powers": {"N2": 1, "Wf": 1}, "coefficient": 2e-3},
+                           {"powers": {"N2": 1}, "coefficient": -1e-3}]},
+            {"equation": "d(N1)/dt", "kind": "poly", "coefficient": 1.0,
+             "monomials": [{"powers": {"N1": 3}, "coefficient": -1e-9}]},
+            {"equation": "Fn", "kind": "poly", "coefficient": 1.0,
+             "monomials": [{"powers": {"Wf": 2}, "coefficient": 30.0}]},
+            {"equation": "T25", "kind": "lag", "coefficient": 0.3},
+            {"equation": "d(N1)/dt", "kind": "lag", "coefficient": 0.1},
+            {"equation": "T3", "kind": "scale", "coefficient": 0.01}]
+    spline = {"equation": "d(N1)/dt", "kind": "spline", "coefficient": 20.0, "variable": "N2",
+              "knots": [12000.0, 12300.0, 12600.0, 12900.0, 13200.0]}
+    files = {"exact": model_from_data({"base": base.name, "terms": poly}),
+             "spline": model_from_data({"base": base.name, "terms": poly + [spline]})}
+    for name, model in files.items():
+        assert _gap._compiled_ok(model, u, 0.015), name
+        state = _gap._Known(model, [tc for tc in _state_dependent_terms(model, t, y) if tc[0].kind != "spline"],
+                            t, 0.015, y)
+        state.g_time[800:, 1] += 60.0  # a step in d(N2)/dt from sample 800
+        state.dy[1200:, 7] += 40.0  # an Fn offset
+        state.active = state.g_time.any(axis=1) | True
+        for known in (None, state):
+            fast = _gap._run_filter(model, t, u, y, 0.015, known, compiled=True)
+            slow = _gap._run_filter(model, t, u, y, 0.015, known, compiled=False)
+            a = _gap._simulate(model, t, u, y, 0.015, known, compiled=True)
+            b = _gap._simulate(model, t, u, y, 0.015, known, compiled=False)
+            for what, f, s in [*zip(("bidx", "w", "xs", "valid"), (fast[1], *fast[7:]), (slow[1], *slow[7:])),
+                               ("simulation", a, b)]:
+                if name == "exact" or f.dtype != float:
+                    np.testing.assert_array_equal(f, s, err_msg=f"{name} {what}")
+                else:
+                    scale = np.nanmax(np.abs(s), axis=0)  # per column
+                    np.testing.assert_allclose(f / scale, s / scale, rtol=0, atol=1e-9, err_msg=f"{name} {what}")
+    # the file's terms do move the filter and the simulation
+    plain = _gap._simulate(base, t, u, y, 0.015)
+    moved = _gap._simulate(files["exact"], t, u, y, 0.015)
+    assert np.all(np.abs(moved - plain).max(axis=0)[[0, 1, 2, 3, 7]] > 0.1)
+    lagged = model_from_data({"base": base.name, "terms": [{"equation": "Ps3", "kind": "lag", "coefficient": 0.1}]})
+    assert _fastfilter.loop_model(lagged, 0.015) is None and not _gap._compiled_ok(lagged, u, 0.015)
+
+
 def test_the_kept_nominal_filter_gives_the_bits_of_a_new_one():
     """msd's many filter runs of one analysis share the model's nominal filter (its bank,
     gain table and band matrices, ``_nominal_filter``): a run on the kept one gives the

@@ -105,7 +105,7 @@ class AugmentedModel:
         outs = [c.name for c in base.outputs]
         self._poly_x: list[tuple[int, np.ndarray, list]] = []  # (state row, coefficients, [(var kind, index, power)])
         self._poly_y: list[tuple[int, np.ndarray, list]] = []
-        self._spline: list[tuple[int, float, str, int, tuple]] = []  # (state row, c, "x"|"u", index, (b, db))
+        self._spline: list[tuple] = []  # (state row, c, "x"|"u", index, (b, db), the five knots)
         self._lag: dict[int, float] = {}  # state row -> the factor of its rate: a sensed state's tau / (tau + dtau), a spool's 1 / (1 + c)
         self._scale = np.ones(len(outs))
         self.terms: list[dict] = []
@@ -247,7 +247,8 @@ class AugmentedModel:
                 or not all(a < b for a, b in zip(kn, kn[1:]))):
             raise ConfigError(f"{where}: a spline needs 'knots': five increasing numbers, got {kn!r}")
         kind, j = ("x", st.index(v)) if v in st else ("u", ins.index(v))
-        self._spline.append((st.index(eq[2:-4]), float(t["coefficient"]), kind, j, bspline3(kn)))
+        self._spline.append((st.index(eq[2:-4]), float(t["coefficient"]), kind, j, bspline3(kn),
+                             tuple(float(k) for k in kn)))
 
     # ---- the terms and their derivatives ------------------------------------------------
     @staticmethod
@@ -284,7 +285,7 @@ class AugmentedModel:
             out[:, row] *= fac_row
         for row, c, fac in self._poly_x:
             out[:, row] += c * self._mono(fac, x, u)
-        for row, c, kind, j, (b, _) in self._spline:
+        for row, c, kind, j, (b, _), _ in self._spline:
             out[:, row] += c * b((x if kind == "x" else u)[:, j])
         if self._in_lag:  # an added input state follows the measured input
             k0 = self._n0 + len(self._out_lag)
@@ -334,7 +335,7 @@ class AugmentedModel:
             gx, gu = self._mono_grad(fac, x, u)
             Fx[:, row] += c * gx
             Fu[:, row] += c * gu
-        for row, c, kind, j, (_, db) in self._spline:
+        for row, c, kind, j, (_, db), _ in self._spline:
             (Fx if kind == "x" else Fu)[:, row, j] += c * db((x if kind == "x" else u)[:, j])
         for row, c, fac in self._poly_y:
             gx, gu = self._mono_grad(fac, x, u)
@@ -355,6 +356,26 @@ class AugmentedModel:
                 Fx[:, k0 + r, k0 + r] = -1.0 / tau
                 Fu[:, k0 + r, j] = 1.0 / tau
         return Fx, Fu, Hx, Hu
+
+    def structure(self) -> dict:
+        """The terms as the equations take them, for loops that evaluate the base's
+        equations and add the terms themselves (msd's compiled filter): the number of
+        added states (lags of unlagged sensors and of inputs), each base state's rate
+        factor (n0,), the polynomials of the state and of the output equations
+        [(row, coefficient, [(on a state, index, power)])], the splines [(row,
+        coefficient, on a state, index, knots)] and each output's scale factor (m,). In
+        ``f``'s order: the base's rates times the factors, plus the polynomials, plus the
+        splines; in ``h``'s: the base's outputs plus the polynomials, times the scale."""
+        factors = np.ones(self._n0)
+        for row, fac in self._lag.items():
+            factors[row] = fac
+
+        def polys(rows):
+            return [(row, c, [(kind == "x", i, k) for kind, i, k in fac]) for row, c, fac in rows]
+        return {"added_states": len(self._out_lag) + len(self._in_lag), "rate_factors": factors,
+                "state_polys": polys(self._poly_x), "output_polys": polys(self._poly_y),
+                "splines": [(row, c, kind == "x", j, kn) for row, c, kind, j, _, kn in self._spline],
+                "output_scale": self._scale.copy()}
 
     def predict(self, x, u, p, dt):
         return rk4_predict(self.f, np.asarray(x, float), np.asarray(u, float), p, dt, MAX_STEP)

@@ -36,7 +36,6 @@ from scipy.signal import lfilter, lfilter_zi, savgol_filter
 from .._errors import HypothesisError
 from ..bank import Bank
 from ..models._augmented import bspline3
-from ..models._compiled import TurbofanTables
 from ..models._discretize import zoh
 from ..models._hypotheses import Hypothesis
 from ..models._protocol import rk4_predict
@@ -134,10 +133,10 @@ class _Cand:
 
 
 def _compiled_ok(model, u, dt) -> bool:
-    """Whether ``_fastfilter`` runs this filter: the reference turbofan's kernels (any found
-    terms: ``_Known``'s kinds are all compiled) and every input read."""
-    tables = getattr(model, "compiled", None)
-    return tables is not None and isinstance(tables(dt), TurbofanTables) and bool(np.isfinite(u).all())
+    """Whether ``_fastfilter`` runs this filter: the reference turbofan's kernels, or a
+    model file on it that adds no state (``_fastfilter.loop_model``; any found terms:
+    ``_Known``'s kinds are all compiled), and every input read."""
+    return _fastfilter.loop_model(model, dt) is not None and bool(np.isfinite(u).all())
 
 
 class _NominalFilter:
