@@ -546,11 +546,32 @@ def test_the_noise_colour_is_fitted_within_runs_of_valid_samples_only():
     np.testing.assert_array_equal(ar_fit(plain, 5), ar_fit(plain, 5, valid=np.ones(plain.size, bool)))
 
 
+def test_a_signature_starts_where_its_forcing_does():
+    """``_starts``: the first sample at which a step's, a ramp's or a scale-from-a-time's
+    forcing or offset is not zero (``forcing``), for change times between samples, on them
+    and half a step after them; a signal's from the first sample."""
+    from kfbank.msd._sensitivity import RAMP, SIGNAL, SIGSTEP, STEP, _starts, forcing_series
+
+    dt, N = 0.015, 400
+    t = np.arange(N) * dt
+    rng = np.random.default_rng(4)
+    taus = np.concatenate([rng.uniform(-1.0, N * dt + 1.0, 40), t[[0, 5, 77, N - 1]], t[[3, 90]] + dt,
+                           t[[8, 200]] + 0.5 * dt, t[[8, 200]] - 0.5 * dt])
+    for kind in (STEP, RAMP, SIGSTEP, SIGNAL):
+        got = _starts(t, dt, np.full(len(taus), kind), taus)
+        for tau, k in zip(taus, got):
+            a, c = forcing_series(kind, tau, t, dt, np.ones(N))
+            nz = np.flatnonzero((a != 0.0) | (c != 0.0))
+            assert k == (nz[0] if len(nz) else N), (kind, tau, k)
+
+
 def test_prewhitened_signatures_are_those_of_the_prewhitened_series():
     """signatures with an AR per channel (computed block by block, the AR's memory carried
-    across blocks) equal the cross products of the whole signature and innovation series
-    filtered channel by channel, rows next to an invalid one left out."""
-    from kfbank.msd._sensitivity import RAMP, SIGNAL, STEP, _block, prewhiten, prewhitened_mask, signatures
+    across blocks, each candidate from its first sample on) equal the cross products of the
+    whole signature and innovation series filtered channel by channel, rows next to an
+    invalid one left out."""
+    from kfbank.msd._sensitivity import (RAMP, SIGNAL, SIGSTEP, STEP, _block, prewhiten, prewhitened_mask,
+                                         signatures)
 
     rng = np.random.default_rng(0)
     N, n, m, p, dt = 1000, 3, 4, 6, 0.01
@@ -560,7 +581,7 @@ def test_prewhitened_signatures_are_those_of_the_prewhitened_series():
     H, K = rng.normal(size=(1, m, n)), 0.1 * rng.normal(size=(1, n, m))
     W = np.tril(rng.normal(size=(1, m, m))) + 3 * np.eye(m)
     fvec, hvec = rng.normal(size=(p, n)), rng.normal(size=(p, m))
-    kind = np.array([STEP, RAMP, SIGNAL] * 2)
+    kind = np.array([STEP, RAMP, SIGNAL, SIGSTEP, RAMP, STEP])  # in no order of their change times
     tau, sig_idx, signals = rng.uniform(1, 9, size=p), np.array([0, 0, 0, 1, 1, 1]), rng.normal(size=(2, N))
     w = rng.normal(size=(N, m))
     valid = np.ones(N, bool)
@@ -570,7 +591,8 @@ def test_prewhitened_signatures_are_those_of_the_prewhitened_series():
     XtX, Xtw, wtw, n_obs = signatures(t, dt, band, A, G, H, K, W, ar, fvec, hvec, kind, tau, sig_idx, signals, w,
                                       valid, block=70)
     out = np.empty((p, N * m))
-    _block(0, N, t, dt, band, A, G, H, K, W, fvec, hvec, kind, tau, sig_idx, signals, np.zeros((p, n)), out)
+    _block(0, N, t, dt, band, A, G, H, K, W, fvec, hvec, kind, tau, sig_idx, signals, np.zeros((p, n)),
+           np.zeros(p, np.int64), out)  # every candidate from the first sample: the recursion as it is
     S = np.stack([prewhiten(r.reshape(N, m), ar) for r in out])
     keep = prewhitened_mask(valid, ar)
     assert keep.sum() == N - 4 - 3 - 3  # the invalid rows and the three after each
