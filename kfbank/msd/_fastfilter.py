@@ -106,7 +106,7 @@ def _monomial(z, wf, fac, nf):
 
 @njit(inline="always", error_model="numpy")
 def _model_rate_terms(z, wf, kr, mt):
-    """A model file's own terms (``model_terms``) on the base's rate kr (1, 5) at z:
+    """A model file's own terms (``loop_model``) on the base's rate kr (1, 5) at z:
     ``AugmentedModel.f``'s order (the rate factors, the polynomials, the splines)."""
     fac, prow, pc, pf, pn, srow, sc, son, sidx, skn = mt[1:11]
     for i in range(5):
@@ -131,7 +131,7 @@ def _model_output_terms(x, u, yhat, mt):
 @njit(inline="always", error_model="numpy")
 def _rk4_one(x, wf, p, h, g, use_g, st, tb, mt, kr, z, acc, gg, out):
     """One RK4 step of h of row 0 of x (1, 5) with the burned-fuel reading wf, each stage's
-    rate the model's (the base's with a model file's own terms mt, ``model_terms``) plus,
+    rate the model's (the base's with a model file's own terms mt, ``loop_model``) plus,
     if use_g, g (5,) and the state-dependent terms st (``_state_arrays``) at the stage's
     point: ``rk4_predict``'s arithmetic (``x + (h / 2) k1`` ..., then
     ``x + (h / 6) (k1 + 2 k2 + 2 k3 + k4)``, summed in that order)."""
@@ -200,7 +200,7 @@ def run(tb, mt, U, Y, k0, x, band, u_prev, p, dt, width, hyst, slot_of, b_lo, K,
     """Samples k0 .. N-1 of the recording (U (N, 1), Y (N, m), NaN: missing) through the
     nominal constant-gain filter of one row (x (1, 5), band (1,), u_prev (1,) updated in
     place) of the turbofan (its tables tb) with a model file's own terms mt
-    (``model_terms``), the found terms' rates g_time (N, 5) and state-dependent ones st
+    (``loop_model``), the found terms' rates g_time (N, 5) and state-dependent ones st
     where active (N,), input shifts ushift (S, N) and offsets dy (N, m).
     Returns (k, DONE) or (k, MISS) when the gains of (band, pattern) at sample k are not in
     the table (need = [pattern, band]; the sample is redone after Python adds them)."""
@@ -357,12 +357,14 @@ def loop_model(model, dt: float):
         return None
     m = len(model.outputs)
     if base is None:
-        s = {"rate_factors": np.ones(5), "state_polys": [], "splines": [], "output_polys": [],
+        s = {"added_states": 0, "rate_factors": np.ones(5), "state_polys": [], "splines": [], "output_polys": [],
              "output_scale": np.ones(m)}
-    elif structure is None or structure()["added_states"]:
+    elif structure is None:
         return None
     else:
         s = structure()
+    if s["added_states"]:
+        return None
     sp = s["splines"]
     splines = (np.array([r for r, *_ in sp], np.int64), np.array([c for _, c, *_ in sp], float),
                np.array([on for _, _, on, _, _ in sp], bool), np.array([j for *_, j, _ in sp], np.int64),
