@@ -10,7 +10,7 @@ import numpy as np
 from kfbank import ConfigError, KfbankError
 from kfbank._samples import RejectedPayload, decode_sample
 from kfbank.models import hypotheses_to_data, make_engine, model_from_data, noise_spec
-from kfbank.msd import WIDENED, analyze, colour_factor, effect_hypotheses
+from kfbank.msd import WIDENED, analyze, effect_hypotheses
 
 from ._noise import engine_for_recording, noise_of
 from .recording import iter_messages
@@ -142,10 +142,10 @@ def report_md(rep: dict, path) -> str:
     if sel.get("alternative_to"):
         lines.append("A first analysis found " + ", ".join(f"`{a}`" for a in sel["alternative_to"])
                      + "; without the largest of them the terms above explained the data as well with fewer.")
-    for ch, a in (sel.get("prewhitened") or {}).items():
-        lines.append(f"Coloured sensor noise on {ch}: AR({len(a)}), {colour_factor(a):.3g} times the white noise's variance "
-                     f"at low frequency; the analysis is by GLS (its innovations and every candidate filtered by "
-                     f"that AR).")
+    for ch, c in (sel.get("coloured_noise") or {}).items():
+        lines.append(f"Coloured sensor noise on {ch}: its reading wanders by {c['sigma']:.3g} {c['unit']} rms with a "
+                     f"time constant of {c['time_constant_s']:.3g} s beside its white noise; the analysis is by GLS "
+                     f"(the wander a state of a filter that whitens the innovations and every candidate).")
     v = rep["validation"]
     lines += ["", f"Validation segment {v['t_start']} .. {v['t_end']} s (not used for fitting); "
                   f"whiteness of the residual (Ljung-Box p): {v['whiteness_p']:.3f}."]

@@ -500,27 +500,36 @@ def _msd_names(tmp_path, us, ys, want):
     return rep
 
 
-@pytest.mark.parametrize("effects, ratio, want", [
+@pytest.mark.parametrize("seed, effects, ratio, want", [
     # the white analysis (before GLS) named an HPT flow ramp and two Ps3 steps here
-    ([], 2.0, None),
-    ([("step", 1, -120.0, 63.3)], 1.0, ("d(N2)/dt", "step", -120.0, 63.3)),
+    (5, [], 2.0, None),
+    (5, [("step", 1, -120.0, 63.3)], 1.0, ("d(N2)/dt", "step", -120.0, 63.3, "N2")),
+    # by GLS through each channel's AR (before the wander was a state): two Ps3 scale
+    # steps (+0.4 % at 17.15 s, -0.34 % at 20.31 s; F 51 and 34, 24 to enter) ...
+    (3612, [], 2.0, None),
+    # ... and beside the N1 step a Ps3 scale step, a Ps3 ramp and a Ps3 step
+    (3611, [("step", 0, 40.0, 83.7)], 2.0, ("d(N1)/dt", "step", 40.0, 83.7, "N1")),
 ])
-def test_msd_on_an_independent_recording_whose_ps3_noise_wanders(tmp_path, effects, ratio, want):
+def test_msd_on_an_independent_recording_whose_ps3_noise_wanders(tmp_path, seed, effects, ratio, want):
     """The independent stand's Ps3 reading also wanders: AR(0.95) noise ``ratio`` times as
-    large as its white noise. `kfbank msd` analyses Ps3 by GLS and names nothing where
-    there is nothing, the hidden N2 step alone where it is."""
+    large as its white noise. `kfbank msd` fits the wander (its sd and time constant as
+    made), analyses by GLS through the filter that carries it, and names nothing where
+    there is nothing, the hidden step alone where it is."""
     import json
 
     from conftest import run_cli
+    from independent_engine import sensor_sigma
 
-    us, ys = stand_run(200.0, DT, seed=5, effects=effects + [("wander", "Ps3", 0.95, ratio)])
+    us, ys = stand_run(200.0, DT, seed=seed, effects=effects + [("wander", "Ps3", 0.95, ratio)])
     path = tmp_path / "wander.mcap"
     write_mcap(path, us, ys, DT)
     r = run_cli("msd", str(path), "--out", str(tmp_path / "out"), timeout=1200)
     assert r.returncode == 0, r.stderr
     rep = json.loads((tmp_path / "out" / "report.json").read_text())
-    pw = rep["selection"]["prewhitened"]
-    assert "Ps3" in pw and sum(pw["Ps3"]) > 0.5, pw
+    cn = rep["selection"]["coloured_noise"]
+    assert list(cn) == ["Ps3"], cn
+    sd = ratio * sensor_sigma()["Ps3"]
+    assert abs(cn["Ps3"]["sigma"] - sd) < 0.15 * sd and abs(cn["Ps3"]["time_constant_s"] - DT / -np.log(0.95)) < 0.1, cn
     assert "Coloured sensor noise on Ps3" in (tmp_path / "out" / "report.md").read_text()
     if want is None:
         assert rep["effects"] == [], rep["effects"]
@@ -528,7 +537,8 @@ def test_msd_on_an_independent_recording_whose_ps3_noise_wanders(tmp_path, effec
     assert [(e["equation"], e["kind"]) for e in rep["effects"]] == [want[:2]], rep["effects"]
     e = rep["effects"][0]
     assert e["ci95"][0] <= want[2] <= e["ci95"][1] and abs(e["t_change"] - want[3]) < 0.5, e
-    assert rep["gap"]["N2"]["after"] < 0.8 * rep["gap"]["N2"]["before"], rep["gap"]
+    g = rep["gap"][want[4]]
+    assert g["after"] < 0.8 * g["before"], rep["gap"]
 
 
 # ENGINE.md's control-grade sensor noise (speeds 0.25 %, pressures 0.5 %, temperatures

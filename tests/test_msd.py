@@ -565,41 +565,94 @@ def test_a_signature_starts_where_its_forcing_does():
             assert k == (nz[0] if len(nz) else N), (kind, tau, k)
 
 
-def test_prewhitened_signatures_are_those_of_the_prewhitened_series():
-    """signatures with an AR per channel (computed block by block, the AR's memory carried
-    across blocks, each candidate from its first sample on) equal the cross products of the
-    whole signature and innovation series filtered channel by channel, rows next to an
-    invalid one left out."""
-    from kfbank.msd._sensitivity import (RAMP, SIGNAL, SIGSTEP, STEP, _block, prewhiten, prewhitened_mask,
-                                         signatures)
+def _colour_case(rng, nb=2, n=3, m=4):
+    """Bands of a stable constant-gain filter (A, K, H, W as ``_run_filter`` gives them:
+    e <- A (e - K r), r = H e, W lower triangular)."""
+    A = np.stack([0.9 * np.eye(n) + 0.02 * rng.normal(size=(n, n)) for _ in range(nb)])
+    H = rng.normal(size=(nb, m, n))
+    K = np.stack([0.5 * h.T / np.linalg.norm(h, 2) ** 2 for h in H])  # A (I - K H) stable
+    W = np.tril(0.2 * rng.normal(size=(nb, m, m))) + np.eye(m)[None]
+    return A, K, H, W
+
+
+def test_signatures_through_the_colour_filter_are_those_of_the_filtered_series():
+    """signatures with a ColourFilter (computed block by block, the filter's state carried
+    across blocks, each candidate from its first sample on, bands switching) equal the
+    cross products of the whole signature and innovation series through the filter; at
+    an invalid row the filter only predicts and its output is zero."""
+    from kfbank.msd._colour import ColourFilter, Wander
+    from kfbank.msd._sensitivity import RAMP, SIGNAL, SIGSTEP, STEP, _block, signatures
 
     rng = np.random.default_rng(0)
     N, n, m, p, dt = 1000, 3, 4, 6, 0.01
     t = np.arange(N) * dt
-    band = np.zeros(N, np.int64)
-    A, G = 0.9 * np.eye(n)[None], 0.01 * np.eye(n)[None]
-    H, K = rng.normal(size=(1, m, n)), 0.1 * rng.normal(size=(1, n, m))
-    W = np.tril(rng.normal(size=(1, m, m))) + 3 * np.eye(m)
+    A, K, H, W = _colour_case(rng)
+    band = (t > 4.2).astype(np.int64)
+    G = np.stack([0.01 * np.eye(n)] * 2)
     fvec, hvec = rng.normal(size=(p, n)), rng.normal(size=(p, m))
     kind = np.array([STEP, RAMP, SIGNAL, SIGSTEP, RAMP, STEP])  # in no order of their change times
     tau, sig_idx, signals = rng.uniform(1, 9, size=p), np.array([0, 0, 0, 1, 1, 1]), rng.normal(size=(2, N))
     w = rng.normal(size=(N, m))
     valid = np.ones(N, bool)
     valid[:3] = valid[500] = False
-    ar = np.zeros((m, 3))
-    ar[1], ar[3, 0] = [0.5, 0.2, 0.1], 0.9
-    XtX, Xtw, wtw, n_obs = signatures(t, dt, band, A, G, H, K, W, ar, fvec, hvec, kind, tau, sig_idx, signals, w,
+    w[~valid] = np.nan  # never read
+    cf = ColourFilter(Wander((1, 3), (0.95, 0.8), (0.3, 0.1)), band, A, K, H, W, valid)
+    XtX, Xtw, wtw, n_obs = signatures(t, dt, band, A, G, H, K, W, cf, fvec, hvec, kind, tau, sig_idx, signals, w,
                                       valid, block=70)
     out = np.empty((p, N * m))
     _block(0, N, t, dt, band, A, G, H, K, W, fvec, hvec, kind, tau, sig_idx, signals, np.zeros((p, n)),
            np.zeros(p, np.int64), out)  # every candidate from the first sample: the recursion as it is
-    S = np.stack([prewhiten(r.reshape(N, m), ar) for r in out])
-    keep = prewhitened_mask(valid, ar)
-    assert keep.sum() == N - 4 - 3 - 3  # the invalid rows and the three after each
-    Z, wz = S[:, keep, :].reshape(p, -1), prewhiten(w, ar)[keep].reshape(-1)
+    S = np.stack([cf.series(r.reshape(N, m)) for r in out])
+    assert np.all(S[:, ~valid] == 0.0) and np.all(np.isfinite(S))
+    Z, wz = S[:, valid, :].reshape(p, -1), cf.series(w)[valid].reshape(-1)
     np.testing.assert_allclose(XtX, Z @ Z.T, rtol=1e-12, atol=1e-12 * np.abs(XtX).max())
     np.testing.assert_allclose(Xtw, Z @ wz, rtol=1e-12, atol=1e-12 * np.abs(Xtw).max())
-    assert wtw == pytest.approx(float(wz @ wz), rel=1e-12) and n_obs == keep.sum() * m
+    assert wtw == pytest.approx(float(wz @ wz), rel=1e-12) and n_obs == valid.sum() * m
+
+
+def _wandering_innovations(rng, A, K, H, W, band, wander, N):
+    """The whitened innovations of the constant-gain filter whose model is right but for
+    the wander of some sensors (b <- phi b + eta), simulated from the definition: the
+    filter's white unit innovations plus W times the wander's innovation signature."""
+    n, m = A.shape[1], H.shape[1]
+    e, b = np.zeros(n), np.zeros(len(wander.channels))
+    w = np.empty((N, m))
+    for k in range(N):
+        i = band[k]
+        r = H[i] @ e
+        r[list(wander.channels)] += b
+        w[k] = W[i] @ r + rng.normal(size=m)
+        e = A[i] @ (e - K[i] @ r)
+        b = np.asarray(wander.phi) * b + rng.normal(size=b.size) * np.sqrt(wander.q)
+    return w
+
+
+def test_the_colour_filter_whitens_a_wander_and_fits_it():
+    """Innovations of a filter whose model misses two sensors' wanders: every channel's
+    are coloured (the filter passes the wanders into its states, and so into the other
+    channels); fit_wander finds each wander's phi and q near the truth, and through the
+    fitted filter the innovations are white (no AR order chosen by BIC) with unit
+    variance. One sensor's wander alone leaves the others coloured."""
+    from kfbank.msd._colour import ColourFilter, Wander, fit_wander
+    from kfbank.msd._regress import ar_fit
+
+    rng = np.random.default_rng(4)
+    N = 20000
+    A, K, H, W = _colour_case(rng)
+    band = (np.arange(N) > N // 3).astype(np.int64)
+    valid = np.ones(N, bool)
+    truth = Wander((0, 2), (0.95, 0.9), (0.2, 0.5))
+    w = _wandering_innovations(rng, A, K, H, W, band, truth, N)
+    assert all(ar_fit(w[:, j]).sum() > 0.5 for j in range(4))
+    got = fit_wander((0, 2), band, A, K, H, W, w, valid, valid)
+    assert got.channels == (0, 2)
+    np.testing.assert_allclose(got.phi, truth.phi, atol=0.02)
+    np.testing.assert_allclose(got.q, truth.q, rtol=0.15)
+    wp = ColourFilter(got, band, A, K, H, W, valid).series(w)
+    assert all(ar_fit(wp[:, j]).size == 0 for j in range(4))
+    np.testing.assert_allclose(wp[100:].var(axis=0), 1.0, atol=0.05)
+    one = ColourFilter(fit_wander((0,), band, A, K, H, W, w, valid, valid), band, A, K, H, W, valid).series(w)
+    assert ar_fit(one[:, 0]).size == 0 and all(ar_fit(one[:, j]).size > 0 for j in (1, 2, 3))
 
 
 def _wandering_t5(terms, seed, duration):
@@ -616,15 +669,20 @@ def _wandering_t5(terms, seed, duration):
     return analyze(model, r.t, r.u[0], y, dt=0.015)
 
 
-def test_coloured_sensor_noise_is_prewhitened_in_the_gap_analysis():
+def test_coloured_sensor_noise_is_whitened_in_the_gap_analysis():
     """No missing effect, T5's noise wandering: the white analysis takes the wander for
     steps and ramps in T5 (four, F 45 to 84); the AR of what its first terms leave says
-    the channel is coloured, and the analysis by GLS names nothing."""
+    the channel is coloured, the wander is fitted as it was made, and the analysis by GLS
+    names nothing."""
     rep = _wandering_t5([], 11, 150.0)
     assert rep.effects == (), rep.effects
-    assert list(rep.selection["prewhitened"]) == ["T5"] and sum(rep.selection["prewhitened"]["T5"]) > 0.5
-    # white data are not prewhitened
-    assert "prewhitened" not in _run([], seed=11, duration=150.0).selection
+    cn = rep.selection["coloured_noise"]
+    assert list(cn) == ["T5"], cn
+    # the wander as made: AR(0.95) per sample (0.29 s), its sd the white noise's (3.1 degR)
+    assert cn["T5"]["unit"] == "degR" and abs(cn["T5"]["time_constant_s"] - 0.015 / -math.log(0.95)) < 0.1, cn
+    assert abs(cn["T5"]["sigma"] - math.sqrt(Turbofan().measurement_noise()[6, 6])) < 0.25 * cn["T5"]["sigma"], cn
+    # white data are analysed as they are
+    assert "coloured_noise" not in _run([], seed=11, duration=150.0).selection
 
 
 def test_a_step_under_coloured_sensor_noise():
@@ -635,7 +693,7 @@ def test_a_step_under_coloured_sensor_noise():
     assert [(e.equation, e.kind) for e in rep.effects] == [("d(N2)/dt", "step")], rep.effects
     e = rep.effects[0]
     assert e.ci95[0] <= -150.0 <= e.ci95[1] and abs(e.t_change - 47.31) < 0.05
-    assert "T5" in rep.selection["prewhitened"]
+    assert list(rep.selection["coloured_noise"]) == ["T5"]
     assert rep.gap["N2"]["after"] < 1.15 * 7.3
 
 

@@ -41,8 +41,8 @@ from ..models._hypotheses import Hypothesis
 from ..models._protocol import rk4_predict
 from . import _fastfilter
 from ._regress import CRITERIA, _partialled, ar_fit, best_subset, entry_penalty, stepwise
-from ._sensitivity import (RAMP, SIGNAL, SIGSTEP, STEP, VEC, forcing_series, n_observations, prewhiten,
-                           prewhitened_mask, signatures, signatures_split)
+from ._colour import ColourFilter, fit_wander
+from ._sensitivity import RAMP, SIGNAL, SIGSTEP, STEP, VEC, forcing_series, signatures, signatures_split
 
 __all__ = ["Effect", "GapReport", "analyze", "colour_factor", "effect_hypotheses"]
 
@@ -356,9 +356,10 @@ def _change_knots(t, w, valid, dt, lo, hi) -> np.ndarray:
     54.22 s, on the independent stand, ranked below a B-spline of Wf (the fuel flow rose
     at about the same time, and the grid's steps from 50 and 60 s misfit 4 or 6 s of it),
     and the analysis named an N1 spline, a step from 30.12 s and a linear Wf term; the
-    scan's knot was 54.44 s. Not in the GLS run (``_analyze`` with ``ar``): where the
-    noise is coloured the scan finds the wander, and the AR fitted to it does not whiten
-    it enough for a knot chosen on the same data (an independent stand's Ps3 with AR(0.95)
+    scan's knot was 54.44 s. Not in the GLS run (``_analyze`` with ``wander``): where the
+    noise is coloured the scan finds the wander, and the AR then fitted to it (GLS by each
+    channel's AR, before the wander was a state) did not whiten it enough for a knot
+    chosen on the same data (an independent stand's Ps3 with AR(0.95)
     noise twice its white noise, nothing else: Ps3 scale errors from 133.28 and 120.75 s
     passed the GLS test at the scan's knot 135.06 s, also with the scan prewhitened by
     that AR; at the grid's times alone nothing does)."""
@@ -1103,8 +1104,10 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, cr
     the two steps), so where a health term is found the analysis also runs without any
     health term (``HEALTH_KINDS``) and the better of the two is kept. Where a channel's
     innovations stay coloured once the first found terms are entered and corrected (a
-    sensor whose noise wanders: ``_material_colour``), all of it runs again by GLS, and
-    ``selection["prewhitened"]`` gives each filtered channel's AR coefficients. Where a
+    sensor whose noise wanders: ``_material_colour``), the wander is fitted as a state of a
+    second filter on the innovations (``_fit_colour``, ``_colour``), all of it runs again by
+    GLS through that filter, and ``selection["coloured_noise"]`` gives each wandering
+    sensor's wander (its sd in the sensor's units, its time constant). Where a
     change is found less than ``NEAR_END_S`` before the end of the fit segment and the
     found terms widen the gap on the validation segment (a channel's innovation rms
     ``WIDENED`` times the plain filter's: ``validation["widened"]``), the fit saw too
@@ -1158,22 +1161,23 @@ def _near_fit_end(rep, t_end: float):
 def _analyze_white_or_gls(model, t, u, y, kw) -> GapReport:
     """``_analyze_best``, and again by GLS where the innovations the first found terms
     left are coloured (see ``analyze``)."""
-    rep, colour = _analyze_best(model, t, u, y, None, kw)
-    ar = _material_colour(colour)
-    if ar is None and rep is not None:
+    rep, wander = _analyze_best(model, t, u, y, None, kw)
+    if wander is None and rep is not None:
         return rep
     # coloured noise: the F tests of the white run count every sample as news, and a slow
     # wander passes for steps and ramps; again, by GLS (every channel's innovations and
-    # signatures filtered by the AR of what the white run left)
-    rep, _ = _analyze_best(model, t, u, y, ar, kw)
-    outs = [c.name for c in model.outputs]
-    pw = {outs[j]: [float(v) for v in colour[j]] for j in range(len(outs)) if np.any(ar[j])}
-    return replace(rep, selection={**rep.selection, "prewhitened": pw})
+    # signatures through the filter that carries the wander the white run left as a state)
+    rep, _ = _analyze_best(model, t, u, y, wander, kw)
+    outs = model.outputs
+    sd, tc = wander.sigma(), wander.time_constant(kw["dt"])
+    cn = {outs[j].name: {"sigma": float(sd[i]), "unit": outs[j].unit, "time_constant_s": float(tc[i]),
+                         "phi": wander.phi[i]} for i, j in enumerate(wander.channels)}
+    return replace(rep, selection={**rep.selection, "coloured_noise": cn})
 
 
 COLOUR_MAX_ORDER = 5  # AR order of a channel's innovations, chosen by BIC up to this
 COLOUR_SETTLE = 3  # corrections of the found terms' coefficients before their innovations' colour is judged
-COLOUR_FACTOR = 2.0  # prewhiten a channel whose AR multiplies the variance of a slow term's estimate by more
+COLOUR_FACTOR = 2.0  # GLS where a channel's AR multiplies the variance of a slow term's estimate by more
 
 
 def colour_factor(a) -> float:
@@ -1188,64 +1192,98 @@ def _colour_factors(colour) -> np.ndarray:
     return np.array([colour_factor(a) for a in colour])
 
 
-def _material_colour(colour) -> np.ndarray | None:
-    """(m, P) AR coefficients of the channels whose colour matters (``_colour_factors``
-    above COLOUR_FACTOR), zeros for the others, or None: the white analysis stands."""
-    P = max((a.size for a in colour), default=0)
-    ar = np.zeros((len(colour), max(P, 1)))
-    for j, (a, f) in enumerate(zip(colour, _colour_factors(colour))):
-        if a.size and f > COLOUR_FACTOR:
-            ar[j, :a.size] = a
-    return ar if np.any(ar) else None
+def _material_colour(colour) -> list[int]:
+    """The channels whose colour matters (``_colour_factors`` above COLOUR_FACTOR), the
+    most coloured first; none: the white analysis stands."""
+    f = _colour_factors(colour)
+    return [int(j) for j in np.argsort(-f, kind="stable") if f[j] > COLOUR_FACTOR]
 
 
-def _colour(w, fit, ar, m) -> list[np.ndarray]:
-    """The AR of each channel of the (prewhitened) innovations over the fit rows (only
-    rows whose predecessors are fit rows too: not across a dropout or the start)."""
-    fit_p = prewhitened_mask(fit, ar)
-    wp = prewhiten(w, ar)
-    return [ar_fit(wp[:, j], COLOUR_MAX_ORDER, valid=fit_p) for j in range(m)]
+def _colour(w, fit, cf, m) -> list[np.ndarray]:
+    """The AR of each channel of the innovations (through ``cf``, a ``ColourFilter``, if
+    not None) over the fit rows (only rows whose predecessors are fit rows too: not
+    across a dropout or the start)."""
+    wp = _whitened(w, cf)
+    return [ar_fit(wp[:, j], COLOUR_MAX_ORDER, valid=fit) for j in range(m)]
 
 
-def _analyze_best(model, t, u, y, ar, kw):
+def _whitened(w, cf):
+    """The innovations through the colour filter ``cf``, or as they are (None)."""
+    return w if cf is None else cf.series(w)
+
+
+def _colour_filter(wander, run) -> ColourFilter | None:
+    """The ``ColourFilter`` of ``wander`` (None: none) on a ``_run_filter`` run."""
+    if wander is None:
+        return None
+    _, bidx, A, _, H, K, W, _, _, valid = run
+    return ColourFilter(wander, bidx, A, K, H, W, valid)
+
+
+WANDER_MAX = 3  # at most this many channels get a wander (``_fit_colour``)
+
+
+def _fit_colour(colour, run, w, fit):
+    """The wander of innovations ``w`` (of ``run``, or of a run with the same bands) whose
+    colour matters (``_material_colour`` of their ``colour``), or None. The most coloured channel first, its wander fitted
+    (``fit_wander``); then, while another channel's innovations through that filter are
+    still coloured, the most coloured of those joins and all are fitted again. A sensor's
+    wander colours the other channels through the filter's states: on an independent
+    stand whose Ps3 wandered, N2's innovations had an AR(5) summing to 0.63, white once
+    Ps3's wander was a state."""
+    _, bidx, A, _, H, K, W, _, _, valid = run
+    chans, wander = [], None
+    while len(chans) < WANDER_MAX:
+        todo = [j for j in _material_colour(colour) if j not in chans]
+        if not todo:
+            break
+        chans.append(todo[0])
+        wander = fit_wander(chans, bidx, A, K, H, W, w, valid, fit, init=wander)
+        colour = _colour(w, fit, ColourFilter(wander, bidx, A, K, H, W, valid), w.shape[1])
+    return wander
+
+
+def _analyze_best(model, t, u, y, wander, kw):
     """``_analyze``, and again without the largest term's kind when several are found,
     and without any health term when one is found (see ``analyze``); the one with the
     least sum of squares plus the criterion's F per term is kept. Returns (the report,
-    the AR of each channel's remaining innovations); without ``ar`` the report is None
-    when the innovations the first found terms left are coloured (``_analyze`` stops
-    there: more terms would fit the colour)."""
-    rep, score, largest, colour = _analyze(model, t, u, y, ar=ar, **kw)
+    the wander of what it leaves where that is coloured, else None); without ``wander``
+    the report is None when the innovations the first found terms left are coloured
+    (``_analyze`` stops there: more terms would fit the colour)."""
+    rep, score, largest, left = _analyze(model, t, u, y, wander=wander, **kw)
     if rep is None:
-        return None, colour
+        return None, left
     alts = []
     if len(rep.effects) > 1 and largest is not None:
         alts.append(frozenset([largest]))  # several terms mimicking one
     if any(e.equation.startswith("health:") for e in rep.effects):
         alts.append(HEALTH_KINDS)  # one health term mimicking changes in several equations
-    best = (rep, score, colour)
+    best = (rep, score, left)
     for exclude in alts:
-        alt, alt_score, _, alt_colour = _analyze(model, t, u, y, exclude=exclude, ar=ar, **kw)
+        alt, alt_score, _, alt_left = _analyze(model, t, u, y, exclude=exclude, wander=wander, **kw)
         if alt is None and exclude is HEALTH_KINDS:
             continue  # what is left without any health term is coloured: no better
         if alt is None:
-            return None, alt_colour
+            return None, alt_left
         if alt_score < best[1]:
-            best = (alt, alt_score, alt_colour)
+            best = (alt, alt_score, alt_left)
     if best[0] is not rep:
         found = [f"{e.equation}: {e.term}" for e in rep.effects]
         return replace(best[0], selection={**best[0].selection, "alternative_to": found}), best[2]
-    return rep, colour
+    return rep, left
 
 
 def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_terms, rounds, max_swaps,
-             max_polish, startup_s, exclude=frozenset(), ar=None, fit_until=None):
+             max_polish, startup_s, exclude=frozenset(), wander=None, fit_until=None):
     """The gap workflow once; ``exclude``: (equation, kind) pairs left out of the library.
-    ``ar`` (m, P) or None: the analysis by GLS, every channel's innovations and signatures
-    filtered by its AR (``signatures``). Returns (the report, the final sum of squares over
-    the fit segment plus ``f_crit`` per term, the (equation, kind) of the largest
-    non-polynomial found term or None, the AR of each channel of what is left
-    (``_colour``)); without ``ar``, (None, inf, None, that AR) as soon as the first found
-    terms leave coloured innovations (see the colour check below). The first
+    ``wander`` (``_colour.Wander``) or None: the analysis by GLS, every channel's
+    innovations and signatures through the filter that carries that wander as a state
+    (``ColourFilter``, one per run of the nominal filter). Returns (the report, the final
+    sum of squares over the fit segment plus ``f_crit`` per term, the (equation, kind) of
+    the largest non-polynomial found term or None, the wander of what is left where its
+    colour matters (``_fit_colour``; only without ``wander``) or None); without
+    ``wander``, (None, inf, None, that wander) as soon as the first found terms leave
+    coloured innovations (see the colour check below). The first
     ``startup_s`` seconds are not fitted: the filter starts from the first readings, which
     already carry any effect present from the start, and the signatures (which start from
     no effect) do not describe that transient. Each round runs the
@@ -1275,10 +1313,11 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
         kx = None
         if known:
             kx = _Known(model, known, t, dt, y)
-        bank, bidx, A, G, H, K, W, w, xs, valid = _run_filter(model, t, u, y, dt, kx)
+        run = _run_filter(model, t, u, y, dt, kx)
+        bank, bidx, A, G, H, K, W, w, xs, valid = run
         if library is None:  # round 0: the plain filter; its innovations are the gap before
             knots = (_change_knots(t, w, valid, dt, float(t[0]) + startup_s, float(t[-1]) - grid_s / 2)
-                     if ar is None else np.zeros(0))
+                     if wander is None else np.zeros(0))
             library, sigs = _candidates(model, bank, t, u, y, xs, grid_s, knots)
             # left out of the selection, still rivals: the report says what the found terms
             # were told apart from
@@ -1292,11 +1331,11 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
         else:
             _refresh_signals(model, library + excluded, sigs, xs, u, dt, known)
         fit, val = _segments(valid, k_fit, k_start)
-        if known and ar is None:  # what the first terms left: coloured? then GLS, not more terms
+        if known and wander is None:  # what the first terms left: coloured? then GLS, not more terms
             colour = _colour(w, fit, None, m)
             factor = _colour_factors(colour)
             for _settle in range(COLOUR_SETTLE):
-                if _material_colour(colour) is None:
+                if not _material_colour(colour):
                     break
                 # the found terms' coefficients were linearized: a few percent of a large
                 # effect left over is slow, not coloured noise; correct them first
@@ -1304,17 +1343,17 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
                 X2, Xw2, _, _ = signatures(t, dt, bidx, A, G, H, K, W, None, *_pack(cs), sigs, w, fit)
                 corr = np.linalg.solve(X2, Xw2)
                 known = [(c, th + float(corr[i])) for i, (c, th) in enumerate(known)]
-                bank, bidx, A, G, H, K, W, w, xs, valid = _run_filter(model, t, u, y, dt,
-                                                                      _Known(model, known, t, dt, y))
+                run = _run_filter(model, t, u, y, dt, _Known(model, known, t, dt, y))
+                bank, bidx, A, G, H, K, W, w, xs, valid = run
                 _refresh_signals(model, library + excluded, sigs, xs, u, dt, known)
                 fit, val = _segments(valid, k_fit, k_start)
                 colour = _colour(w, fit, None, m)
                 factor, before = _colour_factors(colour), factor
                 if np.all((factor <= COLOUR_FACTOR) | (factor > 0.9 * before)):
                     break  # what is left does not move with the coefficients: colour
-            if _material_colour(colour) is not None:
-                return None, math.inf, None, colour
-        args = (t, dt, bidx, A, G, H, K, W, ar)
+            if _material_colour(colour):
+                return None, math.inf, None, _fit_colour(colour, run, w, fit)
+        args = (t, dt, bidx, A, G, H, K, W, _colour_filter(wander, run))
         cands = [c for c, _ in known] + library
         sel_kw = dict(alpha=alpha, max_terms=max_terms, include=tuple(range(len(known))), criterion=criterion,
                       groups=_poly_families(cands, len(known)), required_by=_required_by(cands))
@@ -1383,10 +1422,12 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
         return _poly_prior([c for c, _ in kn], states)
     while known:
         kx = _Known(model, known, t, dt, y)
-        bank, bidx, A, G, H, K, W, w, xs, valid = _run_filter(model, t, u, y, dt, kx)
+        run = _run_filter(model, t, u, y, dt, kx)
+        bank, bidx, A, G, H, K, W, w, xs, valid = run
         _refresh_signals(model, library, sigs, xs, u, dt, known)
         fit, val = _segments(valid, k_fit, k_start)
-        args = (t, dt, bidx, A, G, H, K, W, ar)
+        cf = _colour_filter(wander, run)
+        args = (t, dt, bidx, A, G, H, K, W, cf)
         cs = [c for c, _ in known]
         X2, Xw2, ww2, n2 = signatures(*args, *_pack(cs), sigs, w, fit)
         corr = np.linalg.solve(X2, Xw2)
@@ -1437,11 +1478,11 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
                     continue
             if frozenset(map(id, cs)) not in retimed:  # the change times on the settled set
                 retimed.add(frozenset(map(id, cs)))
-                if _retime(model, known, library, t, u, y, dt, fit, sigs, grid_s, ar):
+                if _retime(model, known, library, t, u, y, dt, fit, sigs, grid_s, wander):
                     polish = max(polish, 2)
                 continue  # the filter run again with all of them (their signals refreshed on it)
             coefs, cov, w = _exact_fit(model, cs, np.array([th for _, th in known]), t, u, y, dt, fit, w,
-                                       np.sqrt(np.diag(cov)), sigs=sigs, ar=ar)
+                                       np.sqrt(np.diag(cov)), sigs=sigs, cf=cf)
             exact_done = True
             known = [(c, float(coefs[i])) for i, c in enumerate(cs)]
         fs = coefs ** 2 / np.diag(cov)  # the exact fit's (its coefficients can change sign)
@@ -1464,7 +1505,7 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
             _set_shape(cj, shape, sigs)
             others = [kc for k, kc in enumerate(known) if k != i]
             swap_budget -= 1
-            trial = (known, _rss(w, fit, ar) + f_crit * len(known) + prior(known), (id(cs[i]), id(cj)), 1)
+            trial = (known, _rss(w, fit, cf) + f_crit * len(known) + prior(known), (id(cs[i]), id(cj)), 1)
             known = [(c, th_c + float(b[k])) for k, (c, th_c) in enumerate(others)] + [(cj, float(b[-1]))]
             exact_done = False
             polish = max(polish, 2)
@@ -1479,7 +1520,7 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
             _, fam, I, b = pswaps[eq]
             others = [kc for k, kc in enumerate(known) if k not in I]
             swap_budget -= 1
-            trial = (known, _rss(w, fit, ar) + f_crit * len(known) + prior(known), (eq, fam), 1)
+            trial = (known, _rss(w, fit, cf) + f_crit * len(known) + prior(known), (eq, fam), 1)
             known = ([(c, th_c + float(b[k])) for k, (c, th_c) in enumerate(others)]
                      + [(library[j], float(b[len(others) + q])) for q, j in enumerate(fam)])
             exact_done = False
@@ -1490,7 +1531,8 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
         break
     if not known:
         if kx is not None:  # the last run had effects entered that were all dropped since
-            bank, bidx, A, G, H, K, W, w, xs, valid = _run_filter(model, t, u, y, dt)
+            run = _run_filter(model, t, u, y, dt)
+            bank, bidx, A, G, H, K, W, w, xs, valid = run
             _, val = _segments(valid, k_fit, k_start)
         w_after = w
     outs = [o.name for o in model.outputs]
@@ -1531,8 +1573,10 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
               "sd": 1.0 / np.array([W[bidx, j, j] for j in range(m)]).T}
     selection = {"criterion": criterion, "alpha": alpha if criterion == "f" else None, "entry_f": f_crit,
                  "change_knots": [round(float(k), 3) for k in knots]}
-    score = _rss(w_after, fit, ar) + (f_crit or 0.0) * len(known)
-    colour = _colour(w_after, fit, ar, m)  # ``analyze`` prewhitens where it matters
+    cf = _colour_filter(wander, run)
+    score = _rss(w_after, fit, cf) + (f_crit or 0.0) * len(known)
+    colour = _colour(w_after, fit, cf, m)  # ``analyze`` runs again by GLS where it matters
+    left = _fit_colour(colour, run, w_after, fit) if wander is None and _material_colour(colour) else None
     largest = None
     singles = _suspects([e for e in effects if e.kind != "poly"])
     if singles:
@@ -1546,7 +1590,7 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
         else:
             largest = (e.equation, e.kind)
     return (GapReport(tuple(effects), gap, validation, path, len(library), series, disagreement, selection), score,
-            largest, colour)
+            largest, left)
 
 
 TOGETHER_S = 1.5  # s: found changes this close in time may be one change that the others mimic
@@ -1586,9 +1630,10 @@ def _effects(cs, coefs, cov, looks) -> list[Effect]:
     return out
 
 
-def _rss(w, fit, ar) -> float:
-    """Sum of squares of the (prewhitened, with ``ar``) whitened innovations over the fit rows."""
-    return float(np.sum(prewhiten(w, ar)[prewhitened_mask(fit, ar)] ** 2))
+def _rss(w, fit, cf) -> float:
+    """Sum of squares of the whitened innovations (through the ``ColourFilter`` ``cf`` if
+    not None) over the fit rows."""
+    return float(np.sum(_whitened(w, cf)[fit] ** 2))
 
 
 def _timed(cs) -> list[int]:
@@ -1602,7 +1647,7 @@ def _timed(cs) -> list[int]:
 RETIME_MOVE_S = 0.05  # s: a change time moved less than this by ``_retime`` is left as it was
 
 
-def _retime(model, known, library, t, u, y, dt, fit, sigs, grid_s, ar) -> bool:
+def _retime(model, known, library, t, u, y, dt, fit, sigs, grid_s, wander) -> bool:
     """Each found step's, ramp's and timed scale's change time refined again (``_refine_tau``,
     +-grid_s) on the settled set of found terms: the filter run with the others entered, the
     term's own signature beside their corrections. The rounds refine a change time once,
@@ -1619,14 +1664,14 @@ def _retime(model, known, library, t, u, y, dt, fit, sigs, grid_s, ar) -> bool:
         run = _run_filter(model, t, u, y, dt, _Known(model, others, t, dt, y) if others else None)
         bank, bidx, A, G, H, K, W, w, xs, valid = run
         _refresh_signals(model, library, sigs, xs, u, dt, others)
-        args = (t, dt, bidx, A, G, H, K, W, ar)
+        args = (t, dt, bidx, A, G, H, K, W, _colour_filter(wander, run))
         order = [o for o, _ in others] + [c]
 
         def rss():
             X2, Xw2, ww2, _ = signatures(*args, *_pack(order), sigs, w, fit)
             return ww2 - float(np.linalg.solve(X2, Xw2) @ Xw2)
         before = c.tau
-        _refine_tau(c, rss, grid_s, sigs, _tau_max(t, fit), dof=n_observations(w, fit, ar) - len(order),
+        _refine_tau(c, rss, grid_s, sigs, _tau_max(t, fit), dof=int(np.count_nonzero(fit)) * w.shape[1] - len(order),
                     step_s=2.0 * dt)
         if abs(c.tau - before) < RETIME_MOVE_S:
             c.tau = before  # its profile interval the settled set's
@@ -1711,10 +1756,10 @@ def _oe_fit(model, cs, theta, t, u, y, dt, fit, sd, se):
     return res.x[:p], cov[:p, :p], last["yh"]
 
 
-def _exact_fit(model, cs, theta, t, u, y, dt, fit, w, se, *, sigs=None, iters: int = 2, ar=None):
+def _exact_fit(model, cs, theta, t, u, y, dt, fit, w, se, *, sigs=None, iters: int = 2, cf=None):
     """The coefficients of the found terms, their change times (``_timed``), and the
     centre and width of each spline's knots, by Gauss-Newton through the filter itself
-    (the terms entered exactly; ``ar``: its innovations prewhitened): the innovations' sensitivity to
+    (the terms entered exactly; ``cf``, a ``ColourFilter``: its innovations through it): the innovations' sensitivity to
     each parameter by a forward difference (one filter run each; a step of one standard
     error, of two samples for a change time, of 2 % of a spline's half-width for its
     knots), the step kept only where it lowers the sum of squares. The signatures' cross
@@ -1742,10 +1787,8 @@ def _exact_fit(model, cs, theta, t, u, y, dt, fit, w, se, *, sigs=None, iters: i
     par = np.concatenate([np.asarray(theta, float), [cs[i].tau for i in timed], knots])
     se = _fd_steps(theta, se)
     h = np.concatenate([se, np.full(len(timed), 2.0 * dt), 0.02 * np.repeat(np.abs(knots[1::2]), 2)])
-    fit_p = prewhitened_mask(fit, ar)
-
     def resid(ww):
-        return prewhiten(ww, ar)[fit_p].ravel()
+        return _whitened(ww, cf)[fit].ravel()
 
     wf = resid(w)
     JtJ = None

@@ -12,7 +12,6 @@ import numpy as np
 from scipy import stats
 from scipy.linalg import solve_triangular
 
-from ._sensitivity import prewhiten
 
 __all__ = ["CRITERIA", "Gram", "StepwiseResult", "best_subset", "entry_penalty", "select", "stepwise"]
 
@@ -317,6 +316,18 @@ def best_subset(XtX: np.ndarray, Xty: np.ndarray, yty: float, n_obs: int, pool, 
 
     visit([], 0)
     return best[1], best[0], visited
+
+
+def prewhiten(w: np.ndarray, ar: np.ndarray | None) -> np.ndarray:
+    """(N, m): each channel j of ``w`` filtered by its AR polynomial,
+    w_j(k) - sum_l ar[j, l - 1] w_j(k - l) (zero before the first sample): the GLS
+    transform of a channel whose noise is that AR process. ``ar`` (m, P) or None (w as is)."""
+    if ar is None:
+        return w
+    out = np.array(w, float, copy=True)
+    for lag in range(1, ar.shape[1] + 1):
+        out[lag:] -= ar[:, lag - 1][None, :] * w[:-lag]
+    return out
 
 
 def ar_fit(e: np.ndarray, max_order: int = 10, valid: np.ndarray | None = None) -> np.ndarray:

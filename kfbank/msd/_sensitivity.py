@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["SIGSTEP", "VEC", "prewhiten", "prewhitened_mask", "signatures", "signatures_split"]
+__all__ = ["SIGSTEP", "VEC", "signatures", "signatures_split"]
 
 STEP, RAMP, SIGNAL, VEC, SIGSTEP = 0, 1, 2, 3, 4
 # SIGSTEP: a signal from a change time on (a sensor's scale that changes during the run)
@@ -134,44 +134,15 @@ def _block(k0, k1, t, dt, band, A, G, H, K, W, fvec, hvec, kind, tau, sig_idx, s
     e[:, :] = E.T
 
 
-def prewhiten(w: np.ndarray, ar: np.ndarray | None) -> np.ndarray:
-    """(N, m): each channel j of ``w`` filtered by its AR polynomial,
-    w_j(k) - sum_l ar[j, l - 1] w_j(k - l) (zero before the first sample): the GLS
-    transform of a channel whose noise is that AR process. ``ar`` (m, P) or None (w as is)."""
-    if ar is None:
-        return w
-    out = np.array(w, float, copy=True)
-    for lag in range(1, ar.shape[1] + 1):
-        out[lag:] -= ar[:, lag - 1][None, :] * w[:-lag]
-    return out
-
-
-def prewhitened_mask(mask: np.ndarray, ar: np.ndarray | None) -> np.ndarray:
-    """The rows of ``mask`` whose prewhitened value uses rows of ``mask`` only."""
-    if ar is None:
-        return mask
-    out = np.array(mask, bool, copy=True)
-    for lag in range(1, ar.shape[1] + 1):
-        out[lag:] &= mask[:-lag]
-        out[:lag] = False
-    return out
-
-
-def n_observations(w: np.ndarray, valid: np.ndarray, ar: np.ndarray | None) -> int:
-    """The number of innovation values ``signatures`` sums over (its ``n_obs``): each
-    channel of each row of ``valid`` whose prewhitened value uses rows of ``valid`` only."""
-    return int(np.count_nonzero(prewhitened_mask(valid, ar))) * w.shape[1]
-
-
-def signatures(t, dt, band, A, G, H, K, W, ar, fvec, hvec, kind, tau, sig_idx, signals, w, valid, *,
+def signatures(t, dt, band, A, G, H, K, W, colour, fvec, hvec, kind, tau, sig_idx, signals, w, valid, *,
                block: int = 400):
     """Cross products of the whitened signatures with themselves and with the whitened
     innovations ``w`` (N, m): (XtX (p, p), Xtw (p,), wtw, n_obs). Rows where ``valid`` is
     False (the first sample, dropouts) are left out of the sums (the recursion runs on).
-    ``ar`` (m, P) or None: signatures and innovations prewhitened channel by channel
-    (``prewhiten``) before the sums, for innovations whose noise is coloured."""
-    return signatures_split(t, dt, band, A, G, H, K, W, ar, fvec, hvec, kind, tau, sig_idx, signals, w, [valid],
-                            block=block)[0]
+    ``colour`` (``_colour.ColourFilter``) or None: signatures and innovations through that
+    filter before the sums (GLS), for a sensor whose noise wanders."""
+    return signatures_split(t, dt, band, A, G, H, K, W, colour, fvec, hvec, kind, tau, sig_idx, signals, w,
+                            [valid], block=block)[0]
 
 
 def _starts(t, dt, kind, tau) -> np.ndarray:
@@ -186,7 +157,7 @@ def _starts(t, dt, kind, tau) -> np.ndarray:
     return start
 
 
-def signatures_split(t, dt, band, A, G, H, K, W, ar, fvec, hvec, kind, tau, sig_idx, signals, w, masks, *,
+def signatures_split(t, dt, band, A, G, H, K, W, colour, fvec, hvec, kind, tau, sig_idx, signals, w, masks, *,
                      block: int = 400):
     """``signatures`` summed over each of several row masks from one run of the
     recursion: a list of (XtX, Xtw, wtw, n_obs), one per mask.
@@ -205,11 +176,8 @@ def signatures_split(t, dt, band, A, G, H, K, W, ar, fvec, hvec, kind, tau, sig_
     kind, tau, sig_idx = kind[order], tau[order], sig_idx[order]
     e = np.zeros((p, n))
     sums = [[np.zeros((p, p)), np.zeros(p), 0.0, 0] for _ in masks]
-    P = 0 if ar is None else ar.shape[1]
-    wp = prewhiten(w, ar)
-    masks = [prewhitened_mask(mk, ar) for mk in masks]
-    prev = np.zeros((p, P * m))  # the last P rows of raw signatures before the block
-    coloured = [] if ar is None else [j for j in range(m) if np.any(ar[j])]
+    wp = w if colour is None else colour.series(w)
+    zc = None if colour is None else colour.state(p)  # the colour filter's state of each signature
     for k0 in range(0, N, block):
         k1 = min(N, k0 + block)
         out = np.zeros((p, (k1 - k0) * m))
@@ -217,15 +185,13 @@ def signatures_split(t, dt, band, A, G, H, K, W, ar, fvec, hvec, kind, tau, sig_
         # the rows of the candidates started by the block's end (the others are zero; at
         # least two: one row's product with itself is another BLAS routine's)
         q = min(p, max(2, int(np.searchsorted(start, k1 - 1, side="right"))))
-        if P:
+        if colour is not None:  # the candidates not started have zero signatures and states so far
             L = k1 - k0
-            full = np.concatenate([prev, out], axis=1)
-            raw_tail = full[:, L * m:]
-            for j in coloured:  # strided views of channel j's columns
-                for lag in range(1, P + 1):
-                    if ar[j, lag - 1] != 0.0:
-                        out[:q, j::m] -= ar[j, lag - 1] * full[:q, (P - lag) * m + j:(P - lag + L) * m:m]
-            prev = raw_tail.copy()
+            X = np.ascontiguousarray(out[:q].reshape(q, L, m).transpose(1, 2, 0))
+            zq = np.ascontiguousarray(zc[:, :q])
+            colour.rows(X, k0, zq)
+            zc[:, :q] = zq
+            out[:q] = X.transpose(2, 0, 1).reshape(q, L * m)
         for acc, mask in zip(sums, masks):
             keep = np.repeat(mask[k0:k1], m)
             if not keep.any():
@@ -239,5 +205,5 @@ def signatures_split(t, dt, band, A, G, H, K, W, ar, fvec, hvec, kind, tau, sig_
     for acc, mask in zip(sums, masks):
         acc[0] = acc[0][np.ix_(back, back)]
         acc[1] = acc[1][back]
-        acc[3] = n_observations(w, mask, None)  # ``mask`` is prewhitened already
+        acc[3] = int(np.count_nonzero(mask)) * m
     return [tuple(a) for a in sums]
