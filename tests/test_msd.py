@@ -531,7 +531,7 @@ def test_the_noise_colour_is_fitted_within_runs_of_valid_samples_only():
     from kfbank.msd._regress import ar_fit
 
     rng = np.random.default_rng(7)
-    runs, e, ok = [], [], []
+    e, ok = [], []
     for _ in range(200):  # 200 independent AR(1) runs of 60 samples, 3 garbage samples between
         x = np.empty(60)
         x[0] = rng.normal() / np.sqrt(1 - 0.81)

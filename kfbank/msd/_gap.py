@@ -1106,8 +1106,10 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, cr
     innovations stay coloured once the first found terms are entered and corrected (a
     sensor whose noise wanders: ``_material_colour``), the wander is fitted as a state of a
     second filter on the innovations (``_fit_colour``, ``_colour``), all of it runs again by
-    GLS through that filter, and ``selection["coloured_noise"]`` gives each wandering
-    sensor's wander (its sd in the sensor's units, its time constant). Where a
+    GLS through that filter (and once more where the wander, fitted again on what the
+    found terms leave, has moved: ``_wander_moved``), and ``selection["coloured_noise"]``
+    gives each wandering sensor's wander (its sd in the sensor's units, its time
+    constant). Where a
     change is found less than ``NEAR_END_S`` before the end of the fit segment and the
     found terms widen the gap on the validation segment (a channel's innovation rms
     ``WIDENED`` times the plain filter's: ``validation["widened"]``), the fit saw too
@@ -1167,7 +1169,15 @@ def _analyze_white_or_gls(model, t, u, y, kw) -> GapReport:
     # coloured noise: the F tests of the white run count every sample as news, and a slow
     # wander passes for steps and ramps; again, by GLS (every channel's innovations and
     # signatures through the filter that carries the wander the white run left as a state)
-    rep, _ = _analyze_best(model, t, u, y, wander, kw)
+    rep, again = _analyze_best(model, t, u, y, wander, kw)
+    if _wander_moved(wander, again):
+        # what the white run's first terms left was coloured in part by effects found since
+        # (an N2 step first, a Ps3 lag of 0.15 s found by GLS: a wander of 0.56 psia over
+        # 1.2 s, then 0.15 psia over 0.10 s on what the two leave; the lag 0.1459 s,
+        # 0.1420 .. 0.1499, then 0.1493 s, 0.1475 .. 0.1510): once more with the wander
+        # fitted on what the found terms leave
+        wander = again
+        rep, _ = _analyze_best(model, t, u, y, wander, kw)
     outs = model.outputs
     sd, tc = wander.sigma(), wander.time_constant(kw["dt"])
     cn = {outs[j].name: {"sigma": float(sd[i]), "unit": outs[j].unit, "time_constant_s": float(tc[i]),
@@ -1190,6 +1200,19 @@ def colour_factor(a) -> float:
 def _colour_factors(colour) -> np.ndarray:
     """``colour_factor`` of each channel's AR."""
     return np.array([colour_factor(a) for a in colour])
+
+
+WANDER_MOVED = 0.25  # a wander fitted again whose low-frequency sd moved by more is fitted on (``_wander_moved``)
+
+
+def _wander_moved(before, after) -> bool:
+    """Whether a wander fitted again (``after``, of the same channels) moved from
+    ``before``: any channel's sd at low frequency, sqrt(q) / (1 - phi), the part that
+    matters to a slow term's estimate, by more than WANDER_MOVED of it."""
+    if after is None:
+        return False
+    lf = [np.sqrt(np.asarray(x.q)) / (1.0 - np.asarray(x.phi)) for x in (before, after)]
+    return bool(np.any(np.abs(lf[1] - lf[0]) > WANDER_MOVED * lf[0]))
 
 
 def _material_colour(colour) -> list[int]:
@@ -1225,9 +1248,10 @@ WANDER_MAX = 3  # at most this many channels get a wander (``_fit_colour``)
 
 def _fit_colour(colour, run, w, fit):
     """The wander of innovations ``w`` (of ``run``, or of a run with the same bands) whose
-    colour matters (``_material_colour`` of their ``colour``), or None. The most coloured channel first, its wander fitted
-    (``fit_wander``); then, while another channel's innovations through that filter are
-    still coloured, the most coloured of those joins and all are fitted again. A sensor's
+    colour matters (``_material_colour`` of their ``colour``), or None. The most coloured
+    channel first, its wander fitted (``fit_wander``); then, while another channel's
+    innovations through that filter are still coloured, the most coloured of those joins
+    and all are fitted again. A sensor's
     wander colours the other channels through the filter's states: on an independent
     stand whose Ps3 wandered, N2's innovations had an AR(5) summing to 0.63, white once
     Ps3's wander was a state."""
@@ -1247,7 +1271,7 @@ def _analyze_best(model, t, u, y, wander, kw):
     """``_analyze``, and again without the largest term's kind when several are found,
     and without any health term when one is found (see ``analyze``); the one with the
     least sum of squares plus the criterion's F per term is kept. Returns (the report,
-    the wander of what it leaves where that is coloured, else None); without ``wander``
+    ``_analyze``'s wander of what it leaves); without ``wander``
     the report is None when the innovations the first found terms left are coloured
     (``_analyze`` stops there: more terms would fit the colour)."""
     rep, score, largest, left = _analyze(model, t, u, y, wander=wander, **kw)
@@ -1280,8 +1304,9 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
     innovations and signatures through the filter that carries that wander as a state
     (``ColourFilter``, one per run of the nominal filter). Returns (the report, the final
     sum of squares over the fit segment plus ``f_crit`` per term, the (equation, kind) of
-    the largest non-polynomial found term or None, the wander of what is left where its
-    colour matters (``_fit_colour``; only without ``wander``) or None); without
+    the largest non-polynomial found term or None, and without ``wander`` the wander of
+    what is left where its colour matters (``_fit_colour``) or None, with it that wander
+    fitted again on what the found terms leave); without
     ``wander``, (None, inf, None, that wander) as soon as the first found terms leave
     coloured innovations (see the colour check below). The first
     ``startup_s`` seconds are not fitted: the filter starts from the first readings, which
@@ -1575,8 +1600,11 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
                  "change_knots": [round(float(k), 3) for k in knots]}
     cf = _colour_filter(wander, run)
     score = _rss(w_after, fit, cf) + (f_crit or 0.0) * len(known)
-    colour = _colour(w_after, fit, cf, m)  # ``analyze`` runs again by GLS where it matters
-    left = _fit_colour(colour, run, w_after, fit) if wander is None and _material_colour(colour) else None
+    if wander is None:  # ``analyze`` runs again by GLS where the colour matters
+        colour = _colour(w_after, fit, None, m)
+        left = _fit_colour(colour, run, w_after, fit) if _material_colour(colour) else None
+    else:  # the wander again, on what the found terms leave (some of its colour may have been theirs)
+        left = fit_wander(wander.channels, bidx, A, K, H, W, w_after, valid, fit, init=wander)
     largest = None
     singles = _suspects([e for e in effects if e.kind != "poly"])
     if singles:
@@ -1671,8 +1699,8 @@ def _retime(model, known, library, t, u, y, dt, fit, sigs, grid_s, wander) -> bo
             X2, Xw2, ww2, _ = signatures(*args, *_pack(order), sigs, w, fit)
             return ww2 - float(np.linalg.solve(X2, Xw2) @ Xw2)
         before = c.tau
-        _refine_tau(c, rss, grid_s, sigs, _tau_max(t, fit), dof=int(np.count_nonzero(fit)) * w.shape[1] - len(order),
-                    step_s=2.0 * dt)
+        dof = int(np.count_nonzero(fit)) * w.shape[1] - len(order)
+        _refine_tau(c, rss, grid_s, sigs, _tau_max(t, fit), dof=dof, step_s=2.0 * dt)
         if abs(c.tau - before) < RETIME_MOVE_S:
             c.tau = before  # its profile interval the settled set's
         else:
@@ -1759,10 +1787,11 @@ def _oe_fit(model, cs, theta, t, u, y, dt, fit, sd, se):
 def _exact_fit(model, cs, theta, t, u, y, dt, fit, w, se, *, sigs=None, iters: int = 2, cf=None):
     """The coefficients of the found terms, their change times (``_timed``), and the
     centre and width of each spline's knots, by Gauss-Newton through the filter itself
-    (the terms entered exactly; ``cf``, a ``ColourFilter``: its innovations through it): the innovations' sensitivity to
-    each parameter by a forward difference (one filter run each; a step of one standard
-    error, of two samples for a change time, of 2 % of a spline's half-width for its
-    knots), the step kept only where it lowers the sum of squares. The signatures' cross
+    (the terms entered exactly; ``cf``, a ``ColourFilter``: its innovations through it):
+    the innovations' sensitivity to each parameter by a forward difference (one filter run
+    each; a step of one standard error, of two samples for a change time, of 2 % of a
+    spline's half-width for its knots), the step kept only where it lowers the sum of
+    squares. The signatures' cross
     products leave out what a found term does to the dynamics it is in, and hold the
     change times and knots fixed; the intervals (the coefficients' block of the joint
     covariance) include their uncertainty. Returns
@@ -1787,6 +1816,7 @@ def _exact_fit(model, cs, theta, t, u, y, dt, fit, w, se, *, sigs=None, iters: i
     par = np.concatenate([np.asarray(theta, float), [cs[i].tau for i in timed], knots])
     se = _fd_steps(theta, se)
     h = np.concatenate([se, np.full(len(timed), 2.0 * dt), 0.02 * np.repeat(np.abs(knots[1::2]), 2)])
+
     def resid(ww):
         return _whitened(ww, cf)[fit].ravel()
 
