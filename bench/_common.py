@@ -30,6 +30,19 @@ def median_time(fn, repeats: int) -> float:
     return statistics.median(ts)
 
 
+def paired_times(fa, fb, repeats: int) -> tuple[float, float, float]:
+    """(median time of fa, of fb, median of the ratios time fb / time fa): fa and fb run in
+    turn, each ratio from one adjacent pair, so a slow spell of the shared machine falls
+    on both sides of a ratio rather than on one side of it."""
+    ta, tb = [], []
+    for _ in range(repeats):
+        for fn, ts in ((fa, ta), (fb, tb)):
+            t0 = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t0)
+    return statistics.median(ta), statistics.median(tb), statistics.median(b / a for a, b in zip(ta, tb))
+
+
 def row(name: str, ours: str, peer: str = "", note: str = "") -> None:
     print(f"  {name:<44} {ours:>22}   {peer:<26} {note}")
 

@@ -2,7 +2,8 @@
 sentinels) on the reference engine, streaming (per sample) and offline replay
 (throughput); (b) a synthetic bank of 16 linear filters, 6 states, 4 outputs, beside
 filterpy's MMAEFilterBank on the same data, with the agreement of their log-likelihoods.
-Medians of repeated runs; ends with one JSON line.
+Medians of repeated runs (the speed-up: the median ratio of runs of the two banks in turn);
+ends with one JSON line.
 
 Targets (issue 3): (b) at least 150x faster than filterpy per sample with the same
 answers; (a) replay at least 2000x real time at 67 Hz.
@@ -12,7 +13,7 @@ from filterpy.kalman import KalmanFilter, MMAEFilterBank
 from scipy.linalg import solve_discrete_are
 from threadpoolctl import threadpool_limits
 
-from _common import ROOT, args, emit, limit_blas_threads, median_time, row, verdict
+from _common import ROOT, args, emit, limit_blas_threads, median_time, paired_times, row, verdict
 
 from kfbank import Hypothesis, Turbofan
 from kfbank._pipeline import Pipeline
@@ -75,7 +76,7 @@ BLAS_LIMIT = limit_blas_threads()  # as `kfbank replay` runs
 def main():
     a = args(__doc__)
     T = 500 if a.quick else 3000
-    reps = 3 if a.quick else 7
+    reps = 5 if a.quick else 9
     print("bank benchmark" + (" (quick)" if a.quick else ""))
     print(f"  {'figure':<44} {'kfbank':>22}   {'peer':<26} verdict")
 
@@ -101,10 +102,10 @@ def main():
             mm.update(ys[k])
             ll_fp[k - 1] = [f.log_likelihood for f in mm.filters]
 
-    t_ours = median_time(run_ours, reps) / (T - 1)
-    t_fp = median_time(run_fp, reps) / (T - 1)
+    run_ours()  # compiled kernels loaded (numba's disk cache) before the clock
+    t_ours, t_fp, ratio = paired_times(run_ours, run_fp, reps)
+    t_ours, t_fp = t_ours / (T - 1), t_fp / (T - 1)
     agree = float(np.max(np.abs(ll_ours - ll_fp)))
-    ratio = t_fp / t_ours
     row("(b) 16 linear filters, 6 states, 4 outputs", f"{t_ours * 1e6:8.1f} us/sample",
         f"filterpy MMAE {t_fp * 1e6:8.1f} us", "")
     row("(b) speed-up over filterpy", f"{ratio:8.1f}x", "target >= 150x", verdict(ratio, 150))

@@ -147,6 +147,52 @@ def test_turbofan_bank_covariances_stay_symmetric_positive_definite():
         assert np.all(np.linalg.eigvalsh(st_.P) > -1e-9)
 
 
+def test_the_compiled_step_equals_the_step_through_the_models_python_interface():
+    """``Bank.step`` in constant gain runs one compiled call through the model's kernels
+    (``models._compiled``); it gives the bits of the step through ``model.predict`` and
+    ``model.h``, across gain-schedule band changes, dropouts, known effects and follow."""
+    engine = Turbofan()
+    hs = engine.default_hypotheses()[:6]
+    rng = np.random.default_rng(7)
+    p0 = engine.parameters(Hypothesis("nominal", "nominal"))[None]
+    K = 600
+    wf = 1.0 + 1.2 * np.clip(np.arange(K) / 400.0 - 0.1, 0.0, 1.0)  # a throttle ramp across bands
+    x = engine.equilibrium(wf[0])[None]
+    ys = np.empty((K, 8))
+    for k in range(K):
+        ys[k] = engine.h(x, wf[k:k + 1, None], p0)[0] + rng.normal(0, [engine.sensor_sigma[c.name] for c in engine.outputs])
+        x = engine.predict(x, wf[k:k + 1, None], p0, 0.015)
+    ys[rng.random((K, 8)) < 0.01] = np.nan  # dropouts
+    a = Bank(engine, hs, 0.015, compiled=True)
+    b = Bank(engine, hs, 0.015, compiled=False)
+    sa, sb = a.init(wf[:1], ys[0]), b.init(wf[:1], ys[0])
+    changes = dropouts = apart = 0
+    for k in range(1, K):
+        if k % 50 == 1:  # row 3 thrown off, bands away from row 0: then following it matters
+            sa, sb = (s._replace(x=s.x + np.where(np.arange(6)[:, None] == 3, [[400.0, 0, 0, 0, 0]], 0.0))
+                      for s in (sa, sb))
+        kw = {}
+        if k % 7 == 0:  # effects known to be in the data, as the gap workflow passes them
+            kw["known"] = (rng.normal(0, 1.0, 5), rng.normal(0, 0.5, 8))
+        if k % 5 == 0:
+            kw["follow"] = (0, 3)
+            apart += int(sa.band[0] != sa.band[3])
+        mask = None if k % 11 else np.isfinite(ys[k])  # the mask given or taken from y
+        band = sa.band
+        sa, oa = a.step(sa, wf[k:k + 1], ys[k], mask, **kw)
+        sb, ob = b.step(sb, wf[k:k + 1], ys[k], mask, **kw)
+        changes += int(np.any(sa.band != band))
+        dropouts += int(not np.isfinite(ys[k]).all())
+        for f in ("ll", "nis", "z", "w", "logdet"):
+            np.testing.assert_array_equal(getattr(oa, f), getattr(ob, f), err_msg=f"{f} at {k}")
+        for f in ("x", "P", "band", "u"):
+            np.testing.assert_array_equal(getattr(sa, f), getattr(sb, f), err_msg=f"{f} at {k}")
+    assert changes >= 5 and dropouts >= 30 and apart >= 3, (changes, dropouts, apart)
+    assert a._tb is not None and b._tb is None
+    with pytest.raises(ConfigError, match="compiled"):
+        Bank(engine, hs, 0.015, BankConfig(mode="ekf"), compiled=True)
+
+
 def test_bad_config():
     with pytest.raises(ConfigError, match="bank mode"):
         BankConfig(mode="ukf")

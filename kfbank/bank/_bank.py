@@ -29,7 +29,7 @@ from .._errors import ConfigError, NumericalError
 from .._linalg import chol, chol_logdet, chol_solve, logpdf_whitened, symmetrize, tri_inverse, whiten
 from ..models._discretize import check_dt, zoh
 from ..models._hypotheses import Hypothesis
-from ._kernels import cg_update, hold, inputs, next_band
+from ._kernels import CG_DONE, cg_predict, cg_step, cg_update, hold, inputs, next_band
 
 __all__ = ["Bank", "BankConfig", "BankState", "GainTable", "StepOutput"]
 
@@ -230,7 +230,7 @@ class Bank:
     """
 
     def __init__(self, model, hypotheses: Sequence[Hypothesis], dt: float,
-                 config: BankConfig | None = None) -> None:
+                 config: BankConfig | None = None, *, compiled: bool | None = None) -> None:
         self.model = model
         self.hypotheses = tuple(hypotheses)
         if not self.hypotheses:
@@ -251,6 +251,13 @@ class Bank:
         self._gains: dict[tuple, _Gains] = {}
         self._mean_hold = self.config.input_hold == "mean"
         self._scheduled = bool(getattr(model, "scheduled", True))
+        # the model's compiled kernels (``models._compiled``), where it has them (compiled
+        # None; True requires them, False steps through the model's Python interface): the
+        # constant-gain step in one compiled call, the same bits
+        tables = getattr(model, "compiled", None) if self.config.mode != "ekf" else None
+        if compiled and tables is None:
+            raise ConfigError("a compiled step needs the constant-gain bank and a model with compiled kernels")
+        self._tb = tables(self.dt) if tables is not None and compiled is not False else None
 
     # ---- gain schedule ---------------------------------------------------------
     def band_of(self, sigma: np.ndarray) -> np.ndarray:
@@ -436,31 +443,55 @@ class Bank:
         is linear in the size only while their gains are the same)."""
         u = np.array(u, float)
         y = np.asarray(y, float)
-        mask = np.isfinite(y) if mask is None else np.asarray(mask, bool)
+        if mask is not None:
+            mask = np.asarray(mask, bool)
+        g = state.gains
+        if self._tb is not None:  # constant gain with the model's compiled kernels
+            dx, dy = (None, None) if known is None else self._known(known)
+            frow, flead = (-1, -1) if follow is None else (int(follow[0]), int(follow[1]))
+            cfg = self.config
+            if g is not None and (mask is None or mask.all()):  # the common sample: one call
+                M, m = self.M, self.m
+                band = np.empty(M, np.int64) if self._scheduled else state.band
+                x, ll, nis, w, z = np.empty((M, self.n)), np.empty(M), np.empty(M), np.empty((M, m)), np.empty((M, m))
+                if cg_step(self._tb, self._scheduled, state.x, state.u, u, y, self.params, self.dt,
+                           self._mean_hold, state.band, cfg.band_width, cfg.hysteresis, frow, flead, dx, dy,
+                           g.idx, g.K, g.W, g.logdet, g.sd, band, x, ll, nis, w, z, mask is None) == CG_DONE:
+                    return BankState(x, state.P, band, u, g), StepOutput(ll, nis, z, w, g.logdet)
+        mask = np.isfinite(y) if mask is None else mask
         present = np.count_nonzero(mask)
         if self.config.mode == "ekf" or present == 0:
             return self._step_general(state, u, y, mask, known)
-        # constant gain: a handful of calls per sample, the arithmetic in compiled kernels
-        uh, U = inputs(state.u, u, self.M, self._mean_hold)
-        xp = self.model.predict(state.x, uh, self.params, self.dt)
-        if known is not None:
-            xp = xp + known[0]
-        yhat = self.model.h(xp, U, self.params)
-        if known is not None:
-            yhat = yhat + known[1]
-        if self._scheduled:
-            band, changed = next_band(state.band, self.model.operating_point(xp, U),
-                                      self.config.band_width, self.config.hysteresis)
-            if follow is not None:
-                band[follow[0]] = band[follow[1]]
-                changed = changed or band[follow[0]] != state.band[follow[0]]
-        else:  # a model without a schedule has one band
-            band, changed = state.band, False
         full = present == self.m
+        if self._tb is not None:  # a dropout, or a band changed: the prediction, then its bands' gains
+            xp, yhat, band, changed = cg_predict(
+                self._tb, self._scheduled, state.x, state.u, u, self.params, self.dt, self._mean_hold,
+                state.band, cfg.band_width, cfg.hysteresis, frow, flead, dx, dy, self.m)
+        else:  # through the model's Python interface: a handful of calls per sample
+            uh, U = inputs(state.u, u, self.M, self._mean_hold)
+            xp = self.model.predict(state.x, uh, self.params, self.dt)
+            if known is not None:
+                xp = xp + known[0]
+            yhat = self.model.h(xp, U, self.params)
+            if known is not None:
+                yhat = yhat + known[1]
+            if self._scheduled:
+                band, changed = next_band(state.band, self.model.operating_point(xp, U),
+                                          self.config.band_width, self.config.hysteresis)
+                if follow is not None:
+                    band[follow[0]] = band[follow[1]]
+                    changed = changed or band[follow[0]] != state.band[follow[0]]
+            else:  # a model without a schedule has one band
+                band, changed = state.band, False
         g = state.gains if (full and not changed and state.gains is not None) else self._gains_for(band, mask)
         x, ll, nis, w, z = cg_update(xp, yhat, y, g.idx, g.K, g.W, g.logdet, g.sd, self.m)
         P = self._band_prior(band) if changed else state.P
         return BankState(x, P, band, u, g if full else None), StepOutput(ll, nis, z, w, g.logdet)
+
+    def _known(self, known):
+        """(dx (M, n), dy (M, m)): ``step``'s known effects as the compiled step takes them."""
+        return tuple(np.ascontiguousarray(np.broadcast_to(np.asarray(a, float), (self.M, k)))
+                     for a, k in zip(known, (self.n, self.m)))
 
     def _step_general(self, state: BankState, u: np.ndarray, y: np.ndarray, mask: np.ndarray, known=None):
         """EKF mode, and samples with nothing measured."""

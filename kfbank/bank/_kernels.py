@@ -4,9 +4,11 @@ the one implementation kfbank has."""
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.extending import overload
 
 from .._linalg import logpdf_white_row
+from ..models._compiled import h_post_into, h_pre_into, op_into, predict_into, scratch_for
 
 
 @njit(inline="always", error_model="numpy")
@@ -151,3 +153,80 @@ def z_row(m, sl, yhat, y, pidx, pat, ms, sd, z):
     for a in range(ms):
         j = pidx[pat, a]
         z[j] = (y[j] - yhat[m, j]) / sd[sl, m, a]
+
+
+def add_rows(a, d):  # pragma: no cover - compiled only
+    """a += d (both (M, k)); nothing for d None (``Bank.step`` without known effects)."""
+    raise NotImplementedError("compiled kernels only")
+
+
+@overload(add_rows)
+def _add_rows_ov(a, d):
+    if isinstance(d, types.NoneType):
+        return lambda a, d: None
+
+    def impl(a, d):
+        for q in range(a.shape[0]):
+            for i in range(a.shape[1]):
+                a[q, i] += d[q, i]
+    return impl
+
+
+@njit(inline="always", error_model="numpy")
+def _cg_predict_into(tb, scheduled, x, u_prev, u, p, dt, mean, band, width, hyst, frow, flead, dx, dy,
+                     uh, U, xp, yhat, nb):
+    """The prediction half of ``Bank.step`` in constant gain, through the model's compiled
+    kernels (``models._compiled``): xp, yhat and the next bands nb of every filter;
+    returns whether a band changed. Row frow takes row flead's band (none for frow < 0);
+    dx (M, n) and dy (M, m), or None: known effects added to xp and yhat."""
+    hold_into(u_prev, u, mean, uh)
+    hold_into(u, u, False, U)
+    predict_into(tb, x, uh, p, dt, xp, scratch_for(tb))
+    add_rows(xp, dx)
+    h_pre_into(tb, xp, U, p, yhat)
+    h_post_into(tb, yhat, p, yhat)
+    add_rows(yhat, dy)
+    if not scheduled:
+        nb[:] = band
+        return False
+    sig = np.empty(x.shape[0])
+    op_into(tb, xp, U, sig)
+    changed = next_band_into(band, sig, width, hyst, nb)
+    if frow >= 0:
+        nb[frow] = nb[flead]
+        changed = changed or nb[frow] != band[frow]
+    return changed
+
+
+@njit(cache=True, error_model="numpy")
+def cg_predict(tb, scheduled, x, u_prev, u, p, dt, mean, band, width, hyst, frow, flead, dx, dy, m):
+    """(xp, yhat, next bands, changed): ``_cg_predict_into`` with its outputs new."""
+    M, nu = x.shape[0], u.shape[0]
+    xp, yhat, nb = np.empty_like(x), np.empty((M, m)), np.empty_like(band)
+    changed = _cg_predict_into(tb, scheduled, x, u_prev, u, p, dt, mean, band, width, hyst, frow, flead, dx, dy,
+                               np.empty((M, nu)), np.empty((M, nu)), xp, yhat, nb)
+    return xp, yhat, nb, changed
+
+
+CG_DONE, CG_BAND, CG_DROPOUT = 0, 1, 2  # cg_step's answers
+
+
+@njit(cache=True, error_model="numpy")
+def cg_step(tb, scheduled, x, u_prev, u, y, p, dt, mean, band, width, hyst, frow, flead, dx, dy, idx, K, W,
+            logdet, sd, nb, x_out, ll, nis, w, z, check):
+    """One constant-gain sample of every filter with all channels measured, in one call:
+    ``_cg_predict_into`` (the next bands into nb), then the update with the gains given
+    (those of the bands in force) into x_out, ll, nis, w, z. Returns CG_DONE; CG_BAND if a
+    band changed, CG_DROPOUT if check and a channel of y is not finite: then the outputs
+    are not written and the caller updates with the gains of the bands and channels there
+    are. (The outputs come in, not out: a returned array costs numba twice what the
+    caller's ``np.empty`` and its passing cost.)"""
+    M, m = x.shape[0], y.shape[0]
+    if check and pattern_of(y)[1] != m:
+        return CG_DROPOUT
+    xp, yhat = np.empty_like(x), np.empty((M, m))
+    if _cg_predict_into(tb, scheduled, x, u_prev, u, p, dt, mean, band, width, hyst, frow, flead, dx, dy,
+                        np.empty((M, u.shape[0])), np.empty((M, u.shape[0])), xp, yhat, nb):
+        return CG_BAND
+    _cg_update(xp, yhat, y, idx, K, W, logdet, sd, x_out, ll, nis, w, z)
+    return CG_DONE
