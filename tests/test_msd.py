@@ -655,6 +655,26 @@ def test_the_colour_filter_whitens_a_wander_and_fits_it():
     assert ar_fit(one[:, 0]).size == 0 and all(ar_fit(one[:, j]).size > 0 for j in (1, 2, 3))
 
 
+def test_a_wander_fitted_again_has_moved_where_its_low_frequency_sd_moved_by_a_quarter():
+    """``_wander_moved``: a wander fitted again on what the found terms leave is taken as
+    moved (the analysis runs once more with it) where a channel's sd at low frequency,
+    sqrt(q) / (1 - phi), changed by more than WANDER_MOVED of it, whichever of phi and q
+    moved it; a wander as fast with its sd at low frequency kept has not moved."""
+    from kfbank.msd._colour import Wander
+    from kfbank.msd._gap import WANDER_MOVED, _wander_moved
+
+    before = Wander((4, 6), (0.95, 0.9), (0.04, 0.25))  # low-frequency sd 4 and 5
+    lf = 1.0 + WANDER_MOVED
+    assert not _wander_moved(before, None)
+    assert not _wander_moved(before, before)
+    assert not _wander_moved(before, Wander((4, 6), (0.95, 0.9), (0.04 * (0.98 * lf) ** 2, 0.25)))
+    assert _wander_moved(before, Wander((4, 6), (0.95, 0.9), (0.04, 0.25 * (1.02 * lf) ** 2)))  # q alone
+    assert _wander_moved(before, Wander((4, 6), (0.95, 0.9), (0.04 * (0.98 * (1.0 - WANDER_MOVED)) ** 2, 0.25)))  # down
+    assert _wander_moved(before, Wander((4, 6), (0.97, 0.9), (0.04, 0.25)))  # phi alone: sd 4 -> 6.7
+    # the sd at low frequency kept with phi and q both moved: not moved
+    assert not _wander_moved(before, Wander((4, 6), (0.9, 0.9), (0.16, 0.25)))
+
+
 def _wandering_t5(terms, seed, duration):
     """A simulator run whose T5 thermocouple noise also wanders: AR(0.95), as large as its
     white noise."""

@@ -1257,14 +1257,15 @@ def _fit_colour(colour, run, w, fit):
     Ps3's wander was a state."""
     _, bidx, A, _, H, K, W, _, _, valid = run
     chans, wander = [], None
-    while len(chans) < WANDER_MAX:
+    while True:
         todo = [j for j in _material_colour(colour) if j not in chans]
         if not todo:
-            break
+            return wander
         chans.append(todo[0])
         wander = fit_wander(chans, bidx, A, K, H, W, w, valid, fit, init=wander)
+        if len(chans) == WANDER_MAX:
+            return wander
         colour = _colour(w, fit, ColourFilter(wander, bidx, A, K, H, W, valid), w.shape[1])
-    return wander
 
 
 def _analyze_best(model, t, u, y, wander, kw):
