@@ -37,6 +37,8 @@ from numba import njit
 from scipy.linalg import solve_discrete_are
 from scipy.optimize import minimize
 
+from ..bank._bank import _sda
+
 __all__ = ["ColourFilter", "Wander", "fit_wander"]
 
 
@@ -78,19 +80,29 @@ class ColourFilter:
         self.K2 = np.zeros((nb, n2, m))
         self.L = np.zeros((nb, m, m))  # S2^-1/2 (the inverse of its Cholesky factor)
         self.logdet = np.zeros(nb)
-        for b in np.unique(self.band):
+        used = np.unique(self.band)
+        for b in used:
             F = self.F[b]
             F[:n, :n] = A[b] - A[b] @ K[b] @ H[b]
             F[:n, n:] = -A[b] @ K[b] @ E
             F[n:, n:] = np.diag(wander.phi)
-            Hb = W[b] @ np.hstack([H[b], E])
-            # the error block has no drive of its own (the nominal filter's innovations are
-            # white under its model): a zero block, which the Riccati solver takes
-            P = solve_discrete_are(F.T, Hb.T, Q, np.eye(m))
-            S = Hb @ P @ Hb.T + np.eye(m)
+            self.H2[b] = W[b] @ np.hstack([H[b], E])
+        # the error block has no drive of its own (the nominal filter's innovations are
+        # white under its model): a zero block, which the Riccati solvers take. All bands
+        # at once by the bank's doubling iteration (a tenth of scipy's time on the 18
+        # bands of a 200 s recording; fit_wander solves them at every step), scipy's
+        # solver for any that does not converge
+        I = np.eye(m)
+        P, stuck = _sda(self.F[used], self.H2[used], np.broadcast_to(Q, (len(used), n2, n2)),
+                        np.broadcast_to(I, (len(used), m, m)))
+        for q in stuck:
+            b = used[q]
+            P[q] = solve_discrete_are(self.F[b].T, self.H2[b].T, Q, I)
+        for q, b in enumerate(used):
+            Hb = self.H2[b]
+            S = Hb @ P[q] @ Hb.T + I
             C = np.linalg.cholesky(S)
-            self.H2[b] = Hb
-            self.K2[b] = np.linalg.solve(S, Hb @ P).T  # P Hb' S^-1
+            self.K2[b] = np.linalg.solve(S, Hb @ P[q]).T  # P Hb' S^-1
             self.L[b] = np.linalg.inv(C)
             self.logdet[b] = 2.0 * float(np.sum(np.log(np.diag(C))))
 
@@ -177,7 +189,8 @@ PHI_MAX = 0.9999  # a wander's phi is fitted in (0, PHI_MAX): at 1 it would be a
 
 def fit_wander(channels, band, A, K, H, W, w, valid, rows, init: Wander | None = None) -> Wander:
     """The wander of ``channels`` by maximum likelihood of the ``ColourFilter`` over
-    ``rows`` (Nelder-Mead on each channel's logit(phi / PHI_MAX) and log q). ``init``: a
+    ``rows`` (L-BFGS-B, or Nelder-Mead where it fails, on each channel's
+    logit(phi / PHI_MAX) and log q). ``init``: a
     wander of some of these channels fitted before (its values start the search; the
     others start at phi 0.9 and q of a hundredth of the channel's innovation variance)."""
     channels = tuple(int(j) for j in channels)
@@ -205,9 +218,14 @@ def fit_wander(channels, band, A, K, H, W, w, valid, rows, init: Wander | None =
 
     phi0 = np.array([min(phi, 0.999 * PHI_MAX) for phi, _ in start])
     x0 = np.concatenate([np.log(phi0 / (PHI_MAX - phi0)), np.zeros(nc)])
-    # the simplex spans a unit in each (logit phi, log q): Nelder-Mead's default, 5 % of
-    # each start value, is no step at all in a log q of 0
-    simplex = np.vstack([x0, x0 + np.eye(2 * nc)])
-    res = minimize(nll, x0, method="Nelder-Mead",
-                   options=dict(initial_simplex=simplex, xatol=1e-3, fatol=0.01, maxiter=400 * nc))
+    # L-BFGS-B on finite differences: on all 8 channels of an independent stand whose
+    # every sensor wandered, 306 likelihoods and 7 s to a minimum 11.5 below the one
+    # Nelder-Mead stopped at after 107 s
+    res = minimize(nll, x0, method="L-BFGS-B")
+    if not np.isfinite(res.fun):  # a step into a Riccati equation without a solution
+        # the simplex spans a unit in each (logit phi, log q): Nelder-Mead's default, 5 %
+        # of each start value, is no step at all in a log q of 0
+        simplex = np.vstack([x0, x0 + np.eye(2 * nc)])
+        res = minimize(nll, x0, method="Nelder-Mead",
+                       options=dict(initial_simplex=simplex, xatol=1e-3, fatol=0.01, maxiter=400 * nc))
     return unpack(res.x)

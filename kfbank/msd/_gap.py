@@ -1243,7 +1243,7 @@ def _colour_filter(wander, run) -> ColourFilter | None:
     return ColourFilter(wander, bidx, A, K, H, W, valid)
 
 
-WANDER_MAX = 3  # at most this many channels get a wander (``_fit_colour``)
+WANDER_MAX = 8  # at most this many channels get a wander (``_fit_colour``): every output of the turbofan
 
 
 def _fit_colour(colour, run, w, fit):
