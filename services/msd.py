@@ -148,7 +148,9 @@ def report_md(rep: dict, path) -> str:
                      f"(the wander a state of a filter that whitens the innovations and every candidate).")
     v = rep["validation"]
     lines += ["", f"Validation segment {v['t_start']} .. {v['t_end']} s (not used for fitting); "
-                  f"whiteness of the residual (Ljung-Box p): {v['whiteness_p']:.3f}."]
+                  f"whiteness of the residual (Ljung-Box p"
+                  + (", through the wander's filter" if sel.get("coloured_noise") else "")
+                  + f"): {v['whiteness_p']:.3f}."]
     if v.get("late_disagreement") is not None and v.get("late_fitted"):
         lines[-1] += (f" The fit segment reaches past the usual 70 % of the recording: a channel first "
                       f"disagrees at {v['late_disagreement']:.1f} s and goes on disagreeing to the end.")

@@ -541,6 +541,47 @@ def test_msd_on_an_independent_recording_whose_ps3_noise_wanders(tmp_path, seed,
     assert g["after"] < 0.8 * g["before"], rep["gap"]
 
 
+OUTPUTS = ("N1", "N2", "P25", "T25", "Ps3", "T3", "T5", "Fn")
+
+
+@pytest.mark.parametrize("seed,effects,want", [
+    # with at most three wanders (before session 38) six spurious terms here ...
+    (11, [], None),
+    # ... and five beside the step (Ps3 and T25 steps and scale errors)
+    (12, [("step", 1, -80.0, 77.7)], ("d(N2)/dt", "step", -80.0, 77.7, "N2")),
+])
+def test_msd_on_an_independent_recording_whose_every_sensor_wanders(tmp_path, seed, effects, want):
+    """Every sensor's noise of the independent stand also wanders, AR(0.9) as large as
+    its white noise: `kfbank msd` fits a wander on each of the 8 channels (its sd and time
+    constant as made), names nothing where there is nothing and the hidden step alone
+    where it is; the validation's innovations through the wander's filter are white."""
+    import json
+
+    from conftest import run_cli
+    from independent_engine import sensor_sigma
+
+    us, ys = stand_run(200.0, DT, seed=seed, effects=effects + [("wander", o, 0.9, 1.0) for o in OUTPUTS])
+    path = tmp_path / "wander.mcap"
+    write_mcap(path, us, ys, DT)
+    r = run_cli("msd", str(path), "--out", str(tmp_path / "out"), timeout=1200)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    cn = rep["selection"]["coloured_noise"]
+    assert sorted(cn) == sorted(OUTPUTS), cn
+    for o, c in cn.items():
+        sd = sensor_sigma()[o]
+        assert abs(c["sigma"] - sd) < 0.15 * sd and abs(c["time_constant_s"] - DT / -np.log(0.9)) < 0.05, (o, c)
+    assert rep["validation"]["whiteness_p"] > 0.01, rep["validation"]
+    if want is None:
+        assert rep["effects"] == [], rep["effects"]
+        return
+    assert [(e["equation"], e["kind"]) for e in rep["effects"]] == [want[:2]], rep["effects"]
+    e = rep["effects"][0]
+    assert e["ci95"][0] <= want[2] <= e["ci95"][1] and abs(e["t_change"] - want[3]) < 0.5, e
+    g = rep["gap"][want[4]]
+    assert g["output_error_after"] < 0.5 * g["output_error_before"], rep["gap"]
+
+
 # ENGINE.md's control-grade sensor noise (speeds 0.25 %, pressures 0.5 %, temperatures
 # 0.75 % of take-off: 3 to 5 times the test stand's): the recordings carry no metadata,
 # so replay and msd measure the profile from the readings (kfbank.models.check_noise)

@@ -1564,13 +1564,17 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
     outs = [o.name for o in model.outputs]
     gap = {}
     wp = float("nan")
+    cf = _colour_filter(wander, run)
     if val.any():
         for j, o in enumerate(outs):
             sd = 1.0 / W[bidx[val], j, j]
             gap[o] = {"before": float(np.sqrt(np.mean((w_before[val, j] * sd) ** 2))),
                       "after": float(np.sqrt(np.mean((w_after[val, j] * sd) ** 2)))}
         worst = max(range(m), key=lambda j: gap[outs[j]]["before"] / max(gap[outs[j]]["after"], 1e-12))
-        wp = _ljung_box(w_after[val, worst])
+        # by GLS, whiteness under the noise model fitted: through the wander's filter (the
+        # innovations themselves carry the wander: Ljung-Box p 0 on an independent stand
+        # whose sensors all wandered, with the hidden N2 step found and nothing else)
+        wp = _ljung_box(_whitened(w_after, cf)[val, worst])
     validation = {"t_start": float(t[k_fit]) if k_fit < N else None, "t_end": float(t[-1]), "whiteness_p": wp,
                   "late_disagreement": late, "late_fitted": late is not None and k_fit < N and float(t[k_fit]) > late,
                   "widened": [o for o, g in gap.items() if g["after"] > WIDENED * g["before"]]}
@@ -1599,7 +1603,6 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
               "sd": 1.0 / np.array([W[bidx, j, j] for j in range(m)]).T}
     selection = {"criterion": criterion, "alpha": alpha if criterion == "f" else None, "entry_f": f_crit,
                  "change_knots": [round(float(k), 3) for k in knots]}
-    cf = _colour_filter(wander, run)
     score = _rss(w_after, fit, cf) + (f_crit or 0.0) * len(known)
     if wander is None:  # ``analyze`` runs again by GLS where the colour matters
         colour = _colour(w_after, fit, None, m)
