@@ -515,30 +515,30 @@ def test_msd_on_an_independent_recording_whose_ps3_noise_wanders(tmp_path, seed,
     large as its white noise. `kfbank msd` fits the wander (its sd and time constant as
     made), analyses by GLS through the filter that carries it, and names nothing where
     there is nothing, the hidden step alone where it is."""
-    import json
-
-    from conftest import run_cli
     from independent_engine import sensor_sigma
 
     us, ys = stand_run(200.0, DT, seed=seed, effects=effects + [("wander", "Ps3", 0.95, ratio)])
-    path = tmp_path / "wander.mcap"
-    write_mcap(path, us, ys, DT)
-    r = run_cli("msd", str(path), "--out", str(tmp_path / "out"), timeout=1200)
-    assert r.returncode == 0, r.stderr
-    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    rep = _msd_report(tmp_path, us, ys)
     cn = rep["selection"]["coloured_noise"]
     assert list(cn) == ["Ps3"], cn
     sd = ratio * sensor_sigma()["Ps3"]
     assert abs(cn["Ps3"]["sigma"] - sd) < 0.15 * sd and abs(cn["Ps3"]["time_constant_s"] - DT / -np.log(0.95)) < 0.1, cn
     assert "Coloured sensor noise on Ps3" in (tmp_path / "out" / "report.md").read_text()
+    if _named_alone(rep, want):
+        g = rep["gap"][want[4]]
+        assert g["after"] < 0.8 * g["before"], rep["gap"]
+
+
+def _named_alone(rep, want) -> bool:
+    """Nothing named if want is None (then False), else that (equation, kind) alone, the
+    truth (want[2]) in its interval and its change time within 0.5 s of want[3] (True)."""
     if want is None:
         assert rep["effects"] == [], rep["effects"]
-        return
+        return False
     assert [(e["equation"], e["kind"]) for e in rep["effects"]] == [want[:2]], rep["effects"]
     e = rep["effects"][0]
     assert e["ci95"][0] <= want[2] <= e["ci95"][1] and abs(e["t_change"] - want[3]) < 0.5, e
-    g = rep["gap"][want[4]]
-    assert g["after"] < 0.8 * g["before"], rep["gap"]
+    return True
 
 
 OUTPUTS = ("N1", "N2", "P25", "T25", "Ps3", "T3", "T5", "Fn")
@@ -555,31 +555,19 @@ def test_msd_on_an_independent_recording_whose_every_sensor_wanders(tmp_path, se
     its white noise: `kfbank msd` fits a wander on each of the 8 channels (its sd and time
     constant as made), names nothing where there is nothing and the hidden step alone
     where it is; the validation's innovations through the wander's filter are white."""
-    import json
-
-    from conftest import run_cli
     from independent_engine import sensor_sigma
 
     us, ys = stand_run(200.0, DT, seed=seed, effects=effects + [("wander", o, 0.9, 1.0) for o in OUTPUTS])
-    path = tmp_path / "wander.mcap"
-    write_mcap(path, us, ys, DT)
-    r = run_cli("msd", str(path), "--out", str(tmp_path / "out"), timeout=1200)
-    assert r.returncode == 0, r.stderr
-    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    rep = _msd_report(tmp_path, us, ys)
     cn = rep["selection"]["coloured_noise"]
     assert sorted(cn) == sorted(OUTPUTS), cn
     for o, c in cn.items():
         sd = sensor_sigma()[o]
         assert abs(c["sigma"] - sd) < 0.15 * sd and abs(c["time_constant_s"] - DT / -np.log(0.9)) < 0.05, (o, c)
     assert rep["validation"]["whiteness_p"] > 0.01, rep["validation"]
-    if want is None:
-        assert rep["effects"] == [], rep["effects"]
-        return
-    assert [(e["equation"], e["kind"]) for e in rep["effects"]] == [want[:2]], rep["effects"]
-    e = rep["effects"][0]
-    assert e["ci95"][0] <= want[2] <= e["ci95"][1] and abs(e["t_change"] - want[3]) < 0.5, e
-    g = rep["gap"][want[4]]
-    assert g["output_error_after"] < 0.5 * g["output_error_before"], rep["gap"]
+    if _named_alone(rep, want):
+        g = rep["gap"][want[4]]
+        assert g["output_error_after"] < 0.5 * g["output_error_before"], rep["gap"]
 
 
 # ENGINE.md's control-grade sensor noise (speeds 0.25 %, pressures 0.5 %, temperatures
