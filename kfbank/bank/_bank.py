@@ -29,7 +29,7 @@ from .._errors import ConfigError, NumericalError
 from .._linalg import chol, chol_logdet, chol_solve, logpdf_whitened, symmetrize, tri_inverse, whiten
 from ..models._discretize import check_dt, zoh
 from ..models._hypotheses import Hypothesis
-from ._kernels import CG_DONE, cg_predict, cg_step, cg_update, hold, inputs, next_band
+from ._kernels import CG_BAND, CG_DONE, cg_predict, cg_step, cg_update, hold, inputs, next_band
 
 __all__ = ["Bank", "BankConfig", "BankState", "GainTable", "StepOutput"]
 
@@ -450,21 +450,25 @@ class Bank:
             dx, dy = (None, None) if known is None else self._known(known)
             frow, flead = (-1, -1) if follow is None else (int(follow[0]), int(follow[1]))
             cfg = self.config
+            predicted = None  # (xp, yhat, band, changed) once the compiled step has them
             if g is not None and (mask is None or mask.all()):  # the common sample: one call
                 M, m = self.M, self.m
                 band = np.empty(M, np.int64) if self._scheduled else state.band
                 x, ll, nis, w, z = np.empty((M, self.n)), np.empty(M), np.empty(M), np.empty((M, m)), np.empty((M, m))
-                if cg_step(self._tb, self._scheduled, state.x, state.u, u, y, self.params, self.dt,
-                           self._mean_hold, state.band, cfg.band_width, cfg.hysteresis, frow, flead, dx, dy,
-                           g.idx, g.K, g.W, g.logdet, g.sd, band, x, ll, nis, w, z, mask is None) == CG_DONE:
+                done = cg_step(self._tb, self._scheduled, state.x, state.u, u, y, self.params, self.dt,
+                               self._mean_hold, state.band, cfg.band_width, cfg.hysteresis, frow, flead, dx, dy,
+                               g.idx, g.K, g.W, g.logdet, g.sd, band, x, ll, nis, w, z, mask is None)
+                if done == CG_DONE:
                     return BankState(x, state.P, band, u, g), StepOutput(ll, nis, z, w, g.logdet)
+                if done == CG_BAND:  # the prediction is made: x holds xp, w yhat
+                    predicted = (x, w, band, True)
         mask = np.isfinite(y) if mask is None else mask
         present = np.count_nonzero(mask)
         if self.config.mode == "ekf" or present == 0:
             return self._step_general(state, u, y, mask, known)
         full = present == self.m
         if self._tb is not None:  # a dropout, or a band changed: the prediction, then its bands' gains
-            xp, yhat, band, changed = cg_predict(
+            xp, yhat, band, changed = predicted or cg_predict(
                 self._tb, self._scheduled, state.x, state.u, u, self.params, self.dt, self._mean_hold,
                 state.band, cfg.band_width, cfg.hysteresis, frow, flead, dx, dy, self.m)
         else:  # through the model's Python interface: a handful of calls per sample

@@ -217,16 +217,19 @@ def cg_step(tb, scheduled, x, u_prev, u, y, p, dt, mean, band, width, hyst, frow
     """One constant-gain sample of every filter with all channels measured, in one call:
     ``_cg_predict_into`` (the next bands into nb), then the update with the gains given
     (those of the bands in force) into x_out, ll, nis, w, z. Returns CG_DONE; CG_BAND if a
-    band changed, CG_DROPOUT if check and a channel of y is not finite: then the outputs
-    are not written and the caller updates with the gains of the bands and channels there
-    are. (The outputs come in, not out: a returned array costs numba twice what the
-    caller's ``np.empty`` and its passing cost.)"""
+    band changed: then x_out holds the prediction xp and w the predicted outputs yhat, for
+    the caller's update with the new bands' gains; CG_DROPOUT if check and a channel of y
+    is not finite: then nothing is written and the caller predicts and updates with the
+    gains of the bands and channels there are. (The outputs come in, not out: a returned
+    array costs numba twice what the caller's ``np.empty`` and its passing cost.)"""
     M, m = x.shape[0], y.shape[0]
     if check and pattern_of(y)[1] != m:
         return CG_DROPOUT
     xp, yhat = np.empty_like(x), np.empty((M, m))
     if _cg_predict_into(tb, scheduled, x, u_prev, u, p, dt, mean, band, width, hyst, frow, flead, dx, dy,
                         np.empty((M, u.shape[0])), np.empty((M, u.shape[0])), xp, yhat, nb):
+        x_out[:] = xp
+        w[:] = yhat
         return CG_BAND
     _cg_update(xp, yhat, y, idx, K, W, logdet, sd, x_out, ll, nis, w, z)
     return CG_DONE

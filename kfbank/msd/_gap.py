@@ -1243,9 +1243,6 @@ def _colour_filter(wander, run) -> ColourFilter | None:
     return ColourFilter(wander, bidx, A, K, H, W, valid)
 
 
-WANDER_MAX = 8  # at most this many channels get a wander (``_fit_colour``): every output of the turbofan
-
-
 def _fit_colour(colour, run, w, fit):
     """The wander of innovations ``w`` (of ``run``, or of a run with the same bands) whose
     colour matters (``_material_colour`` of their ``colour``), or None. The most coloured
@@ -1263,8 +1260,8 @@ def _fit_colour(colour, run, w, fit):
             return wander
         chans.append(todo[0])
         wander = fit_wander(chans, bidx, A, K, H, W, w, valid, fit, init=wander)
-        if len(chans) == WANDER_MAX:
-            return wander
+        if len(chans) == w.shape[1]:
+            return wander  # every channel has its wander: nothing left to measure
         colour = _colour(w, fit, ColourFilter(wander, bidx, A, K, H, W, valid), w.shape[1])
 
 
