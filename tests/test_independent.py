@@ -529,6 +529,30 @@ def test_msd_on_an_independent_recording_whose_ps3_noise_wanders(tmp_path, seed,
         assert g["after"] < 0.8 * g["before"], rep["gap"]
 
 
+def test_the_colour_filter_whitens_a_slow_wander_of_a_spool_speed_reading_on_every_channel():
+    """The independent stand's N1 reading wanders, AR(0.995) three times its white noise
+    (a 3 s time constant). Through the colour filter that carries that wander, every
+    channel's innovations are white (no AR order by BIC). The filter's errors move by the
+    Jacobians with the schedule (``_Run.exact``): on the frozen-schedule ones that the gains
+    are designed on, a reading of N1 that wanders moves N2 and the temperatures otherwise,
+    and T5's innovations stayed coloured (a colour factor of 3.9), so the analysis named T5
+    steps (F 90 to 520 with this wander)."""
+    from independent_engine import sensor_sigma
+    from kfbank import Turbofan
+    from kfbank.msd import _gap
+    from kfbank.msd._colour import Wander
+
+    phi, sd = 0.995, 3.0 * sensor_sigma()["N1"]
+    us, ys = stand_run(200.0, DT, seed=93, effects=[("wander", "N1", phi, 3.0)])
+    model, t = Turbofan(), np.arange(len(us)) * DT
+    run = _gap._run_filter(model, t, us.reshape(-1, 1), ys, DT)
+    fit, _ = _gap._segments(run[9], int(0.7 * len(t)), 200)
+    plain = _gap._colour(run[7], fit, None, ys.shape[1])
+    assert len(plain[0]) > 0 and len(plain[6]) > 0, plain  # N1 and, through the filter, T5 coloured
+    cf = _gap._colour_filter(Wander((0,), (phi,), (sd ** 2 * (1 - phi ** 2),)), run)
+    assert [len(a) for a in _gap._colour(run[7], fit, cf, ys.shape[1])] == [0] * ys.shape[1]
+
+
 def _named_alone(rep, want) -> bool:
     """Nothing named if want is None (then False), else that (equation, kind) alone, the
     truth (want[2]) in its interval and its change time within 0.5 s of want[3] (True)."""
