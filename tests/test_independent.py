@@ -553,6 +553,30 @@ def test_the_colour_filter_whitens_a_slow_wander_of_a_spool_speed_reading_on_eve
     assert [len(a) for a in _gap._colour(run[7], fit, cf, ys.shape[1])] == [0] * ys.shape[1]
 
 
+@pytest.mark.parametrize("seed, effects, phi, ratio, want", [
+    # on the frozen-schedule matrices (before session 39): two LPT efficiency steps, two Fn
+    # scale steps and a constant in d(N1)/dt here ...
+    (93, [], 0.995, 3.0, None),
+    (98, [("step", 0, 40.0, 83.7)], 0.99, 2.0, ("d(N1)/dt", "step", 40.0, 83.7, "N1")),
+])
+def test_msd_on_an_independent_recording_whose_n1_reading_wanders_slowly(tmp_path, seed, effects, phi, ratio,
+                                                                          want):
+    """The independent stand's N1 reading wanders slowly (AR(phi), a time constant of 1.5
+    to 3 s, ``ratio`` times its white noise). `kfbank msd` fits that wander, names nothing
+    where there is nothing and the hidden N1 step alone where it is."""
+    from independent_engine import sensor_sigma
+
+    us, ys = stand_run(200.0, DT, seed=seed, effects=effects + [("wander", "N1", phi, ratio)])
+    rep = _msd_report(tmp_path, us, ys)
+    cn = rep["selection"]["coloured_noise"]
+    assert list(cn) == ["N1"], cn
+    sd = ratio * sensor_sigma()["N1"]
+    assert abs(cn["N1"]["sigma"] - sd) < 0.25 * sd, cn
+    if _named_alone(rep, want):
+        g = rep["gap"][want[4]]
+        assert g["after"] < 0.8 * g["before"], rep["gap"]
+
+
 def _named_alone(rep, want) -> bool:
     """Nothing named if want is None (then False), else that (equation, kind) alone, the
     truth (want[2]) in its interval and its change time within 0.5 s of want[3] (True)."""

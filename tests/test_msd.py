@@ -212,6 +212,46 @@ def test_found_terms_are_entered_as_the_model_would_have_them():
     assert float((w[late] ** 2).sum()) < 1.0
 
 
+def test_the_filters_matrices_move_a_spool_steps_effect_on_the_innovations_as_the_filter_does():
+    """Noise-free, a dwell at 1.5 lbm/s: a step of 40 rpm/s in d(N1)/dt from 60 s changes
+    the nominal filter's innovations as the signature recursion through the run's matrices
+    says (e <- A (e - K r) + G g, r = H e; method.md), within a tenth on every channel it
+    moves by more than 5 % of the most moved one's change. The matrices are the model's
+    Jacobians with the schedule; on the frozen-schedule ones the gains are designed on,
+    N2, Ps3, T5 and Fn were 0.4 to 1.2 off, N1 0.12 (the step moves N1, and the schedule
+    with it). (Along the transients of the
+    hidden-power-extraction run, far from the bands' schedule points, these still leave
+    0.25 to 0.5 on N2, T3 and Fn, the frozen ones 0.3 to 1.9: scratch, session 39.)"""
+    from kfbank.msd import _gap
+    from kfbank.sim import FUEL_VALVE, simulate
+
+    model, dt = Turbofan(), 0.015
+    k = np.arange(int(90 / dt))
+    cmd = (1.5 * (1 + 0.01 * np.sign(np.sin(2 * np.pi * 0.7 * k * dt))))[:, None]
+    runs = [simulate(model, cmd, dt, actuator=FUEL_VALVE, seed=1, noise=False, terms=terms,
+                     x0=model.equilibrium(1.5)) for terms in ((), (Term("d(N1)/dt", "step", 40.0, 60.0),))]
+    t = runs[0].t
+    r0 = _gap._run_filter(model, t, runs[0].u[0], runs[0].y[0], dt)
+    r1 = _gap._run_filter(model, t, runs[1].u[0], runs[1].y[0], dt)
+    d = r1[7] - r0[7]
+    _, bidx, A, G, H, K, W = r1[:7]
+    k0 = int(np.ceil(60.0 / dt - 1e-9))
+    e, sig = np.zeros(A.shape[1]), np.zeros_like(d)
+    g = np.zeros(A.shape[1])
+    g[0] = 40.0
+    for k in range(k0, len(t)):
+        i = bidx[k]
+        r = H[i] @ e
+        sig[k] = W[i] @ r
+        e = A[i] @ (e - K[i] @ r) + G[i] @ g
+    seen = slice(k0, len(t))
+    size = np.abs(d[seen]).sum(0)
+    moved = size > 0.05 * size.max()
+    assert moved.sum() >= 5, size
+    err = np.abs(d[seen] - sig[seen]).sum(0) / size
+    assert np.all(err[moved] < 0.1), err
+
+
 def test_the_change_scan_puts_knots_at_the_innovations_changes_and_few_elsewhere():
     """msd's data knots (``_change_knots``): white unit innovations, 200 s at 67 Hz, 8
     channels. On 40 seeds of noise alone, 4 knots in all (the level is pointwise, 1e-4:

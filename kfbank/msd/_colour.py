@@ -61,8 +61,7 @@ class Wander:
 
 class ColourFilter:
     """The second filter of the module docstring for one run of the nominal filter: its
-    bands' matrices (``band`` (N,) into A, K, H, W: ``_gap._run_filter``'s K, W and the
-    errors' A, H, ``_Run.exact``) and
+    bands' matrices (``band`` (N,) into A, K, H, W as ``_gap._run_filter`` gives them) and
     ``valid`` (N,), the samples whose innovations exist (at the others the filter
     predicts only and its output is zero)."""
 

@@ -149,7 +149,6 @@ class _NominalFilter:
         self.bank = Bank(model, (Hypothesis("nominal", "nominal"),), dt)
         self._table = None
         self.bands: dict[int, tuple] = {}  # band -> (A, G, H, K, W)
-        self._exact: dict[int, tuple] = {}  # band -> (A, H): ``exact``
 
     def table(self):
         """``_fastfilter``'s gain table over the model's operating range (filled on first use)."""
@@ -158,45 +157,36 @@ class _NominalFilter:
         return self._table
 
     def band(self, b: int) -> tuple:
-        """(A, G, H, K, W) of band b: the transition, the state-noise ZOH, the output map,
-        the gain and the whitening of the innovations."""
-        if b not in self.bands:
-            bank, model, m, n = self.bank, self.model, self.bank.m, len(self.model.states)
-            Ad, _, Hb, _, _, _ = bank._linearization(b)
-            gains = bank._gains_for(np.array([b]), np.ones(m, bool))
-            x0, u0 = model.schedule_point((b + 0.5) * bank.config.band_width)
-            Fx, _, _, _ = model.jacobians(x0[None], u0[None], bank.params)
-            self.bands[b] = (Ad[0], zoh(Fx[0], np.eye(n), bank.dt)[1], Hb[0], gains.K[0], gains.W[0])
-        return self.bands[b]
-
-    def exact(self, b: int) -> tuple:
-        """(A, H) of band b as the filter's errors move: the Jacobians of one prediction
-        step and of the output map at the band's schedule point, schedule included (central
-        differences). The gains are designed on the frozen-schedule linearization (ENGINE.md),
+        """(A, G, H, K, W) of band b: the transition, the state-noise ZOH and the output map
+        as the filter's errors move (the Jacobians of the model's dynamics and output map at
+        the band's schedule point, central differences), the gain and the whitening of the
+        innovations. The gains are designed on the frozen-schedule linearization (ENGINE.md),
         which leaves out how A(sigma) and the trims move with N1; the nonlinear filter's
         errors do not. A reading of N1 held 8 rpm off for one sample: the frozen matrices
         predicted the next 400 samples' change of the N2 innovations with an error 0.70 to
         0.78 of that change, of T5's 0.99 to 1.08 (the wrong sign); these, 0.05 to 0.06 and
-        0.01 to 0.04 (three samples of an independent stand's recording). The signatures
-        keep the frozen matrices (the terms found on them are the tests' and benchmarks')."""
-        if b not in self._exact:
-            model, bank = self.model, self.bank
+        0.01 to 0.04 (three samples of an independent stand's recording). A step of
+        40 rpm/s in d(N1)/dt, the next 22.5 s: errors of 0.62 on N2, 0.74 on T5, 0.41 on Fn
+        against 0.06, 0.03 and 0.01."""
+        if b not in self.bands:
+            bank, model, m, n = self.bank, self.model, self.bank.m, len(self.model.states)
+            gains = bank._gains_for(np.array([b]), np.ones(m, bool))
             x0, u0 = model.schedule_point((b + 0.5) * bank.config.band_width)
-            x0, u0, p = x0[None].astype(float), u0[None].astype(float), bank.params[:1]
-            n = x0.shape[1]
-            A, H = np.empty((n, n)), np.empty((bank.m, n))
+            x0, u0, p = np.asarray(x0, float)[None], np.asarray(u0, float)[None], bank.params[:1]
+            F, H = np.empty((n, n)), np.empty((m, n))
             for c in range(n):
-                d = EXACT_STEP * max(1.0, abs(float(x0[0, c])))
+                d = JACOBIAN_STEP * max(1.0, abs(float(x0[0, c])))
                 xp, xm = x0.copy(), x0.copy()
                 xp[0, c] += d
                 xm[0, c] -= d
-                A[:, c] = (model.predict(xp, u0, p, bank.dt) - model.predict(xm, u0, p, bank.dt))[0] / (2 * d)
+                F[:, c] = (model.f(xp, u0, p) - model.f(xm, u0, p))[0] / (2 * d)
                 H[:, c] = (model.h(xp, u0, p) - model.h(xm, u0, p))[0] / (2 * d)
-            self._exact[b] = (A, H)
-        return self._exact[b]
+            A, G = zoh(F, np.eye(n), bank.dt)
+            self.bands[b] = (A, G, H, gains.K[0], gains.W[0])
+        return self.bands[b]
 
 
-EXACT_STEP = 1e-4  # relative step of ``_NominalFilter.exact``'s central differences
+JACOBIAN_STEP = 1e-4  # relative step of ``_NominalFilter.band``'s central differences
 
 
 FILTER_CACHE = 4  # models whose nominal filters ``_nominal_filter`` keeps (the latest used)
@@ -253,19 +243,7 @@ def _run_filter(model, t, u, y, dt, known=None, *, compiled: bool | None = None)
     for b, i in index.items():
         A[i], G[i], H[i], K[i], W[i] = nf.band(b)
     bidx = np.array([index[b] for b in band.tolist()], np.int64)
-    run = _Run((bank, bidx, A, G, H, K, W, w, xs, valid))
-    exact = [nf.exact(b) for b in bands]
-    run.exact = (np.array([a for a, _ in exact]), np.array([h for _, h in exact]))
-    return run
-
-
-class _Run(tuple):
-    """``_run_filter``'s (bank, bidx, A, G, H, K, W, w, xs, valid): the filter's bands of
-    each sample (bidx into the per-band A, G, H, K, W), its whitened innovations w, states
-    xs and the samples with innovations; and ``exact``, each band's (A, H) as the errors
-    move (``_NominalFilter.exact``), which the colour filter propagates a wander by."""
-
-    exact: tuple
+    return bank, bidx, A, G, H, K, W, w, xs, valid
 
 
 def _sensor_tau(model, o):
@@ -1281,8 +1259,7 @@ def _colour_filter(wander, run) -> ColourFilter | None:
     """The ``ColourFilter`` of ``wander`` (None: none) on a ``_run_filter`` run."""
     if wander is None:
         return None
-    _, bidx, _, _, _, K, W, _, _, valid = run
-    A, H = run.exact  # the wander moves the filter's errors as they move (``_NominalFilter.exact``)
+    _, bidx, A, _, H, K, W, _, _, valid = run
     return ColourFilter(wander, bidx, A, K, H, W, valid)
 
 
@@ -1295,8 +1272,7 @@ def _fit_colour(colour, run, w, fit):
     wander colours the other channels through the filter's states: on an independent
     stand whose Ps3 wandered, N2's innovations had an AR(5) summing to 0.63, white once
     Ps3's wander was a state."""
-    _, bidx, _, _, _, K, W, _, _, valid = run
-    A, H = run.exact  # the wander moves the filter's errors as they move (``_NominalFilter.exact``)
+    _, bidx, A, _, H, K, W, _, _, valid = run
     chans, wander = [], None
     while True:
         todo = [j for j in _material_colour(colour) if j not in chans]
@@ -1649,7 +1625,7 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
         colour = _colour(w_after, fit, None, m)
         left = _fit_colour(colour, run, w_after, fit) if _material_colour(colour) else None
     else:  # the wander again, on what the found terms leave (some of its colour may have been theirs)
-        left = fit_wander(wander.channels, bidx, run.exact[0], K, run.exact[1], W, w_after, valid, fit, init=wander)
+        left = fit_wander(wander.channels, bidx, A, K, H, W, w_after, valid, fit, init=wander)
     largest = None
     singles = _suspects([e for e in effects if e.kind != "poly"])
     if singles:
