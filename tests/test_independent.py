@@ -533,10 +533,10 @@ def test_the_colour_filter_whitens_a_slow_wander_of_a_spool_speed_reading_on_eve
     """The independent stand's N1 reading wanders, AR(0.995) three times its white noise
     (a 3 s time constant). Through the colour filter that carries that wander, every
     channel's innovations are white (no AR order by BIC). The filter's errors move by the
-    Jacobians with the schedule (``_Run.exact``): on the frozen-schedule ones that the gains
-    are designed on, a reading of N1 that wanders moves N2 and the temperatures otherwise,
-    and T5's innovations stayed coloured (a colour factor of 3.9), so the analysis named T5
-    steps (F 90 to 520 with this wander)."""
+    Jacobians with the schedule (``_NominalFilter.band``): on the frozen-schedule ones that
+    the gains are designed on, a reading of N1 that wanders moves N2 and the temperatures
+    otherwise, and T5's innovations stayed coloured (a colour factor of 3.9); the analysis
+    by GLS through this wander named six T5 steps there (F 91 to 517)."""
     from independent_engine import sensor_sigma
     from kfbank import Turbofan
     from kfbank.msd import _gap
@@ -557,6 +557,7 @@ def test_the_colour_filter_whitens_a_slow_wander_of_a_spool_speed_reading_on_eve
     # on the frozen-schedule matrices (before session 39): two LPT efficiency steps, two Fn
     # scale steps and a constant in d(N1)/dt here ...
     (93, [], 0.995, 3.0, None),
+    # ... and beside the step, found at 83.35 s, a T5 wander
     (98, [("step", 0, 40.0, 83.7)], 0.99, 2.0, ("d(N1)/dt", "step", 40.0, 83.7, "N1")),
 ])
 def test_msd_on_an_independent_recording_whose_n1_reading_wanders_slowly(tmp_path, seed, effects, phi, ratio,
