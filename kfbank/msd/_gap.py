@@ -172,15 +172,17 @@ class _NominalFilter:
             bank, model, m, n = self.bank, self.model, self.bank.m, len(self.model.states)
             gains = bank._gains_for(np.array([b]), np.ones(m, bool))
             x0, u0 = model.schedule_point((b + 0.5) * bank.config.band_width)
-            x0, u0, p = np.asarray(x0, float)[None], np.asarray(u0, float)[None], bank.params[:1]
-            F, H = np.empty((n, n)), np.empty((m, n))
-            for c in range(n):
-                d = JACOBIAN_STEP * max(1.0, abs(float(x0[0, c])))
-                xp, xm = x0.copy(), x0.copy()
-                xp[0, c] += d
-                xm[0, c] -= d
-                F[:, c] = (model.f(xp, u0, p) - model.f(xm, u0, p))[0] / (2 * d)
-                H[:, c] = (model.h(xp, u0, p) - model.h(xm, u0, p))[0] / (2 * d)
+            x0 = np.asarray(x0, float)
+            d = JACOBIAN_STEP * np.maximum(1.0, np.abs(x0))
+            # all 2n displaced points in one call: rows c (x0 + d_c e_c) and n + c (x0 - d_c e_c)
+            xs = np.tile(x0, (2 * n, 1))
+            xs[np.arange(n), np.arange(n)] += d
+            xs[n + np.arange(n), np.arange(n)] -= d
+            us = np.tile(np.asarray(u0, float), (2 * n, 1))
+            p = np.repeat(bank.params[:1], 2 * n, axis=0)
+            fx, hx = model.f(xs, us, p), model.h(xs, us, p)
+            F = ((fx[:n] - fx[n:]) / (2 * d[:, None])).T
+            H = ((hx[:n] - hx[n:]) / (2 * d[:, None])).T
             A, G = zoh(F, np.eye(n), bank.dt)
             self.bands[b] = (A, G, H, gains.K[0], gains.W[0])
         return self.bands[b]
