@@ -1457,3 +1457,35 @@ def test_a_change_time_on_a_rough_profile_is_its_least_with_the_profile_interval
     half = math.sqrt(3.84 * 2.0 * (5000.0 / 5000))
     lo, hi = c.tau_profile
     assert 120.3 - half - 0.5 <= lo < 120.3 - half and 120.3 + half < hi <= 120.3 + half + 0.5, (lo, hi)
+
+
+def test_a_ramps_slope_interval_takes_in_how_it_trades_against_the_start():
+    """``_refine_tau`` with ``profile`` (the coefficient refitted at each change time):
+    where slope and start trade (the best slope rising k per second of the start), the
+    coefficient's profile interval is the projection of the joint 95 % region, +-
+    sqrt(L (v + k^2 / a)) for a sum of squares r0 + a (tau - t0)^2 + (b - b0 - k (tau -
+    t0))^2 / v (L = 3.84 s2), wider than the interval at the best time alone, +- sqrt(L v);
+    ``_describe`` reports the hull of that and the normal interval."""
+    from kfbank.msd._gap import RAMP, _Cand, _describe, _refine_tau
+
+    r0, a, v, k, t0, b0, dof = 5000.0, 2.0, 4e-4, 0.05, 80.3, 1.8, 5000
+    c = _Cand("d(N2)/dt", "ramp", RAMP, np.zeros(5), np.zeros(8), tau=78.0, unit="rpm/s^2")
+
+    def profile():
+        return r0 + a * (c.tau - t0) ** 2, b0 + k * (c.tau - t0), v
+
+    _refine_tau(c, lambda: profile()[0], 10.0, dof=dof, step_s=0.03, profile=profile)
+    assert c.tau == pytest.approx(t0, abs=2e-3)
+    level = 3.84 * r0 / dof  # the level above the least
+    joint, alone = math.sqrt(level * (v + k * k / a)), math.sqrt(level * v)
+    lo, hi = c.coef_profile
+    assert joint > 1.5 * alone  # the trade matters here
+    assert lo == pytest.approx(-joint, rel=0.01) and hi == pytest.approx(joint, rel=0.01), (lo, hi, joint)
+    e = _describe(c, b0, math.sqrt(v), 100.0)  # the normal interval narrower: the profile's
+    assert e.ci95 == pytest.approx((b0 + lo, b0 + hi))
+    e = _describe(c, b0, 0.1, 100.0)  # wider: the normal one
+    assert e.ci95 == pytest.approx((b0 - 0.196, b0 + 0.196))
+    # no trade (k = 0): the interval at the best time
+    k = 0.0
+    _refine_tau(c, lambda: profile()[0], 10.0, dof=dof, step_s=0.03, profile=profile)
+    assert c.coef_profile == pytest.approx((-alone, alone), rel=1e-6)

@@ -127,6 +127,7 @@ class _Cand:
     tau_model: float = 0.0  # lag: the model's sensor time constant (s)
     tau_se: float | None = None  # a change time's standard error from the fit through the filter (``_exact_fit``)
     tau_profile: tuple | None = None  # a change time's profile interval (``_refine_tau``)
+    coef_profile: tuple | None = None  # the coefficient's profile interval less its value (``_refine_tau``)
     norm: dict = field(default_factory=dict)  # poly: variable -> (centre, half-range, unit)
     spline: tuple = ()  # spline: (variable, its five knots)
     values: dict = field(default_factory=dict, repr=False)  # spline: the variables on the latest filter run
@@ -592,8 +593,22 @@ def _leading(cs, coefs, fs, free) -> int | None:
     return min(lead, key=lambda i: fs[i]) if lead else None
 
 
+def _coef_interval(c: _Cand, coef: float, se: float) -> tuple[float, float]:
+    """The coefficient's 95 % interval: coef +- 1.96 se, and for a term with a change time
+    the hull of that with its profile interval over the change time (``c.coef_profile``,
+    about coef). A ramp's slope trades against its start: an N2 ramp of 1.85 rpm/s^2 from
+    81.74 s (independent stand) was fitted from 79.92 s, 77.65 .. 82.15, its slope 1.768
+    (1.704 .. 1.832) from the curvature alone, 1.701 .. 1.838 with the profile (the truth
+    still outside: refitted at any start in that interval, 81.74 s among them, the slope
+    stays short of it)."""
+    lo, hi = coef - 1.96 * se, coef + 1.96 * se
+    if c.shape in TIMED and c.coef_profile is not None:
+        lo, hi = min(lo, coef + min(c.coef_profile)), max(hi, coef + max(c.coef_profile))
+    return lo, hi
+
+
 def _describe(c: _Cand, coef: float, se: float, f: float) -> Effect:
-    ci = (coef - 1.96 * se, coef + 1.96 * se)
+    ci = _coef_interval(c, coef, se)
     if c.kind in ("step", "ramp"):
         term = f"{c.kind}(t-{c.tau:.2f})"
         if c.equation.startswith("d("):
@@ -1718,12 +1733,14 @@ def _retime(model, known, library, t, u, y, dt, fit, sigs, grid_s, wander) -> bo
         args = (t, dt, bidx, A, G, H, K, W, _colour_filter(wander, run))
         order = [o for o, _ in others] + [c]
 
-        def rss():
+        def solve():  # (sum of squares, c's coefficient, its variance / s2) with c at its current time
             X2, Xw2, ww2, _ = signatures(*args, *_pack(order), sigs, w, fit)
-            return ww2 - float(np.linalg.solve(X2, Xw2) @ Xw2)
+            b = np.linalg.solve(X2, Xw2)
+            return ww2 - float(b @ Xw2), float(b[-1]), float(np.linalg.inv(X2)[-1, -1])
         before = c.tau
         dof = int(np.count_nonzero(fit)) * w.shape[1] - len(order)
-        _refine_tau(c, rss, grid_s, sigs, _tau_max(t, fit), dof=dof, step_s=2.0 * dt)
+        _refine_tau(c, lambda: solve()[0], grid_s, sigs, _tau_max(t, fit), dof=dof, step_s=2.0 * dt,
+                    profile=solve)
         if abs(c.tau - before) < RETIME_MOVE_S:
             c.tau = before  # its profile interval the settled set's
         else:
@@ -2004,7 +2021,7 @@ TAU_PROFILE_FINE_S = 1.0  # ... in steps of step_s this far from the least, then
 
 
 def _refine_tau(c: _Cand, rss, grid_s: float, sigs=None, t_max: float = math.inf, *,
-                dof: int | None = None, step_s: float = 0.03) -> None:
+                dof: int | None = None, step_s: float = 0.03, profile=None) -> None:
     """The change time of a step, ramp or timed scale candidate refined continuously: ``c.tau`` set to
     the minimizer of ``rss()`` (the sum of squares with c at its current tau) within
     +-grid_s of the coarse knot and at most ``t_max``: a scan of the window in ``TAU_SCAN``
@@ -2019,6 +2036,12 @@ def _refine_tau(c: _Cand, rss, grid_s: float, sigs=None, t_max: float = math.inf
     walked out from it in steps of ``step_s`` to ``TAU_PROFILE_FINE_S``, then on the coarse
     scan's points, until ``TAU_PROFILE_BEYOND_S`` (or a coarse step, where wider) past the
     last such time; each end is the first time walked past that one (or the window's end).
+    With ``profile`` too (at c's current tau: the sum of squares, c's coefficient refitted,
+    its variance over s2), ``c.coef_profile``: the coefficient's profile interval less its
+    value at the minimum, the union over ``COEF_PROFILE_POINTS`` times across the change
+    time's interval of the coefficients within the same level there (coef +-
+    sqrt((level - rss) var)). Where the change time is loose, so is a coefficient that
+    trades against it, as a ramp's slope does against its start.
     Other shapes: unchanged."""
     if c.kind == "spline":
         _refine_knots(c, rss, sigs)
@@ -2076,7 +2099,31 @@ def _refine_tau(c: _Cand, rss, grid_s: float, sigs=None, t_max: float = math.inf
                 nxt = bound
             ends.append(float(min(max(nxt, lo), hi)))
         c.tau_profile = (ends[0], ends[1])
+        if profile is not None:
+            c.coef_profile = _coef_profile(c, profile, best, ends, level)
     c.tau = best
+
+
+COEF_PROFILE_POINTS = 41  # change times across the profile interval where ``_coef_profile`` refits
+
+
+def _coef_profile(c: _Cand, profile, best: float, ends, level: float) -> tuple | None:
+    """(lo, hi) about the coefficient at ``best``: over change times across ``ends`` (and
+    ``best``) whose sum of squares is under ``level``, the least and the greatest
+    coefficient whose sum of squares there is under it too, or None where a refit fails."""
+    try:
+        c.tau = best
+        _, at, _ = profile()
+        lo = hi = at
+        for tau in np.append(np.linspace(ends[0], ends[1], COEF_PROFILE_POINTS), best):
+            c.tau = float(tau)
+            r, b, v = profile()
+            if r <= level and v >= 0.0:
+                half = math.sqrt((level - r) * v)
+                lo, hi = min(lo, b - half), max(hi, b + half)
+    except np.linalg.LinAlgError:  # no signature at a time (before the data, say)
+        return None
+    return (lo - at, hi - at) if math.isfinite(lo) and math.isfinite(hi) else None
 
 
 def _look_alikes(known, library, args, sigs, w, fit, grid_s, states=()):
