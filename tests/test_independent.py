@@ -234,6 +234,9 @@ def test_a_spool_step_outside_the_bank_is_declared_once_as_unexplained(tmp_path,
     # alone an N1 spline, a step from 30.12 s and a Wf term (msd _change_knots)
     ([("step", 1, -80.0, 54.22)], 9001, ("d(N2)/dt", "step", -80.0, 54.22)),
     ([("health_ramp", "hpc_eta", -0.02, 63.7)], 2, ("health:hpc_eta", "ramp", -0.02, 63.7)),
+    # from idle, 5 s before a slam: named a ramp from 72.27 s with an HPT flow step of
+    # -0.134 % at 70.07 s beside it (msd _drop_retimed)
+    ([("health_ramp", "hpt_flow", -0.0285, 67.43)], 420102, ("health:hpt_flow", "ramp", -0.0285, 67.43)),
     ([("lag", "T3", 1.0)], 2, ("T3", "lag", 0.3, None)),  # the model's sensor: 0.7 s
     ([("drift", "Fn", 1.3, 58.4)], 3, ("Fn", "ramp", 1.3, 58.4)),  # a thrust load cell drifting
     ([("lag", "Ps3", 0.2)], 3, ("Ps3", "lag", 0.2, None)),  # a pressure line: no lag in the model
@@ -249,7 +252,7 @@ def test_a_spool_step_outside_the_bank_is_declared_once_as_unexplained(tmp_path,
      ("d(N1)/dt", "poly", 0.06, None, "N1*Wf")),
     # a heavier fan rotor: the N1 spool's time constants 15 % longer than ENGINE.md's
     ([("inertia", 0, 0.15)], 8, ("d(N1)/dt", "lag", 0.15, None, "lag(N1)")),
-], ids=["N1-step", "N2-step-as-fuel-rises", "hpc-eta-ramp", "T3-lag", "Fn-drift", "Ps3-lag", "Ps3-short-lag",
+], ids=["N1-step", "N2-step-as-fuel-rises", "hpc-eta-ramp", "hpt-flow-ramp-from-idle", "T3-lag", "Fn-drift", "Ps3-lag", "Ps3-short-lag",
         "Wf-lag", "N2-scale", "N1xWf", "N1-inertia"])
 def test_msd_names_an_effect_hidden_in_an_independent_recording(tmp_path, effects, seed, want):
     """`kfbank msd` on an independent stand's recording (its own integrator, valve, noise

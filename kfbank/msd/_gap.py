@@ -1476,6 +1476,7 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
     # own-state prior, the exchange, polish steps left)
     refused: set = set()
     retimed: set = set()  # the sets of found terms whose change times were refined together
+    moved_back: list = []  # (candidate, change time) to restore if the trial on hand is refused
     states = tuple(c.name for c in model.states)
 
     def prior(kn):  # the own-state prior's cost of the found polynomials (OWN_STATE_PRIOR)
@@ -1499,6 +1500,7 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
             prev_known, prev_score, key, tries = trial
             if ww2 + f_crit * len(cs) + prior(known) < prev_score:
                 trial = None
+                moved_back = []
             elif tries > 0:  # its coefficients once more first (they were linearized)
                 trial = (prev_known, prev_score, key, tries - 1)
                 known = [(c, float(coefs[i])) for i, c in enumerate(cs)]
@@ -1507,6 +1509,9 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
                 trial = None
                 refused.add(key)
                 known = prev_known
+                for c, tau in moved_back:  # a change time a refused trial moved
+                    c.tau = tau
+                moved_back = []
                 continue
         if polish > 0 and np.max(np.abs(corr) / np.sqrt(np.diag(cov))) > POLISH_TOL:
             polish -= 1
@@ -1541,6 +1546,15 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
                 if _retime(model, known, library, t, u, y, dt, fit, sigs, grid_s, wander):
                     polish = max(polish, 2)
                 continue  # the filter run again with all of them (their signals refreshed on it)
+            if swap_budget > 0:  # a change that only patches another's change time: its drop, on trial
+                dr = _drop_retimed(model, known, library, t, u, y, dt, fit, sigs, grid_s, wander, f_crit, refused)
+                if dr is not None:
+                    swap_budget -= 1
+                    trial = (known, _rss(w, fit, cf) + f_crit * len(known) + prior(known), dr[1], 1)
+                    moved_back = [dr[2]]
+                    known = dr[0]
+                    polish = max(polish, 2)
+                    continue
             coefs, cov, w = _exact_fit(model, cs, np.array([th for _, th in known]), t, u, y, dt, fit, w,
                                        np.sqrt(np.diag(cov)), sigs=sigs, cf=cf)
             exact_done = True
@@ -1746,6 +1760,67 @@ def _retime(model, known, library, t, u, y, dt, fit, sigs, grid_s, wander) -> bo
         else:
             moved = True
     return moved
+
+
+def _drop_retimed(model, known, library, t, u, y, dt, fit, sigs, grid_s, wander, f_crit, refused):
+    """A found change that only patches another's change time: for each found step, ramp
+    or timed scale i and each other one j within ``grid_s`` of it, j's change time refined
+    (``_refine_tau``, +-grid_s) without i, as ``_retime`` does it with i (the filter run with
+    the terms but j entered, j's signature beside their corrections). Where the sum of
+    squares rises by less than ``f_crit`` s2 without i, i adds less than a term must, once
+    j's time may move too: the F tests of the rounds and the final drops hold the change
+    times where they were found. An independent stand's HPT flow capacity degrading at
+    -0.0285 %/s from 67.43 s, at idle until a slam at 72.7 s: the ramp was found from
+    72.27 s and a step of -0.134 % at 70.07 s beside it (F 71); through the filter, the
+    ramp alone from 67.47 s fits within 8.5 of the pair. Returns (the found terms without
+    i, j at its new time, the others' coefficients corrected; the key for ``refused``;
+    j's time before) for the least such rise, or None."""
+    cs = [c for c, _ in known]
+    if len(cs) < 2:
+        return None
+    best = None
+    for i, ci in enumerate(cs):
+        if ci.shape not in TIMED:
+            continue
+        for j, cj in enumerate(cs):
+            key = ("drop", id(ci), id(cj))
+            if j == i or cj.shape not in TIMED or abs(cj.tau - ci.tau) > grid_s or key in refused:
+                continue
+            before = cj.tau
+            rises = []
+            for keep_i in (True, False):
+                others = [kc for k, kc in enumerate(known) if k != j and (keep_i or k != i)]
+                run = _run_filter(model, t, u, y, dt, _Known(model, others, t, dt, y) if others else None)
+                _, bidx, A, G, H, K, W, w, xs, _ = run
+                _refresh_signals(model, library, sigs, xs, u, dt, others)
+                args = (t, dt, bidx, A, G, H, K, W, _colour_filter(wander, run))
+                order = [o for o, _ in others] + [cj]
+
+                def solve():
+                    X2, Xw2, ww2, _ = signatures(*args, *_pack(order), sigs, w, fit)
+                    b = np.linalg.solve(X2, Xw2)
+                    return ww2 - float(b @ Xw2), b
+                if keep_i:
+                    cj.tau = before
+                    rss_all, _ = solve()
+                    dof = int(np.count_nonzero(fit)) * w.shape[1] - len(order)
+                    rises.append(rss_all)
+                else:
+                    _refine_tau(cj, lambda: solve()[0], grid_s, sigs, _tau_max(t, fit), step_s=2.0 * dt)
+                    rss_red, b = solve()
+                    rises.append(rss_red)
+            tau_new = cj.tau
+            cj.tau = before
+            rise = (rises[1] - rises[0]) / (rises[0] / max(dof, 1))
+            if rise < f_crit and (best is None or rise < best[0]):
+                rest = [kc for k, kc in enumerate(known) if k not in (i, j)]
+                new_known = [(c, th + float(b[k])) for k, (c, th) in enumerate(rest)] + [(cj, float(b[-1]))]
+                best = (rise, new_known, key, cj, tau_new, before)
+    if best is None:
+        return None
+    _, new_known, key, cj, tau_new, before = best
+    cj.tau = tau_new
+    return new_known, key, (cj, before)
 
 
 def _fd_steps(theta, se) -> np.ndarray:
