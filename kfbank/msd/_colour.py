@@ -221,11 +221,14 @@ def fit_wander(channels, band, A, K, H, W, w, valid, rows, init: Wander | None =
     # L-BFGS-B on finite differences: on all 8 channels of an independent stand whose
     # every sensor wandered, 306 likelihoods and 7 s to a minimum 11.5 below the one
     # Nelder-Mead stopped at after 107 s
-    res = minimize(nll, x0, method="L-BFGS-B")
-    if not np.isfinite(res.fun):  # a step into a Riccati equation without a solution
-        # the simplex spans a unit in each (logit phi, log q): Nelder-Mead's default, 5 %
-        # of each start value, is no step at all in a log q of 0
-        simplex = np.vstack([x0, x0 + np.eye(2 * nc)])
-        res = minimize(nll, x0, method="Nelder-Mead",
-                       options=dict(initial_simplex=simplex, xatol=1e-3, fatol=0.01, maxiter=400 * nc))
+    # a trial step far out (exp overflowing, a likelihood of inf, its finite difference nan)
+    # is one the minimizers step back from, not news for the user's terminal
+    with np.errstate(over="ignore", invalid="ignore"):
+        res = minimize(nll, x0, method="L-BFGS-B")
+        if not np.isfinite(res.fun):  # a step into a Riccati equation without a solution
+            # the simplex spans a unit in each (logit phi, log q): Nelder-Mead's default, 5 %
+            # of each start value, is no step at all in a log q of 0
+            simplex = np.vstack([x0, x0 + np.eye(2 * nc)])
+            res = minimize(nll, x0, method="Nelder-Mead",
+                           options=dict(initial_simplex=simplex, xatol=1e-3, fatol=0.01, maxiter=400 * nc))
     return unpack(res.x)
