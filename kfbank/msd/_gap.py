@@ -1555,6 +1555,8 @@ def _analyze(model, t, u, y, *, dt, grid_s, alpha, criterion, fit_fraction, max_
                     known = dr[0]
                     polish = max(polish, 2)
                     continue
+                # its filter runs refreshed the signals on their states: back to this run's
+                _refresh_signals(model, library, sigs, xs, u, dt, known)
             coefs, cov, w = _exact_fit(model, cs, np.array([th for _, th in known]), t, u, y, dt, fit, w,
                                        np.sqrt(np.diag(cov)), sigs=sigs, cf=cf)
             exact_done = True
@@ -1774,7 +1776,8 @@ def _drop_retimed(model, known, library, t, u, y, dt, fit, sigs, grid_s, wander,
     72.27 s and a step of -0.134 % at 70.07 s beside it (F 71); through the filter, the
     ramp alone from 67.47 s fits within 8.5 of the pair. Returns (the found terms without
     i, j at its new time, the others' coefficients corrected; the key for ``refused``;
-    j's time before) for the least such rise, or None."""
+    j's time before) for the least such rise, or None. The signals are left refreshed on
+    the last of its filter runs (the caller's next run refreshes them, or the caller does)."""
     cs = [c for c, _ in known]
     if len(cs) < 2:
         return None
