@@ -1790,7 +1790,7 @@ def _drop_retimed(model, known, library, t, u, y, dt, fit, sigs, grid_s, wander,
             if j == i or cj.shape not in TIMED or abs(cj.tau - ci.tau) > grid_s or key in refused:
                 continue
             before = cj.tau
-            rises = []
+            rss = {}  # keep_i -> the sum of squares: with i at j's time, without i at j's refined time
             for keep_i in (True, False):
                 others = [kc for k, kc in enumerate(known) if k != j and (keep_i or k != i)]
                 run = _run_filter(model, t, u, y, dt, _Known(model, others, t, dt, y) if others else None)
@@ -1804,17 +1804,13 @@ def _drop_retimed(model, known, library, t, u, y, dt, fit, sigs, grid_s, wander,
                     b = np.linalg.solve(X2, Xw2)
                     return ww2 - float(b @ Xw2), b
                 if keep_i:
-                    cj.tau = before
-                    rss_all, _ = solve()
                     dof = int(np.count_nonzero(fit)) * w.shape[1] - len(order)
-                    rises.append(rss_all)
                 else:
                     _refine_tau(cj, lambda: solve()[0], grid_s, sigs, _tau_max(t, fit), step_s=2.0 * dt)
-                    rss_red, b = solve()
-                    rises.append(rss_red)
+                rss[keep_i], b = solve()
             tau_new = cj.tau
             cj.tau = before
-            rise = (rises[1] - rises[0]) / (rises[0] / max(dof, 1))
+            rise = (rss[False] - rss[True]) / (rss[True] / max(dof, 1))
             if rise < f_crit and (best is None or rise < best[0]):
                 rest = [kc for k, kc in enumerate(known) if k not in (i, j)]
                 new_known = [(c, th + float(b[k])) for k, (c, th) in enumerate(rest)] + [(cj, float(b[-1]))]
