@@ -1459,6 +1459,61 @@ def test_a_change_time_on_a_rough_profile_is_its_least_with_the_profile_interval
     assert 120.3 - half - 0.5 <= lo < 120.3 - half and 120.3 + half < hi <= 120.3 + half + 0.5, (lo, hi)
 
 
+def test_the_coefficients_interval_ends_where_the_filters_sum_of_squares_reaches_the_level():
+    """The variance ``_beside`` hands to the coefficient's profile (``_retime``'s): an Fn
+    drift of -4 lbf/s from 30.3 s, the sensors' noise twice what the filter expects (s2 near
+    4, so a variance given as var or var / s2^2 instead of var / s2 would be off by that).
+    Through the filter, the drift entered at its coefficient +- sqrt(3.84 s2 var / s2) raises
+    the whitened innovations' sum of squares by 3.84 s2 (the curvature: the mean of the two
+    rises less the rise at the coefficient, 0.21, the filter's own nonlinearity). After
+    ``_retime``, the coefficient's profile interval is the projection of the region under
+    the level found through the filter alone: at 21 start times across the change time's
+    profile interval, the drift entered at three slopes and the sum of squares' quadratic
+    in the slope solved for the level (0.15 % apart; a variance half the size in
+    ``_coef_profile`` moved the ends by 8 %)."""
+    from kfbank.msd import _gap
+    from kfbank.sim import FUEL_VALVE, simulate
+
+    model, dt = Turbofan(), 0.015
+    k = np.arange(int(60 / dt))
+    cmd = (1.5 * (1 + 0.01 * np.sign(np.sin(2 * np.pi * 0.7 * k * dt))))[:, None]
+    r = simulate(model, cmd, dt, actuator=FUEL_VALVE, seed=3, terms=(Term("Fn", "ramp", -4.0, 30.3),),
+                 x0=model.equilibrium(1.5))
+    t, u, y = r.t, r.u[0], r.y[0].copy()
+    y += np.random.default_rng(4).standard_normal(y.shape) * np.sqrt(3.0 * np.diag(model.measurement_noise()))
+    bank, _, _, _, _, _, _, _, xs, fit = _gap._run_filter(model, t, u, y, dt)
+    lib, sigs = _gap._candidates(model, bank, t, u, y, xs, 10.0)
+    c = next(c for c in lib if c.equation == "Fn" and c.kind == "ramp")
+    c.tau = 30.3
+
+    def half_width():
+        solve, dof = _gap._beside(model, [], c, lib, t, u, y, dt, fit, sigs, None)
+        rss, b, v = solve(var=True)
+        return rss, float(b[-1]), rss / dof, math.sqrt(3.84 * rss / dof * v)
+
+    def through(coef):  # the sum of squares through the filter, the drift entered at coef
+        return _gap._rss(_gap._run_filter(model, t, u, y, dt, _gap._Known(model, [(c, coef)], t, dt, y))[7], fit,
+                         None)
+
+    rss, b, s2, half = half_width()
+    assert s2 > 3.0
+    rise = [through(b + d) - rss for d in (-half, 0.0, half)]
+    assert abs(rise[1]) < 0.05 * 3.84 * s2  # the filter's sum of squares near the signatures' at b
+    assert 0.5 * (rise[0] + rise[2]) - rise[1] == pytest.approx(3.84 * s2, rel=0.01), rise
+    _gap._retime(model, [(c, b)], lib, t, u, y, dt, fit, sigs, 5.0, None)
+    assert 25.3 < c.tau_profile[0] < c.tau < c.tau_profile[1] < 35.3  # inside its window
+    _, b, _, half = half_width()  # at the refined time
+    quads = []
+    for tau in np.linspace(*c.tau_profile, 21):
+        c.tau = float(tau)
+        quads.append(np.polyfit([-half, 0.0, half], [through(b + d) for d in (-half, 0.0, half)], 2))
+    level = min(np.polyval(q, -q[1] / (2 * q[0])) for q in quads) * (1.0 + 3.84 / (np.count_nonzero(fit) * 8 - 1))
+    ends = np.concatenate([np.roots(q - [0.0, 0.0, level]) for q in quads])
+    ends = np.real(ends[np.isreal(ends)])
+    lo, hi = c.coef_profile
+    assert lo == pytest.approx(ends.min(), rel=0.01) and hi == pytest.approx(ends.max(), rel=0.01), (lo, hi, ends)
+
+
 def test_a_ramps_slope_interval_takes_in_how_it_trades_against_the_start():
     """``_refine_tau`` with ``profile`` (the coefficient refitted at each change time):
     where slope and start trade (the best slope rising k per second of the start), the

@@ -1729,34 +1729,50 @@ def _timed(cs) -> list[int]:
 RETIME_MOVE_S = 0.05  # s: a change time moved less than this by ``_retime`` is left as it was
 
 
+def _beside(model, others, c, library, t, u, y, dt, fit, sigs, wander):
+    """The fit of c's signature beside the corrections of the found terms ``others``
+    ((candidate, coefficient) pairs) on the filter run with those entered, the signals
+    refreshed on its states (what ``_retime`` and ``_drop_retimed`` refine a change time
+    on). Returns (solve, dof): ``solve()`` gives (the sum of squares with c at its current
+    change time, the coefficients of the others' corrections and c's own), with
+    ``var=True`` also c's variance over s2 (the last diagonal element of the inverse of
+    the cross products); dof, the fit's degrees of freedom."""
+    run = _run_filter(model, t, u, y, dt, _Known(model, others, t, dt, y) if others else None)
+    _, bidx, A, G, H, K, W, w, xs, _ = run
+    _refresh_signals(model, library, sigs, xs, u, dt, others)
+    args = (t, dt, bidx, A, G, H, K, W, _colour_filter(wander, run))
+    order = [o for o, _ in others] + [c]
+
+    def solve(var: bool = False):
+        X2, Xw2, ww2, _ = signatures(*args, *_pack(order), sigs, w, fit)
+        b = np.linalg.solve(X2, Xw2)
+        rss = ww2 - float(b @ Xw2)
+        return (rss, b, float(np.linalg.inv(X2)[-1, -1])) if var else (rss, b)
+    return solve, int(np.count_nonzero(fit)) * w.shape[1] - len(order)
+
+
 def _retime(model, known, library, t, u, y, dt, fit, sigs, grid_s, wander) -> bool:
     """Each found step's, ramp's and timed scale's change time refined again (``_refine_tau``,
     +-grid_s) on the settled set of found terms: the filter run with the others entered, the
-    term's own signature beside their corrections. The rounds refine a change time once,
-    beside the terms found with it, and some of those go later (a sensor step that took the
-    early part of a spool step, say); the fit through the filter (``_exact_fit``) moves it
-    only locally, and the sum of squares of a change inside a transient has local minima.
-    Returns whether a change time moved by ``RETIME_MOVE_S`` or more (the coefficients are
-    then corrected before the exact fit)."""
+    term's own signature beside their corrections (``_beside``). The rounds refine a change
+    time once, beside the terms found with it, and some of those go later (a sensor step that
+    took the early part of a spool step, say); the fit through the filter (``_exact_fit``)
+    moves it only locally, and the sum of squares of a change inside a transient has local
+    minima. Returns whether a change time moved by ``RETIME_MOVE_S`` or more (the
+    coefficients are then corrected before the exact fit)."""
     moved = False
     for i, c in enumerate([c for c, _ in known]):
         if c.shape not in TIMED:
             continue
         others = [kc for k, kc in enumerate(known) if k != i]
-        run = _run_filter(model, t, u, y, dt, _Known(model, others, t, dt, y) if others else None)
-        bank, bidx, A, G, H, K, W, w, xs, valid = run
-        _refresh_signals(model, library, sigs, xs, u, dt, others)
-        args = (t, dt, bidx, A, G, H, K, W, _colour_filter(wander, run))
-        order = [o for o, _ in others] + [c]
+        solve, dof = _beside(model, others, c, library, t, u, y, dt, fit, sigs, wander)
 
-        def solve():  # (sum of squares, c's coefficient, its variance / s2) with c at its current time
-            X2, Xw2, ww2, _ = signatures(*args, *_pack(order), sigs, w, fit)
-            b = np.linalg.solve(X2, Xw2)
-            return ww2 - float(b @ Xw2), float(b[-1]), float(np.linalg.inv(X2)[-1, -1])
+        def profile():  # (sum of squares, c's coefficient, its variance / s2) at c's current time
+            rss, b, v = solve(var=True)
+            return rss, float(b[-1]), v
         before = c.tau
-        dof = int(np.count_nonzero(fit)) * w.shape[1] - len(order)
         _refine_tau(c, lambda: solve()[0], grid_s, sigs, _tau_max(t, fit), dof=dof, step_s=2.0 * dt,
-                    profile=solve)
+                    profile=profile)
         if abs(c.tau - before) < RETIME_MOVE_S:
             c.tau = before  # its profile interval the settled set's
         else:
@@ -1767,10 +1783,10 @@ def _retime(model, known, library, t, u, y, dt, fit, sigs, grid_s, wander) -> bo
 def _drop_retimed(model, known, library, t, u, y, dt, fit, sigs, grid_s, wander, f_crit, refused):
     """A found change that only patches another's change time: for each found step, ramp
     or timed scale i and each other one j within ``grid_s`` of it, j's change time refined
-    (``_refine_tau``, +-grid_s) without i, as ``_retime`` does it with i (the filter run with
-    the terms but j entered, j's signature beside their corrections). Where the sum of
-    squares rises by less than ``f_crit`` s2 without i, i adds less than a term must, once
-    j's time may move too: the F tests of the rounds and the final drops hold the change
+    (``_refine_tau``, +-grid_s) without i, as ``_retime`` does it with i (``_beside``: the
+    filter run with the terms but j entered, j's signature beside their corrections).
+    Where the sum of squares rises by less than ``f_crit`` s2 without i, i adds less than a
+    term must, once j's time may move too: the F tests of the rounds and the final drops hold the change
     times where they were found. An independent stand's HPT flow capacity degrading at
     -0.0285 %/s from 67.43 s, at idle until a slam at 72.7 s: the ramp was found from
     72.27 s and a step of -0.134 % at 70.07 s beside it (F 71); through the filter, the
@@ -1793,18 +1809,9 @@ def _drop_retimed(model, known, library, t, u, y, dt, fit, sigs, grid_s, wander,
             rss = {}  # keep_i -> the sum of squares: with i at j's time, without i at j's refined time
             for keep_i in (True, False):
                 others = [kc for k, kc in enumerate(known) if k != j and (keep_i or k != i)]
-                run = _run_filter(model, t, u, y, dt, _Known(model, others, t, dt, y) if others else None)
-                _, bidx, A, G, H, K, W, w, xs, _ = run
-                _refresh_signals(model, library, sigs, xs, u, dt, others)
-                args = (t, dt, bidx, A, G, H, K, W, _colour_filter(wander, run))
-                order = [o for o, _ in others] + [cj]
-
-                def solve():
-                    X2, Xw2, ww2, _ = signatures(*args, *_pack(order), sigs, w, fit)
-                    b = np.linalg.solve(X2, Xw2)
-                    return ww2 - float(b @ Xw2), b
+                solve, dof_k = _beside(model, others, cj, library, t, u, y, dt, fit, sigs, wander)
                 if keep_i:
-                    dof = int(np.count_nonzero(fit)) * w.shape[1] - len(order)
+                    dof = dof_k
                 else:
                     _refine_tau(cj, lambda: solve()[0], grid_s, sigs, _tau_max(t, fit), step_s=2.0 * dt)
                 rss[keep_i], b = solve()
