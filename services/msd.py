@@ -18,22 +18,32 @@ from .recording import iter_messages
 __all__ = ["run_msd"]
 
 
+REJECT_REASONS_KEPT = 5  # distinct reasons for rejected samples in the report
+
+
 def load_arrays(path, model):
+    """(t, u, y, dt, rejected) from the recording's ``/samples``: the valid samples' times,
+    inputs and outputs (NaN where a channel is missing), the sample time (the median
+    interval), and {"count", "reasons"}: the payloads that are not valid samples, left out
+    (the first ``REJECT_REASONS_KEPT`` distinct reasons)."""
     ins = tuple(c.name for c in model.inputs)
     outs = tuple(c.name for c in model.outputs)
     S = []
+    rejected = {"count": 0, "reasons": []}
     for _topic, _lt, _pt, data in iter_messages(path, ["/samples"]):
         try:
             S.append(decode_sample(data, stand=None, inputs=ins, outputs=outs))
-        except RejectedPayload:
-            continue
+        except RejectedPayload as exc:
+            rejected["count"] += 1
+            if str(exc) not in rejected["reasons"] and len(rejected["reasons"]) < REJECT_REASONS_KEPT:
+                rejected["reasons"].append(str(exc))
     if len(S) < 100:
         raise KfbankError(f"{path}: {len(S)} valid samples, too few for the gap workflow")
     t = np.array([s.t for s in S])
     u = np.array([[np.nan if s.u.get(n) is None else s.u[n] for n in ins] for s in S], float)
     y = np.array([[np.nan if s.y.get(n) is None else s.y[n] for n in outs] for s in S], float)
     dts = np.diff(t)
-    return t, u, y, float(np.round(np.median(dts), 9))
+    return t, u, y, float(np.round(np.median(dts), 9)), rejected
 
 
 def model_terms(base: str, kept: list, effects: list) -> tuple[list, list]:
@@ -68,11 +78,13 @@ def run_msd(path, out_dir, *, alpha: float = 1e-6, criterion: str = "f", grid_s:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise KfbankError(f"cannot create {out}: {exc.strerror}") from None
-    t, u, y, dt = load_arrays(path, model)
+    t, u, y, dt, rejected = load_arrays(path, model)
     model, noise_account = engine_for_recording(path, model_path, noise, t, y)
     result = analyze(model, t, u, y, dt=dt, alpha=alpha, criterion=criterion, grid_s=grid_s)
     rep = result.to_dict()
     rep["recording"] = str(path)
+    rep["sampling"] = {"samples": int(len(t)), "dt": dt, "rejected": rejected["count"],
+                       "rejected_reasons": rejected["reasons"]}
     rep["model"] = {"name": model.name, "digest": model.digest(), "noise": noise_of(model)}
     rep["noise"] = noise_account
     found = effect_hypotheses(model, result.effects)
@@ -94,6 +106,11 @@ def run_msd(path, out_dir, *, alpha: float = 1e-6, criterion: str = "f", grid_s:
 def report_md(rep: dict, path) -> str:
     """report.md: the report (report.json's dict) in words."""
     lines = [f"# Gap report: {path}", ""]
+    sm = rep.get("sampling")
+    if sm:
+        lines += [f"{sm['samples']} samples every {sm['dt']:g} s"
+                  + (f"; {sm['rejected']} payloads rejected and left out (" + "; ".join(sm["rejected_reasons"]) + ")"
+                     if sm["rejected"] else "") + ".", ""]
     if (rep.get("noise") or {}).get("warning"):
         lines += [f"**Warning:** {rep['noise']['warning']}.", ""]
     if not rep["effects"]:

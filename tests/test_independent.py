@@ -7,7 +7,7 @@ sensor's noise wanders, and nothing where there is nothing."""
 import numpy as np
 import pytest
 
-from independent_engine import stand_run, write_mcap
+from independent_engine import OUT, stand_run, write_mcap
 
 DT = 0.015
 
@@ -472,23 +472,23 @@ def test_msd_names_changes_in_several_equations_that_one_health_term_mimics(tmp_
         assert g["after"] < g["before"] and g["output_error_after"] < g["output_error_before"], rep["gap"]
 
 
-def _msd_report(tmp_path, us, ys):
-    """`kfbank msd` on the recording of (us, ys): its report.json."""
+def _msd_report(tmp_path, us, ys, dt=DT):
+    """`kfbank msd` on the recording of (us, ys), sampled every dt: its report.json."""
     import json
 
     from conftest import run_cli
 
     path = tmp_path / "effect.mcap"
-    write_mcap(path, us, ys, DT)
+    write_mcap(path, us, ys, dt)
     r = run_cli("msd", str(path), "--out", str(tmp_path / "out"), timeout=1200)
     assert r.returncode == 0, r.stderr
     return json.loads((tmp_path / "out" / "report.json").read_text())
 
 
-def _msd_names(tmp_path, us, ys, want):
+def _msd_names(tmp_path, us, ys, want, dt=DT):
     """`kfbank msd` on the recording of (us, ys) names one effect: want = (equation, kind,
     true coefficient, change time or None[, term]); returns the report."""
-    rep = _msd_report(tmp_path, us, ys)
+    rep = _msd_report(tmp_path, us, ys, dt)
     assert [(e["equation"], e["kind"]) for e in rep["effects"]] == [want[:2]], rep["effects"]
     e = rep["effects"][0]
     assert e["ci95"][0] <= want[2] <= e["ci95"][1], e
@@ -501,6 +501,24 @@ def _msd_names(tmp_path, us, ys, want):
     pre = "output_error_" if want[1] == "poly" else ""
     assert any(g[pre + "after"] < 0.8 * g[pre + "before"] for g in rep["gap"].values()), rep["gap"]
     return rep
+
+
+@pytest.mark.parametrize("dt, effects, want", [
+    (0.02, [("step", 1, -100.0, 61.3)], ("d(N2)/dt", "step", -100.0, 61.3)),
+    (0.02, [("lag", "Ps3", 0.2)], ("Ps3", "lag", 0.2, None)),
+    (0.005, [("lag", "Wf", 0.1)], ("Wf", "lag", 0.1, None)),
+], ids=["50Hz-N2-step", "50Hz-Ps3-lag", "200Hz-Wf-lag"])
+def test_msd_names_the_hidden_effect_at_another_sample_time(tmp_path, dt, effects, want):
+    """ENGINE.md: every part works at any sample time (stands log at 50 Hz to 1 kHz). The
+    stand at 50 and 200 Hz: `kfbank msd` takes the sample time from the recording, names
+    the effect with the truth inside its interval (a step's time within 0.3 s) and shrinks
+    the gap. (At 1 kHz the N2 step was named too, -100.99 (-102.76 .. -99.22) at 61.27 s,
+    in 519 s with the stand's simulation, beside other jobs: scratch, session 41.)"""
+    us, ys = stand_run(200.0, dt, seed=71, effects=effects)
+    rep = _msd_names(tmp_path, us, ys, want, dt)
+    if want[3] is not None:
+        assert abs(rep["effects"][0]["t_change"] - want[3]) < 0.3, rep["effects"]
+    assert rep["noise"]["samples"] == int(round(200.0 / dt)), rep["noise"]
 
 
 @pytest.mark.parametrize("seed, effects, ratio, want", [
@@ -691,6 +709,48 @@ def test_a_change_that_a_look_alike_fits_as_well_is_declared_right_once_the_wait
         assert (h.kind, h.target, np.sign(h.size)) == want, got
     t_on = (change or effects[0])[3]
     assert 0.0 <= rep["detections"][0]["t_detect"] - t_on < 5.0, rep["detections"]
+
+
+def test_msd_leaves_out_payloads_that_are_not_samples_and_says_how_many_and_why(tmp_path):
+    """A recording with three bad payloads among 4000 samples (not JSON, a reading that is
+    not a number, no time): `kfbank msd` analyses the valid samples (a nominal run: nothing
+    named) and report.json's ``sampling`` gives their count, the sample time and the
+    rejected payloads with their reasons; report.md says so."""
+    import json
+
+    from mcap.writer import Writer
+
+    from conftest import run_cli
+
+    us, ys = stand_run(60.0, DT, seed=73)
+    path = tmp_path / "bad.mcap"
+    bad = {1000: b"not json", 2000: json.dumps({"stand": "s", "seq": 2000, "t": 30.0, "u": {"Wf": 1.0},
+                                                "y": {"N1": "abc"}}).encode(),
+           3000: json.dumps({"stand": "s", "seq": 3000, "u": {"Wf": 1.0}, "y": {"N1": 1.0}}).encode()}
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile="", library="independent-stand")
+        sid = w.register_schema(name="sample", encoding="jsonschema", data=b'{"type": "object"}')
+        cid = w.register_channel(topic="/samples", message_encoding="json", schema_id=sid)
+        for k in range(len(us)):
+            t = round(k * DT, 6)
+            ns = int(round(t * 1e9))
+            if k in bad:
+                w.add_message(cid, log_time=ns, publish_time=ns, data=bad[k])
+            msg = {"stand": "s", "seq": k, "t": t, "u": {"Wf": round(float(us[k]), 5)},
+                   "y": {o: round(float(ys[k, j]), 4) for j, o in enumerate(OUT)}}
+            w.add_message(cid, log_time=ns, publish_time=ns, data=json.dumps(msg).encode())
+        w.finish()
+    r = run_cli("msd", str(path), "--out", str(tmp_path / "out"), timeout=600)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert rep["effects"] == [], rep["effects"]
+    sm = rep["sampling"]
+    assert (sm["samples"], sm["dt"], sm["rejected"]) == (4000, DT, 3), sm
+    assert [x.split(":")[0] for x in sm["rejected_reasons"]] == [
+        "not JSON", "'y.N1' must be a number or null, got str", "missing field 't'"], sm
+    md = (tmp_path / "out" / "report.md").read_text()
+    assert "4000 samples every 0.015 s; 3 payloads rejected and left out (not JSON" in md, md[:400]
 
 
 def test_msd_on_a_control_grade_stand_names_the_hidden_step_and_writes_the_profile(tmp_path):

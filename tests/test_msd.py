@@ -1417,6 +1417,31 @@ def test_a_change_time_is_refined_within_the_fit_segment_only():
     assert c.tau == pytest.approx(t_max)
 
 
+def test_a_change_time_refined_beside_times_with_no_fit_warns_of_nothing():
+    """``_refine_tau`` where the fit is singular before a time, the least at that time (as
+    a change time beside another found term's can be, in the analysis run without any
+    health term of an N1 step beside an HPC efficiency step: scratch, session 41): the
+    bounded search's parabolic step through two such times was NaN, and numpy's invalid-value
+    warning printed on the terminal (here, with warnings as errors, it raised). The least is
+    found, at the edge of the times with a fit."""
+    import warnings
+
+    from kfbank.msd._gap import STEP, _Cand, _refine_tau
+
+    edge = 120.325
+    c = _Cand("d(N2)/dt", "step", STEP, np.zeros(5), np.zeros(8), tau=118.0)
+
+    def rss():
+        if c.tau < edge:
+            raise np.linalg.LinAlgError("singular")
+        return 5000.0 + (c.tau - edge) ** 2
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _refine_tau(c, rss, 10.0, step_s=0.03)
+    assert edge <= c.tau < edge + 1e-3
+
+
 def test_a_change_time_on_a_rough_profile_is_its_least_with_the_profile_interval():
     """``_refine_tau`` on a rough sum of squares (local minima every 0.25 s, as a change
     inside a spool transient gives): the scan of the window and the local search find the

@@ -2055,6 +2055,16 @@ def _set_knots(c: _Cand, kn, sigs) -> None:
     sigs[c.sig] = bspline3(c.spline[1])[0](c.values[c.spline[0]])
 
 
+def _bounded_min(f, lo: float, hi: float, xatol: float):
+    """scipy's bounded scalar minimization of f over [lo, hi] (``minimize_scalar``,
+    "bounded"), where f may be inf (no fit there: a change time at which the cross products
+    are singular, a spline with no sample under it). Its parabolic step through two such
+    points is NaN, and it takes a golden-section step instead; numpy's invalid-value warning
+    on the way is off (it printed on the terminal, and raised in a test)."""
+    with np.errstate(invalid="ignore"):
+        return minimize_scalar(f, bounds=(lo, hi), method="bounded", options={"xatol": xatol})
+
+
 def _refine_knots(c: _Cand, rss, sigs) -> None:
     """A spline candidate's knots refined like a change time (the seed's Example 3: coarse
     knots, then a continuous search): its centre within one knot interval, then its width
@@ -2075,12 +2085,10 @@ def _refine_knots(c: _Cand, rss, sigs) -> None:
     step = half / 2
     for what in ("centre", "width", "centre"):
         if what == "centre":
-            r = minimize_scalar(lambda cc: at(cc, half), bounds=(centre - step, centre + step), method="bounded",
-                                options={"xatol": 1e-3 * step})
+            r = _bounded_min(lambda cc: at(cc, half), centre - step, centre + step, 1e-3 * step)
             centre = float(r.x)
         else:
-            r = minimize_scalar(lambda hh: at(centre, hh), bounds=(0.4 * half, 1.6 * half), method="bounded",
-                                options={"xatol": 1e-3 * half})
+            r = _bounded_min(lambda hh: at(centre, hh), 0.4 * half, 1.6 * half, 1e-3 * half)
             half = float(r.x)
     at(centre, half)
 
@@ -2151,8 +2159,7 @@ def _refine_tau(c: _Cand, rss, grid_s: float, sigs=None, t_max: float = math.inf
     grid = np.minimum(grid, hi)
     vals = np.array([rss_at(g) for g in grid])
     i = int(np.argmin(vals))
-    r = minimize_scalar(rss_at, bounds=(grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]), method="bounded",
-                        options={"xatol": 1e-3})
+    r = _bounded_min(rss_at, grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)], 1e-3)
     best, fun = (float(r.x), float(r.fun)) if r.fun <= vals[i] else (float(grid[i]), float(vals[i]))
     if dof is not None and dof > 0 and math.isfinite(fun):
         level = fun + 3.84 * fun / dof
