@@ -148,6 +148,10 @@ def _cmd_msd(args) -> int:
                   noise=args.noise)
     if (rep.get("noise") or {}).get("warning"):
         print(f"WARNING: {rep['noise']['warning']}")
+    sm = rep["sampling"]
+    if sm["rejected"]:
+        print(f"WARNING: {sm['rejected']} payloads on /samples are not valid samples and were left out: "
+              + "; ".join(sm["rejected_reasons"]))
     if not rep["effects"]:
         print(f"{args.file}: no effect found; report in {args.out}/report.md")
     for e in rep["effects"]:

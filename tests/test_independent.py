@@ -715,7 +715,7 @@ def test_msd_leaves_out_payloads_that_are_not_samples_and_says_how_many_and_why(
     """A recording with three bad payloads among 4000 samples (not JSON, a reading that is
     not a number, no time): `kfbank msd` analyses the valid samples (a nominal run: nothing
     named) and report.json's ``sampling`` gives their count, the sample time and the
-    rejected payloads with their reasons; report.md says so."""
+    rejected payloads with their reasons; report.md and the terminal say so."""
     import json
 
     from mcap.writer import Writer
@@ -743,6 +743,7 @@ def test_msd_leaves_out_payloads_that_are_not_samples_and_says_how_many_and_why(
         w.finish()
     r = run_cli("msd", str(path), "--out", str(tmp_path / "out"), timeout=600)
     assert r.returncode == 0, r.stderr
+    assert "WARNING: 3 payloads on /samples are not valid samples and were left out: not JSON" in r.stdout, r.stdout
     rep = json.loads((tmp_path / "out" / "report.json").read_text())
     assert rep["effects"] == [], rep["effects"]
     sm = rep["sampling"]
