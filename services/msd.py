@@ -10,7 +10,7 @@ import numpy as np
 from kfbank import ConfigError, KfbankError
 from kfbank._samples import RejectedPayload, decode_sample
 from kfbank.models import hypotheses_to_data, make_engine, model_from_data, noise_spec
-from kfbank.msd import WIDENED, analyze, effect_hypotheses
+from kfbank.msd import WIDENED, analyze, effect_hypotheses, on_grid
 
 from ._noise import engine_for_recording, noise_of
 from .recording import iter_messages
@@ -19,13 +19,16 @@ __all__ = ["run_msd"]
 
 
 REJECT_REASONS_KEPT = 5  # distinct reasons for rejected samples in the report
+GAPS_KEPT = 10  # gaps in the samples' times listed in the report
 
 
 def load_arrays(path, model):
-    """(t, u, y, dt, rejected) from the recording's ``/samples``: the valid samples' times,
-    inputs and outputs (NaN where a channel is missing), the sample time (the median
-    interval), and {"count", "reasons"}: the payloads that are not valid samples, left out
-    (the first ``REJECT_REASONS_KEPT`` distinct reasons)."""
+    """(t, u, y, dt, account) from the recording's ``/samples``: the valid samples' times,
+    inputs and outputs (NaN where a channel is missing) on the grid of the sample time dt
+    (the median interval; ``kfbank.msd.on_grid``: a gap's outputs NaN, its inputs
+    interpolated), and {"count", "reasons"}: the payloads that are not valid samples, left
+    out (the first ``REJECT_REASONS_KEPT`` distinct reasons), with on_grid's "missing",
+    "gaps" and "duplicates"."""
     ins = tuple(c.name for c in model.inputs)
     outs = tuple(c.name for c in model.outputs)
     S = []
@@ -42,8 +45,9 @@ def load_arrays(path, model):
     t = np.array([s.t for s in S])
     u = np.array([[np.nan if s.u.get(n) is None else s.u[n] for n in ins] for s in S], float)
     y = np.array([[np.nan if s.y.get(n) is None else s.y[n] for n in outs] for s in S], float)
-    dts = np.diff(t)
-    return t, u, y, float(np.round(np.median(dts), 9)), rejected
+    dt = float(np.round(np.median(np.diff(t)), 9))
+    t, u, y, filled = on_grid(t, u, y, dt)
+    return t, u, y, dt, {**rejected, **filled}
 
 
 def model_terms(base: str, kept: list, effects: list) -> tuple[list, list]:
@@ -83,8 +87,9 @@ def run_msd(path, out_dir, *, alpha: float = 1e-6, criterion: str = "f", grid_s:
     result = analyze(model, t, u, y, dt=dt, alpha=alpha, criterion=criterion, grid_s=grid_s)
     rep = result.to_dict()
     rep["recording"] = str(path)
-    rep["sampling"] = {"samples": int(len(t)), "dt": dt, "rejected": rejected["count"],
-                       "rejected_reasons": rejected["reasons"]}
+    rep["sampling"] = {"samples": int(len(t)) - rejected["missing"], "dt": dt, "missing": rejected["missing"],
+                       "gaps": [[round(a, 6), round(b, 6)] for a, b in rejected["gaps"][:GAPS_KEPT]], "duplicates": rejected["duplicates"],
+                       "rejected": rejected["count"], "rejected_reasons": rejected["reasons"]}
     rep["model"] = {"name": model.name, "digest": model.digest(), "noise": noise_of(model)}
     rep["noise"] = noise_account
     found = effect_hypotheses(model, result.effects)
@@ -109,6 +114,10 @@ def report_md(rep: dict, path) -> str:
     sm = rep.get("sampling")
     if sm:
         lines += [f"{sm['samples']} samples every {sm['dt']:g} s"
+                  + (f"; {sm['missing']} missing in {len(sm['gaps'])}{'+' if len(sm['gaps']) >= GAPS_KEPT else ''} "
+                     "gaps (" + ", ".join(f"{a:.3f} .. {b:.3f} s" for a, b in sm["gaps"]) + "), the filter predicting "
+                     "across them" if sm["missing"] else "")
+                  + (f"; {sm['duplicates']} on a time an earlier sample took, left out" if sm["duplicates"] else "")
                   + (f"; {sm['rejected']} payloads rejected and left out (" + "; ".join(sm["rejected_reasons"]) + ")"
                      if sm["rejected"] else "") + ".", ""]
     if (rep.get("noise") or {}).get("warning"):

@@ -711,22 +711,13 @@ def test_a_change_that_a_look_alike_fits_as_well_is_declared_right_once_the_wait
     assert 0.0 <= rep["detections"][0]["t_detect"] - t_on < 5.0, rep["detections"]
 
 
-def test_msd_leaves_out_payloads_that_are_not_samples_and_says_how_many_and_why(tmp_path):
-    """A recording with three bad payloads among 4000 samples (not JSON, a reading that is
-    not a number, no time): `kfbank msd` analyses the valid samples (a nominal run: nothing
-    named) and report.json's ``sampling`` gives their count, the sample time and the
-    rejected payloads with their reasons; report.md and the terminal say so."""
+def _write_samples(path, us, ys, *, bad=None, gap=None):
+    """/samples of (us, ys) as `write_mcap` writes them, with the payloads ``bad`` {k:
+    bytes} before sample k and none of the samples at times in ``gap`` (t_from, t_to)."""
     import json
 
     from mcap.writer import Writer
 
-    from conftest import run_cli
-
-    us, ys = stand_run(60.0, DT, seed=73)
-    path = tmp_path / "bad.mcap"
-    bad = {1000: b"not json", 2000: json.dumps({"stand": "s", "seq": 2000, "t": 30.0, "u": {"Wf": 1.0},
-                                                "y": {"N1": "abc"}}).encode(),
-           3000: json.dumps({"stand": "s", "seq": 3000, "u": {"Wf": 1.0}, "y": {"N1": 1.0}}).encode()}
     with open(path, "wb") as f:
         w = Writer(f)
         w.start(profile="", library="independent-stand")
@@ -735,12 +726,58 @@ def test_msd_leaves_out_payloads_that_are_not_samples_and_says_how_many_and_why(
         for k in range(len(us)):
             t = round(k * DT, 6)
             ns = int(round(t * 1e9))
-            if k in bad:
+            if bad and k in bad:
                 w.add_message(cid, log_time=ns, publish_time=ns, data=bad[k])
+            if gap and gap[0] <= t < gap[1]:
+                continue
             msg = {"stand": "s", "seq": k, "t": t, "u": {"Wf": round(float(us[k]), 5)},
                    "y": {o: round(float(ys[k, j]), 4) for j, o in enumerate(OUT)}}
             w.add_message(cid, log_time=ns, publish_time=ns, data=json.dumps(msg).encode())
         w.finish()
+
+
+def test_msd_across_a_gap_in_the_recording_names_the_effect_and_nothing_the_gap_makes(tmp_path):
+    """Two seconds of samples lost in a fuel slam (1.44 -> 0.90 lbm/s at 105.88 s; an N2
+    step of -100 rpm/s at 61.3 s hidden): `kfbank msd` puts the samples on the grid
+    (``on_grid``), the filter predicts across the gap, and its settling after it is not
+    fitted. The step is named, the truth inside its interval, and nothing else; the report
+    gives the gap. (Filled, but with the settling fitted, two sensor lags of -0.13 s were
+    named in T3 and T25; with the samples either side joined, the filter took them as dt
+    apart: scratch, session 41.)"""
+    import json
+
+    from conftest import run_cli
+
+    us, ys = stand_run(200.0, DT, seed=75, effects=[("step", 1, -100.0, 61.3)])
+    path = tmp_path / "gap.mcap"
+    _write_samples(path, us, ys, gap=(105.5, 107.5))
+    r = run_cli("msd", str(path), "--out", str(tmp_path / "out"), timeout=1200)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert [(e["equation"], e["kind"]) for e in rep["effects"]] == [("d(N2)/dt", "step")], rep["effects"]
+    e = rep["effects"][0]
+    assert e["ci95"][0] <= -100.0 <= e["ci95"][1] and abs(e["t_change"] - 61.3) < 0.3, e
+    sm = rep["sampling"]
+    assert (sm["samples"], sm["missing"], sm["gaps"]) == (13333 - 133, 133, [[105.51, 107.49]]), sm
+    md = (tmp_path / "out" / "report.md").read_text()
+    assert "133 missing in 1 gaps (105.510 .. 107.490 s), the filter predicting across them" in md, md[:400]
+
+
+def test_msd_leaves_out_payloads_that_are_not_samples_and_says_how_many_and_why(tmp_path):
+    """A recording with three bad payloads among 4000 samples (not JSON, a reading that is
+    not a number, no time): `kfbank msd` analyses the valid samples (a nominal run: nothing
+    named) and report.json's ``sampling`` gives their count, the sample time and the
+    rejected payloads with their reasons; report.md and the terminal say so."""
+    import json
+
+    from conftest import run_cli
+
+    us, ys = stand_run(60.0, DT, seed=73)
+    path = tmp_path / "bad.mcap"
+    bad = {1000: b"not json", 2000: json.dumps({"stand": "s", "seq": 2000, "t": 30.0, "u": {"Wf": 1.0},
+                                                "y": {"N1": "abc"}}).encode(),
+           3000: json.dumps({"stand": "s", "seq": 3000, "u": {"Wf": 1.0}, "y": {"N1": 1.0}}).encode()}
+    _write_samples(path, us, ys, bad=bad)
     r = run_cli("msd", str(path), "--out", str(tmp_path / "out"), timeout=600)
     assert r.returncode == 0, r.stderr
     assert "WARNING: 3 payloads on /samples are not valid samples and were left out: not JSON" in r.stdout, r.stdout

@@ -1569,3 +1569,35 @@ def test_a_ramps_slope_interval_takes_in_how_it_trades_against_the_start():
     k = 0.0
     _refine_tau(c, lambda: profile()[0], 10.0, dof=dof, step_s=0.03, profile=profile)
     assert c.coef_profile == pytest.approx((-alone, alone), rel=1e-6)
+
+
+def test_samples_with_a_gap_are_put_on_the_grid_the_filter_steps_on():
+    """``on_grid``: each sample at its nearest grid time (jitter under half an interval),
+    the grid times of a gap filled with no outputs and the inputs interpolated linearly, a
+    second sample on one grid time left out and counted; times that go back raise, naming
+    the sample. ``analyze`` refuses samples that are not every dt, pointing to on_grid."""
+    from kfbank import KfbankError
+    from kfbank.msd import on_grid
+
+    dt = 0.02
+    k = np.array([0, 1, 2, 3, 7, 8, 8, 9])  # a gap of 3 samples after the 4th; one sample twice
+    jitter = np.array([0.0, 0.003, -0.004, 0.0, 0.001, 0.0, 0.002, -0.002])
+    t = 10.0 + k * dt + jitter
+    u = np.column_stack([1.0 + 0.5 * k, np.arange(8.0)])
+    y = np.column_stack([100.0 + k, -k.astype(float)])
+    tg, ug, yg, filled = on_grid(t, u, y, dt)
+    np.testing.assert_allclose(tg, 10.0 + dt * np.arange(10))
+    assert filled == {"missing": 3, "gaps": [(10.0 + 4 * dt, 10.0 + 6 * dt)], "duplicates": 1}
+    assert np.all(np.isnan(yg[4:7])) and np.isfinite(yg[[0, 1, 2, 3, 7, 8, 9]]).all()
+    np.testing.assert_array_equal(yg[[0, 1, 2, 3, 7, 8, 9], 0], [100, 101, 102, 103, 107, 108, 109])
+    np.testing.assert_array_equal(ug[[0, 1, 2, 3, 7, 8, 9], 1], [0, 1, 2, 3, 4, 5, 7])  # the first at 8 kept
+    # the gap's inputs on the line between the samples either side (at their own times)
+    np.testing.assert_allclose(ug[4:7, 0], np.interp(tg[4:7], t[[3, 4]], u[[3, 4], 0]))
+    again = on_grid(tg, ug, yg, dt)  # on the grid already: as it is
+    assert again[3] == {"missing": 0, "gaps": [], "duplicates": 0}
+    for a, b in zip(again[:3], (tg, ug, yg)):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(KfbankError, match=r"sample 3 at 10\.01 s comes after one at 10\.04 s"):
+        on_grid(np.array([10.0, 10.02, 10.04, 10.01]), u[:4], y[:4], dt)
+    with pytest.raises(KfbankError, match="not every dt = 0.02 s.*on_grid"):
+        analyze(Turbofan(), t, np.ones((8, 1)), np.ones((8, 8)), dt=dt)

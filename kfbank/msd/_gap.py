@@ -33,7 +33,7 @@ from scipy import stats
 from scipy.optimize import least_squares, minimize_scalar
 from scipy.signal import lfilter, lfilter_zi, savgol_filter
 
-from .._errors import HypothesisError
+from .._errors import HypothesisError, KfbankError
 from ..bank import Bank
 from ..models._augmented import bspline3
 from ..models._discretize import zoh
@@ -42,6 +42,7 @@ from ..models._protocol import rk4_predict
 from . import _fastfilter
 from ._regress import CRITERIA, _partialled, ar_fit, best_subset, entry_penalty, stepwise
 from ._colour import ColourFilter, fit_wander
+from ._grid import off_grid
 from ._sensitivity import RAMP, SIGNAL, SIGSTEP, STEP, VEC, forcing_series, signatures, signatures_split
 
 __all__ = ["Effect", "GapReport", "analyze", "colour_factor", "effect_hypotheses"]
@@ -716,9 +717,31 @@ def _poly_prior(cands, states) -> float:
                                  if _state_of(eq) not in vs and vs & (set(states) - {_state_of(eq)}))
 
 
+GAP_SETTLE = 3  # after a run of L samples without outputs, min(GAP_SETTLE L, the start-up's) are not fitted
+
+
+def _settled(valid, k_start) -> np.ndarray:
+    """``valid`` less the filter's settling after each run of samples without outputs (a
+    dropout, a gap in the recording filled by ``on_grid``): after a run of L of them, the
+    next min(GAP_SETTLE L, k_start) samples, the start-up's at most. Across a gap the filter
+    predicts open loop, and its first updates after it pull the states back: a transient in
+    the innovations that a sensor lag's signature, a derivative of those states, fitted (two
+    spurious lags on an independent stand's 2 s gap in a fuel slam: scratch, session 41)."""
+    out = valid.copy()
+    bad = np.flatnonzero(~valid)
+    if bad.size == 0:
+        return out
+    cuts = np.flatnonzero(np.diff(bad) > 1)
+    for a, b in zip(np.concatenate([[0], cuts + 1]), np.concatenate([cuts, [bad.size - 1]])):
+        end = bad[b] + 1
+        out[end:end + min(GAP_SETTLE * (bad[b] - bad[a] + 1), k_start)] = False
+    return out
+
+
 def _segments(valid, k_fit, k_start=0):
     """(fit, validation) sample masks: the valid samples from ``k_start`` to ``k_fit``,
-    and from ``k_fit`` on."""
+    and from ``k_fit`` on, each less the filter's settling after a dropout (``_settled``)."""
+    valid = _settled(valid, k_start)
     fit, val = valid.copy(), valid.copy()
     fit[k_fit:] = False
     fit[:k_start] = False
@@ -1153,6 +1176,9 @@ def analyze(model, t, u, y, *, dt, grid_s: float = 10.0, alpha: float = 1e-6, cr
     little of the change to tell its shape, and all of it runs again with the fit segment on to halfway between that change
     and the end (``_near_fit_end``; ``validation["refit_for"]`` names the change and what
     the first analysis found)."""
+    if off_grid(t, dt):
+        raise KfbankError(f"t: the samples are not every dt = {dt:g} s (a gap or an interval off dt by half of "
+                          "it or more); kfbank.msd.on_grid puts them on the grid")
     kw = dict(dt=dt, grid_s=grid_s, alpha=alpha, criterion=criterion, fit_fraction=fit_fraction,
               max_terms=max_terms, rounds=rounds, max_swaps=max_swaps, max_polish=max_polish, startup_s=startup_s)
     rep = _analyze_white_or_gls(model, t, u, y, kw)
