@@ -1599,5 +1599,7 @@ def test_samples_with_a_gap_are_put_on_the_grid_the_filter_steps_on():
         np.testing.assert_array_equal(a, b)
     with pytest.raises(KfbankError, match=r"sample 3 at 10\.01 s comes after one at 10\.04 s"):
         on_grid(np.array([10.0, 10.02, 10.04, 10.01]), u[:4], y[:4], dt)
+    with pytest.raises(KfbankError, match="the 3 samples span 7 sample times of 0.02 s"):
+        on_grid(np.array([10.0, 10.02, 10.12]), u[:3], y[:3], dt)
     with pytest.raises(KfbankError, match="not every dt = 0.02 s.*on_grid"):
         analyze(Turbofan(), t, np.ones((8, 1)), np.ones((8, 8)), dt=dt)

@@ -30,7 +30,8 @@ def on_grid(t, u, y, dt: float):
     samples either side. filled: {"missing": the grid times filled, "gaps": [(t_start,
     t_end), ...] the first and last time of each run of them, "duplicates": the samples
     left out because an earlier one took their grid time}. Times that do not increase
-    raise a KfbankError naming the first."""
+    raise a KfbankError naming the first, and so do samples that fill less than half of
+    the grid times they span."""
     t = np.asarray(t, float)
     u = np.asarray(u, float)
     y = np.asarray(y, float)
@@ -45,6 +46,9 @@ def on_grid(t, u, y, dt: float):
     first = np.concatenate([[True], np.diff(k) > 0])  # an earlier sample took the grid time otherwise
     k, t_kept, u, y = k[first], t[first], u[first], y[first]
     K = int(k[-1]) + 1
+    if K > 2 * k.size:
+        raise KfbankError(f"the {k.size} samples span {K} sample times of {dt:g} s: more of it is gap than "
+                          "samples; analyse the runs of samples one by one")
     grid = t[0] + dt * np.arange(K)
     U = np.empty((K, u.shape[1]))
     for j in range(u.shape[1]):
