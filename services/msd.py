@@ -28,7 +28,8 @@ def load_arrays(path, model):
     (the median interval; ``kfbank.msd.on_grid``: a gap's outputs NaN, its inputs
     interpolated), and {"count", "reasons"}: the payloads that are not valid samples, left
     out (the first ``REJECT_REASONS_KEPT`` distinct reasons), with on_grid's "missing",
-    "gaps" and "duplicates"."""
+    "gaps" and "duplicates", and "reordered": the samples logged after a later one, put in
+    the order of their times."""
     ins = tuple(c.name for c in model.inputs)
     outs = tuple(c.name for c in model.outputs)
     S = []
@@ -43,11 +44,15 @@ def load_arrays(path, model):
     if len(S) < 100:
         raise KfbankError(f"{path}: {len(S)} valid samples, too few for the gap workflow")
     t = np.array([s.t for s in S])
+    late = int(np.count_nonzero(t < np.maximum.accumulate(t)))  # logged after a later sample
+    if late:
+        S = [S[i] for i in np.argsort(t, kind="stable")]
+        t = np.array([s.t for s in S])
     u = np.array([[np.nan if s.u.get(n) is None else s.u[n] for n in ins] for s in S], float)
     y = np.array([[np.nan if s.y.get(n) is None else s.y[n] for n in outs] for s in S], float)
     dt = float(np.round(np.median(np.diff(t)), 9))
     t, u, y, filled = on_grid(t, u, y, dt)
-    return t, u, y, dt, {**rejected, **filled}
+    return t, u, y, dt, {**rejected, **filled, "reordered": late}
 
 
 def model_terms(base: str, kept: list, effects: list) -> tuple[list, list]:
@@ -89,6 +94,7 @@ def run_msd(path, out_dir, *, alpha: float = 1e-6, criterion: str = "f", grid_s:
     rep["recording"] = str(path)
     rep["sampling"] = {"samples": int(len(t)) - rejected["missing"], "dt": dt, "missing": rejected["missing"],
                        "gaps": [[round(a, 6), round(b, 6)] for a, b in rejected["gaps"][:GAPS_KEPT]], "duplicates": rejected["duplicates"],
+                       "reordered": rejected["reordered"],
                        "rejected": rejected["count"], "rejected_reasons": rejected["reasons"]}
     rep["model"] = {"name": model.name, "digest": model.digest(), "noise": noise_of(model)}
     rep["noise"] = noise_account
@@ -118,6 +124,7 @@ def report_md(rep: dict, path) -> str:
                      "gaps (" + ", ".join(f"{a:.3f} .. {b:.3f} s" for a, b in sm["gaps"]) + "), the filter predicting "
                      "across them" if sm["missing"] else "")
                   + (f"; {sm['duplicates']} on a time an earlier sample took, left out" if sm["duplicates"] else "")
+                  + (f"; {sm['reordered']} logged after a later one, put in time order" if sm["reordered"] else "")
                   + (f"; {sm['rejected']} payloads rejected and left out (" + "; ".join(sm["rejected_reasons"]) + ")"
                      if sm["rejected"] else "") + ".", ""]
     if (rep.get("noise") or {}).get("warning"):

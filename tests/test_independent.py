@@ -711,9 +711,10 @@ def test_a_change_that_a_look_alike_fits_as_well_is_declared_right_once_the_wait
     assert 0.0 <= rep["detections"][0]["t_detect"] - t_on < 5.0, rep["detections"]
 
 
-def _write_samples(path, us, ys, *, bad=None, gap=None):
+def _write_samples(path, us, ys, *, bad=None, gap=None, late=None):
     """/samples of (us, ys) as `write_mcap` writes them, with the payloads ``bad`` {k:
-    bytes} before sample k and none of the samples at times in ``gap`` (t_from, t_to)."""
+    bytes} before sample k, none of the samples at times in ``gap`` (t_from, t_to), and
+    sample ``late`` logged after the next one."""
     import json
 
     from mcap.writer import Writer
@@ -723,7 +724,10 @@ def _write_samples(path, us, ys, *, bad=None, gap=None):
         w.start(profile="", library="independent-stand")
         sid = w.register_schema(name="sample", encoding="jsonschema", data=b'{"type": "object"}')
         cid = w.register_channel(topic="/samples", message_encoding="json", schema_id=sid)
-        for k in range(len(us)):
+        order = list(range(len(us)))
+        if late is not None:
+            order[late], order[late + 1] = late + 1, late
+        for k in order:
             t = round(k * DT, 6)
             ns = int(round(t * 1e9))
             if bad and k in bad:
@@ -765,9 +769,11 @@ def test_msd_across_a_gap_in_the_recording_names_the_effect_and_nothing_the_gap_
 
 def test_msd_leaves_out_payloads_that_are_not_samples_and_says_how_many_and_why(tmp_path):
     """A recording with three bad payloads among 4000 samples (not JSON, a reading that is
-    not a number, no time): `kfbank msd` analyses the valid samples (a nominal run: nothing
-    named) and report.json's ``sampling`` gives their count, the sample time and the
-    rejected payloads with their reasons; report.md and the terminal say so."""
+    not a number, no time) and one sample logged after the next: `kfbank msd` analyses the
+    valid samples in the order of their times (a nominal run: nothing named) and
+    report.json's ``sampling`` gives their count, the sample time, the sample put back in
+    order and the rejected payloads with their reasons; report.md and the terminal say
+    so."""
     import json
 
     from conftest import run_cli
@@ -777,18 +783,19 @@ def test_msd_leaves_out_payloads_that_are_not_samples_and_says_how_many_and_why(
     bad = {1000: b"not json", 2000: json.dumps({"stand": "s", "seq": 2000, "t": 30.0, "u": {"Wf": 1.0},
                                                 "y": {"N1": "abc"}}).encode(),
            3000: json.dumps({"stand": "s", "seq": 3000, "u": {"Wf": 1.0}, "y": {"N1": 1.0}}).encode()}
-    _write_samples(path, us, ys, bad=bad)
+    _write_samples(path, us, ys, bad=bad, late=1500)
     r = run_cli("msd", str(path), "--out", str(tmp_path / "out"), timeout=600)
     assert r.returncode == 0, r.stderr
     assert "WARNING: 3 payloads on /samples are not valid samples and were left out: not JSON" in r.stdout, r.stdout
     rep = json.loads((tmp_path / "out" / "report.json").read_text())
     assert rep["effects"] == [], rep["effects"]
     sm = rep["sampling"]
-    assert (sm["samples"], sm["dt"], sm["rejected"]) == (4000, DT, 3), sm
+    assert (sm["samples"], sm["dt"], sm["rejected"], sm["missing"], sm["reordered"]) == (4000, DT, 3, 0, 1), sm
     assert [x.split(":")[0] for x in sm["rejected_reasons"]] == [
         "not JSON", "'y.N1' must be a number or null, got str", "missing field 't'"], sm
     md = (tmp_path / "out" / "report.md").read_text()
-    assert "4000 samples every 0.015 s; 3 payloads rejected and left out (not JSON" in md, md[:400]
+    assert ("4000 samples every 0.015 s; 1 logged after a later one, put in time order; 3 payloads rejected and left "
+            "out (not JSON") in md, md[:400]
 
 
 def test_msd_on_a_control_grade_stand_names_the_hidden_step_and_writes_the_profile(tmp_path):
