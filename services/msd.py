@@ -87,15 +87,15 @@ def run_msd(path, out_dir, *, alpha: float = 1e-6, criterion: str = "f", grid_s:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise KfbankError(f"cannot create {out}: {exc.strerror}") from None
-    t, u, y, dt, rejected = load_arrays(path, model)
+    t, u, y, dt, account = load_arrays(path, model)
     model, noise_account = engine_for_recording(path, model_path, noise, t, y)
     result = analyze(model, t, u, y, dt=dt, alpha=alpha, criterion=criterion, grid_s=grid_s)
     rep = result.to_dict()
     rep["recording"] = str(path)
-    rep["sampling"] = {"samples": int(len(t)) - rejected["missing"], "dt": dt, "missing": rejected["missing"],
-                       "gaps": [[round(a, 6), round(b, 6)] for a, b in rejected["gaps"][:GAPS_KEPT]], "duplicates": rejected["duplicates"],
-                       "reordered": rejected["reordered"],
-                       "rejected": rejected["count"], "rejected_reasons": rejected["reasons"]}
+    rep["sampling"] = {"samples": int(len(t)) - account["missing"], "dt": dt, "missing": account["missing"],
+                       "gaps": [[round(a, 6), round(b, 6)] for a, b in account["gaps"][:GAPS_KEPT]],
+                       "duplicates": account["duplicates"], "reordered": account["reordered"],
+                       "rejected": account["count"], "rejected_reasons": account["reasons"]}
     rep["model"] = {"name": model.name, "digest": model.digest(), "noise": noise_of(model)}
     rep["noise"] = noise_account
     found = effect_hypotheses(model, result.effects)
