@@ -14,7 +14,7 @@ import numpy as np
 
 from .._errors import KfbankError
 
-ON_GRID = 0.5  # a sample more than this many intervals from its grid time is off the grid
+ON_GRID = 0.5  # an interval between samples off dt by this many dt or more: the times are off the grid
 
 
 def off_grid(t, dt: float) -> bool:
