@@ -740,27 +740,29 @@ def _write_samples(path, us, ys, *, bad=None, gap=None, late=None):
         w.finish()
 
 
-def test_msd_across_a_gap_in_the_recording_names_the_effect_and_nothing_the_gap_makes(tmp_path):
-    """Two seconds of samples lost in a fuel slam (1.44 -> 0.90 lbm/s at 105.88 s; an N2
-    step of -100 rpm/s at 61.3 s hidden): `kfbank msd` puts the samples on the grid
-    (``on_grid``), the filter predicts across the gap, and its settling after it is not
-    fitted. The step is named, the truth inside its interval, and nothing else; the report
-    gives the gap. (Filled, but with the settling fitted, two sensor lags of -0.13 s were
-    named in T3 and T25; with the samples either side joined, the filter took them as dt
-    apart: scratch, session 41.)"""
+@pytest.mark.parametrize("effects", [[], [("step", 1, -100.0, 61.3)]], ids=["nothing", "N2-step"])
+def test_msd_across_a_gap_in_the_recording_names_the_effect_and_nothing_the_gap_makes(tmp_path, effects):
+    """Two seconds of samples lost in a fuel slam (1.44 -> 0.90 lbm/s at 105.88 s), with
+    nothing hidden or an N2 step of -100 rpm/s at 61.3 s: `kfbank msd` puts the samples on
+    the grid (``on_grid``), the filter predicts across the gap, and its settling after it is
+    not fitted. Nothing is named, or the step alone, the truth inside its interval; the
+    report gives the gap. (With nothing hidden and the gap filled but the settling fitted,
+    two sensor lags of -0.13 s were named in T3 and T25; with the samples either side
+    joined, the filter took them as dt apart: scratch, session 41.)"""
     import json
 
     from conftest import run_cli
 
-    us, ys = stand_run(200.0, DT, seed=75, effects=[("step", 1, -100.0, 61.3)])
+    us, ys = stand_run(200.0, DT, seed=75, effects=effects)
     path = tmp_path / "gap.mcap"
     _write_samples(path, us, ys, gap=(105.5, 107.5))
     r = run_cli("msd", str(path), "--out", str(tmp_path / "out"), timeout=1200)
     assert r.returncode == 0, r.stderr
     rep = json.loads((tmp_path / "out" / "report.json").read_text())
-    assert [(e["equation"], e["kind"]) for e in rep["effects"]] == [("d(N2)/dt", "step")], rep["effects"]
-    e = rep["effects"][0]
-    assert e["ci95"][0] <= -100.0 <= e["ci95"][1] and abs(e["t_change"] - 61.3) < 0.3, e
+    assert [(e["equation"], e["kind"]) for e in rep["effects"]] == [("d(N2)/dt", "step")] * len(effects), \
+        rep["effects"]
+    for e in rep["effects"]:
+        assert e["ci95"][0] <= -100.0 <= e["ci95"][1] and abs(e["t_change"] - 61.3) < 0.3, e
     sm = rep["sampling"]
     assert (sm["samples"], sm["missing"], sm["gaps"]) == (13333 - 133, 133, [[105.51, 107.49]]), sm
     md = (tmp_path / "out" / "report.md").read_text()
